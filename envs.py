@@ -1,0 +1,123 @@
+"""The paper's point-robot goal tasks (Sec. V), in the Gymnasium goal-env style.
+
+    env = PointGoalEnv(dim=1)                 # or dim=2
+    obs, info = env.reset(seed=0)             # obs: dict of three arrays
+    obs, r, terminated, truncated, info = env.step(action)
+    env.compute_reward(achieved, desired, info)   # vectorised, used by HER
+
+No Gymnasium import: the spaces below only carry ``low``, ``high``, ``shape``
+and a ``sample(rng)``.  The paper leaves the time step, episode length,
+start/goal distribution and wall behaviour open; each is a constructor argument
+whose default is explained in the README's "choices the paper leaves open".
+"""
+
+import numpy as np
+
+
+class Box:
+    """A box ``[low, high]`` of float64 vectors (a minimal ``gymnasium.spaces.Box``)."""
+
+    def __init__(self, low, high):
+        self.low = np.asarray(low, dtype=np.float64)
+        self.high = np.asarray(high, dtype=np.float64)
+        self.shape = self.low.shape
+        self.dtype = np.float64
+
+    def sample(self, rng):
+        """A uniform draw from the box, using the given numpy Generator."""
+        return rng.uniform(self.low, self.high)
+
+    def __repr__(self):
+        return f"Box(low={self.low.tolist()}, high={self.high.tolist()})"
+
+
+class PointGoalEnv:
+    """A holonomic point robot that must reach a goal position (Sec. V).
+
+    dim=1: position on the line [-5, 5].  dim=2: position in the 3 x 3 square
+    [-1.5, 1.5]^2.  Action: a velocity, each component in [-1, 1]; actions
+    outside that range are clipped to it.  Dynamics: s' = s + a * dt, then
+    clipped to the box (the robot stops at a wall).
+
+    Reward: ``goal_reward`` (+100) on reaching within ``tolerance`` (0.05,
+    Euclidean) of the goal, which also *terminates* the episode; otherwise
+    ``step_reward`` (-1).  After ``max_steps`` steps the episode is *truncated*:
+    a time limit, not a terminal state.
+
+    Start and goal are drawn independently and uniformly from the box; a start
+    already within the tolerance of the goal is redrawn, so no episode is won
+    at t = 0.
+    """
+
+    def __init__(self, dim=1, dt=0.1, max_steps=100, tolerance=0.05,
+                 goal_reward=100.0, step_reward=-1.0):
+        if dim not in (1, 2):
+            raise ValueError(f"dim must be 1 or 2, got {dim!r}")
+        if not (dt > 0 and tolerance > 0 and int(max_steps) >= 1):
+            raise ValueError("dt and tolerance must be positive and max_steps at least 1")
+        self.dim = dim
+        self.dt = float(dt)
+        self.max_steps = int(max_steps)
+        self.tolerance = float(tolerance)
+        self.goal_reward = float(goal_reward)
+        self.step_reward = float(step_reward)
+        half = 5.0 if dim == 1 else 1.5
+        box = Box(-half * np.ones(dim), half * np.ones(dim))
+        self.observation_space = {"observation": box, "achieved_goal": box, "desired_goal": box}
+        self.action_space = Box(-np.ones(dim), np.ones(dim))
+        self.reward_range = (min(self.step_reward, self.goal_reward),
+                             max(self.step_reward, self.goal_reward))
+        self._rng = None
+        self._pos = None
+        self._goal = None
+        self._t = 0
+        self._done = True
+
+    # -- the Gymnasium goal-env interface ------------------------------------
+    def reset(self, seed=None):
+        """Start a new episode.  ``seed`` reseeds the env's Generator (as in Gymnasium)."""
+        if seed is not None or self._rng is None:
+            self._rng = np.random.default_rng(seed)
+        box = self.observation_space["observation"]
+        self._goal = box.sample(self._rng)
+        self._pos = box.sample(self._rng)
+        while np.linalg.norm(self._pos - self._goal) <= self.tolerance:
+            self._pos = box.sample(self._rng)
+        self._t = 0
+        self._done = False
+        return self._obs(), {"is_success": False}
+
+    def step(self, action):
+        """Move by ``clip(action, -1, 1) * dt``; returns (obs, reward, terminated, truncated, info)."""
+        if self._done:
+            raise RuntimeError("the episode has ended: call reset() before step()")
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be finite, got {action.tolist()}")
+        action = np.clip(action, self.action_space.low, self.action_space.high)
+        box = self.observation_space["observation"]
+        self._pos = np.clip(self._pos + action * self.dt, box.low, box.high)  # s' = s + a dt
+        self._t += 1
+        obs = self._obs()
+        info = {"is_success": bool(self.compute_terminated(obs["achieved_goal"], self._goal, {}))}
+        reward = float(self.compute_reward(obs["achieved_goal"], self._goal, info))
+        terminated = info["is_success"]
+        truncated = (self._t >= self.max_steps) and not terminated
+        self._done = terminated or truncated
+        return obs, reward, terminated, truncated, info
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        """+100 within tolerance, else -1.  Shapes (..., dim) -> (...): (B, dim) gives (B,)."""
+        reached = self.compute_terminated(achieved_goal, desired_goal, info)
+        return np.where(reached, self.goal_reward, self.step_reward)
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        """True where the achieved goal is within tolerance of the desired one (vectorised)."""
+        gap = np.asarray(achieved_goal, dtype=np.float64) - np.asarray(desired_goal, dtype=np.float64)
+        return np.linalg.norm(gap, axis=-1) <= self.tolerance
+
+    def _obs(self):
+        return {"observation": self._pos.copy(), "achieved_goal": self._pos.copy(),
+                "desired_goal": self._goal.copy()}

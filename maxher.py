@@ -1,0 +1,572 @@
+"""DDPG + Hindsight Experience Replay with the paper's Max HER goal selection.
+
+Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience
+Replay", in reading order:
+
+    Config ............ every hyperparameter, documented         (Sec. IV, README)
+    Agent ............. actor mu(s, g), critic Q(s, a, g), targets (Sec. II-B, II-C)
+    ReplayBuffer ...... preallocated ring of (s, a, r, s', g, done)
+    compute_loss_q .... Bellman target and critic loss            Eq. (4), (5)
+    compute_loss_pi ... deterministic policy gradient             Eq. (6)
+    update ............ one optimisation step + soft update       Eq. (7)
+    STRATEGIES ........ none, final, future, episode, random, max
+    max_her_scores .... Max HER's delta(g^) for every candidate   Eq. (9)-(10)
+    train ............. the episode loop of Algorithm 1
+    main .............. the command line:  python maxher.py --dim 1 --strategy max
+
+Where the paper is wrong or silent, a comment says so and points to the
+README's "Errata" and "Choices the paper leaves open".
+"""
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from envs import PointGoalEnv
+from nets import MLP, Adam, atomic_write, soft_update
+
+
+# ----------------------------------------------------------------------------
+# Config
+# ----------------------------------------------------------------------------
+def _field(default, help):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every hyperparameter of a run.  ``None`` means "the default for this dim"."""
+
+    dim: int = _field(1, "task: 1 = the line [-5, 5], 2 = the 3x3 square (Sec. V)")
+    strategy: str = _field("max", "goal-selection strategy, a key of STRATEGIES")
+    episodes: int = _field(None, "training episodes (None: 100 for dim 1, 300 for dim 2)")
+    seed: int = _field(0, "seed of every random number generator in the run")
+    hidden: int = _field(None, "hidden units of actor and critic (None: 4 for dim 1, 20 for dim 2; Sec. IV-A)")
+    dt: float = _field(0.1, "time step of s' = s + a dt (paper silent)")
+    max_steps: int = _field(100, "steps before an episode is truncated (paper silent)")
+    tolerance: float = _field(0.05, "goal reached within this distance (Sec. V)")
+    gamma: float = _field(0.98, "discount factor (paper silent)")
+    tau: float = _field(0.05, "soft-update rate of Eq. (7), tau << 1 (paper silent)")
+    lr_actor: float = _field(1e-3, "Adam learning rate of the actor (paper silent)")
+    lr_critic: float = _field(1e-3, "Adam learning rate of the critic (paper silent)")
+    batch_size: int = _field(64, "minibatch size N of Alg. 1 (paper silent)")
+    buffer_size: int = _field(100_000, "replay buffer capacity (paper silent)")
+    k: int = _field(4, "relabelled goals per transition for future/episode/random (HER paper's 4)")
+    eps_start: float = _field(1.0, "initial exploration factor epsilon (Sec. IV-B)")
+    eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
+    eps_min: float = _field(0.05, "floor of epsilon (Sec. IV-B)")
+    eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (see README errata)")
+    clip_target: bool = _field(True, "clip the Bellman target to [r_min / (1 - gamma), r_max]")
+    n_eval: int = _field(10, "noise-free evaluation episodes after every training episode (Sec. VI-A)")
+    snapshot_every: int = _field(10, "episodes between snapshots of the Q-landscape (Fig. 5, 6); 0: none")
+
+    def __post_init__(self):
+        checks = [
+            (self.dim in (1, 2), f"dim must be 1 or 2, got {self.dim!r}"),
+            (self.strategy in STRATEGIES,
+             f"strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}"),
+            (self.episodes is None or self.episodes >= 1, "episodes must be positive"),
+            (self.hidden is None or self.hidden >= 1, "hidden must be positive"),
+            (self.dt > 0, "dt must be positive"),
+            (self.max_steps >= 1, "max_steps must be positive"),
+            (self.tolerance > 0, "tolerance must be positive"),
+            (0 < self.gamma < 1, "gamma must lie in (0, 1)"),
+            (0 < self.tau <= 1, "tau must lie in (0, 1]"),
+            (self.lr_actor > 0 and self.lr_critic > 0, "learning rates must be positive"),
+            (self.batch_size >= 1, "batch_size must be positive"),
+            (self.buffer_size >= self.batch_size, "buffer_size must be at least batch_size"),
+            (self.k >= 1, "k must be positive"),
+            (0 <= self.eps_min <= self.eps_start <= 1, "need 0 <= eps_min <= eps_start <= 1"),
+            (0 < self.eps_decay <= 1, "eps_decay must lie in (0, 1]"),
+            (self.eps_schedule in ("step", "episode"), "eps_schedule must be 'step' or 'episode'"),
+            (self.n_eval >= 0, "n_eval must be non-negative"),
+            (self.snapshot_every >= 0, "snapshot_every must be non-negative"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    def resolved(self):
+        """The same config with every ``None`` replaced by this dim's default."""
+        return dataclasses.replace(
+            self,
+            episodes=self.episodes or (100 if self.dim == 1 else 300),
+            hidden=self.hidden or (4 if self.dim == 1 else 20),
+        )
+
+
+# ----------------------------------------------------------------------------
+# Networks: actor mu(s, g | theta^mu) and critic Q(s, a, g | theta^Q)  (UVFA, Sec. II-C)
+# ----------------------------------------------------------------------------
+class Agent:
+    """Actor, critic, their target copies (Alg. 1, lines 1-2) and optimisers."""
+
+    def __init__(self, obs_dim, act_dim, goal_dim, cfg, rng):
+        h = cfg.hidden
+        self.obs_dim, self.act_dim, self.goal_dim = obs_dim, act_dim, goal_dim
+        self.actor = MLP([obs_dim + goal_dim, h, act_dim], out_activation="tanh", rng=rng)
+        self.critic = MLP([obs_dim + act_dim + goal_dim, h, 1], rng=rng)
+        self.actor_targ = self.actor.copy()  # theta^mu' <- theta^mu
+        self.critic_targ = self.critic.copy()  # theta^Q' <- theta^Q
+        self.actor_opt = Adam(self.actor.params, lr=cfg.lr_actor)
+        self.critic_opt = Adam(self.critic.params, lr=cfg.lr_critic)
+
+    def act(self, o, g):
+        """mu(s, g) for one state: (obs_dim,), (goal_dim,) -> (act_dim,)."""
+        a, _ = self.actor.forward(np.concatenate([o, g])[None])
+        return a[0]
+
+
+def q_value(critic, o, a, g):
+    """Q(s, a, g) for a batch: (B, .) each -> (B,), cache."""
+    q, cache = critic.forward(np.concatenate([o, a, g], axis=1))  # input (B, obs+act+goal)
+    return q[:, 0], cache
+
+
+def policy(actor, o, g):
+    """mu(s, g) for a batch: (B, obs_dim), (B, goal_dim) -> (B, act_dim), cache."""
+    return actor.forward(np.concatenate([o, g], axis=1))
+
+
+# ----------------------------------------------------------------------------
+# Replay buffer
+# ----------------------------------------------------------------------------
+def ring_slots(ptr, m, size):
+    """The m slots of a ring of ``size`` that follow ``ptr`` (wrapping round)."""
+    return (ptr + np.arange(m)) % size
+
+
+class ReplayBuffer:
+    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten."""
+
+    def __init__(self, obs_dim, act_dim, goal_dim, size):
+        self.size, self.ptr, self.n = size, 0, 0
+        self.o = np.zeros((size, obs_dim))
+        self.a = np.zeros((size, act_dim))
+        self.r = np.zeros(size)
+        self.o2 = np.zeros((size, obs_dim))
+        self.g = np.zeros((size, goal_dim))
+        self.done = np.zeros(size)
+
+    def add(self, o, a, r, o2, g, done):
+        """Store M transitions; every argument has a leading axis of length M."""
+        i = ring_slots(self.ptr, len(r), self.size)
+        self.o[i], self.a[i], self.r[i], self.o2[i], self.g[i], self.done[i] = o, a, r, o2, g, done
+        self.ptr = (self.ptr + len(r)) % self.size
+        self.n = min(self.n + len(r), self.size)
+
+    def sample(self, batch_size, rng):
+        """A uniform minibatch (with replacement): o, a, r, o2, g, done."""
+        i = rng.integers(0, self.n, size=batch_size)
+        return self.o[i], self.a[i], self.r[i], self.o2[i], self.g[i], self.done[i]
+
+
+class GoalArchive:
+    """Ring of the goals achieved in training so far (what the "random" strategy draws from)."""
+
+    def __init__(self, goal_dim, size):
+        self.size, self.ptr, self.n = size, 0, 0
+        self.goals = np.zeros((size, goal_dim))
+
+    def add(self, goals):
+        self.goals[ring_slots(self.ptr, len(goals), self.size)] = goals
+        self.ptr = (self.ptr + len(goals)) % self.size
+        self.n = min(self.n + len(goals), self.size)
+
+    def seen(self):
+        return self.goals[:self.n]
+
+
+# ----------------------------------------------------------------------------
+# DDPG losses and update, Eq. (4)-(7)
+# ----------------------------------------------------------------------------
+def target_bounds(cfg, reward_range):
+    """The attainable range of Q, used to clip the Bellman target (README, choices).
+
+    With rewards in [r_min, r_max] and r_max paid only on the terminal step (as
+    here: +100 ends the episode), any return lies in [r_min / (1 - gamma), r_max].
+    """
+    if not cfg.clip_target or reward_range is None:
+        return -np.inf, np.inf
+    r_min, r_max = reward_range
+    return min(r_min / (1 - cfg.gamma), r_min), r_max
+
+
+def bellman_target(agent, r, o2, g, done, gamma, bounds):
+    """y for a batch of transitions, computed with the target networks (Alg. 1).
+
+    Eq. (5): y = r + gamma * Q'(s', mu'(s', g), g); a transition that reached
+    its goal (done = 1) is terminal and does not bootstrap.  A time-limit cut-off
+    is not terminal: its done flag is 0.
+    """
+    a2, _ = policy(agent.actor_targ, o2, g)  # mu'(s', g)      (B, act_dim)
+    q2, _ = q_value(agent.critic_targ, o2, a2, g)  # Q'(s', mu', g)  (B,)
+    y = r + gamma * (1.0 - done) * q2  # Eq. (5)
+    return np.clip(y, *bounds)
+
+
+def compute_loss_q(agent, batch, gamma, bounds):
+    """Eq. (4): L = 1/N sum (y - Q(s, a, g))^2.  Returns L and dL/dtheta^Q."""
+    o, a, r, o2, g, done = batch
+    y = bellman_target(agent, r, o2, g, done, gamma, bounds)  # no gradient flows into y
+    q, cache = q_value(agent.critic, o, a, g)
+    err = q - y  # (N,)
+    grads, _ = agent.critic.backward((2.0 / len(err)) * err[:, None], cache)  # d/dQ of mean(err^2)
+    return float(np.mean(err ** 2)), grads
+
+
+def compute_loss_pi(agent, o, g):
+    """Eq. (6): ascend J = 1/N sum Q(s, mu(s, g), g).  Returns -J and d(-J)/dtheta^mu.
+
+    The chain rule: dJ/dtheta^mu = dQ/da (from the critic's *input* gradient)
+    times da/dtheta^mu (the actor's backward pass).  The critic is only read.
+    """
+    a, actor_cache = policy(agent.actor, o, g)  # a = mu(s, g)     (N, act_dim)
+    q, critic_cache = q_value(agent.critic, o, a, g)
+    dq = np.full((len(q), 1), -1.0 / len(q))  # d(-J)/dQ
+    _, dx = agent.critic.backward(dq, critic_cache)  # dx = d(-J)/d[s, a, g]
+    da = dx[:, agent.obs_dim:agent.obs_dim + agent.act_dim]  # keep the action columns
+    grads, _ = agent.actor.backward(da, actor_cache)  # backprop through mu
+    return -float(np.mean(q)), grads
+
+
+def update(agent, batch, cfg, bounds):
+    """One optimisation step of Alg. 1: critic, then actor, then both targets."""
+    loss_q, grads_q = compute_loss_q(agent, batch, cfg.gamma, bounds)
+    agent.critic_opt.step(grads_q)
+    o, _, _, _, g, _ = batch
+    loss_pi, grads_pi = compute_loss_pi(agent, o, g)
+    agent.actor_opt.step(grads_pi)
+    # Eq. (7) for both targets.  Alg. 1 prints theta^Q' <- tau theta^Q + (1 - tau) theta^Q,
+    # a typo for (1 - tau) theta^Q' (README, errata).
+    soft_update(agent.critic_targ, agent.critic, cfg.tau)
+    soft_update(agent.actor_targ, agent.actor, cfg.tau)
+    return loss_q, loss_pi
+
+
+# ----------------------------------------------------------------------------
+# Goal strategies: one registry, one signature
+# ----------------------------------------------------------------------------
+@dataclass
+class Episode:
+    """One episode of T transitions: states obs[0..T], achieved goals ag[0..T]."""
+
+    obs: np.ndarray  # (T+1, obs_dim)
+    ag: np.ndarray  # (T+1, goal_dim): ag[t+1] is what transition t achieved
+    actions: np.ndarray  # (T, act_dim)
+    goal: np.ndarray  # (goal_dim,): the episode's desired goal
+
+    @property
+    def T(self):
+        return len(self.actions)
+
+
+@dataclass
+class RelabelContext:
+    """What a strategy may use besides the episode."""
+
+    rng: np.random.Generator
+    k: int  # goals per transition (future, episode, random)
+    agent: Agent = None  # Max HER scores goals with the critic
+    env: object = None  # for compute_reward / compute_terminated
+    gamma: float = 0.98
+    bounds: tuple = (-np.inf, np.inf)
+    seen: np.ndarray = None  # (M, goal_dim) goals achieved so far in training (random)
+
+
+def relabel_none(ep, ctx):
+    """No HER: nothing is replayed with a new goal."""
+    return np.zeros(0, dtype=int), np.zeros((0, len(ep.goal)))
+
+
+def relabel_final(ep, ctx):
+    """Final: every transition replayed with the episode's last achieved state."""
+    t = np.arange(ep.T)
+    return t, np.repeat(ep.ag[-1:], ep.T, axis=0)
+
+
+def relabel_future(ep, ctx):
+    """Future: k goals per transition t, each ag[j] with j uniform in {t+1, ..., T}."""
+    t = np.repeat(np.arange(ep.T), ctx.k)
+    j = ctx.rng.integers(t + 1, ep.T + 1)  # never looks backwards
+    return t, ep.ag[j]
+
+
+def relabel_episode(ep, ctx):
+    """Episode: k goals per transition, each any achieved state ag[1..T] of the episode."""
+    t = np.repeat(np.arange(ep.T), ctx.k)
+    j = ctx.rng.integers(1, ep.T + 1, size=len(t))
+    return t, ep.ag[j]
+
+
+def relabel_random(ep, ctx):
+    """Random: k goals per transition from every state achieved in training so far."""
+    t = np.repeat(np.arange(ep.T), ctx.k)
+    j = ctx.rng.integers(0, len(ctx.seen), size=len(t))
+    return t, ctx.seen[j]
+
+
+def max_her_scores(ep, agent, env, gamma, bounds):
+    """Max HER (Alg. 1, bottom; Eq. 9-10).  Returns (g_new, delta for every candidate).
+
+    Candidates g^_i = ag[i], i = 1..T: every state the episode reached.  For each,
+    every transition t gets r^_t and done^_t recomputed, and
+
+        delta(g^) = sum_t ( Q(s_t, a_t, g^) - (r^_t + gamma Q'(s_{t+1}, mu'(s_{t+1}, g^), g^)) )^2
+
+    with the *target* networks inside the target, as in the training target of
+    Alg. 1 (the paper writes theta^Q in Q' here; README, errata).  All T x T
+    (candidate, transition) pairs go through the networks in one batch.
+    """
+    T = ep.T
+    cand = ep.ag[1:]  # (T, goal_dim) candidate goals
+    # Row i*T + t pairs candidate i with transition t.                        (T*T, .)
+    o = np.tile(ep.obs[:-1], (T, 1))
+    a = np.tile(ep.actions, (T, 1))
+    o2 = np.tile(ep.obs[1:], (T, 1))
+    ag2 = np.tile(ep.ag[1:], (T, 1))
+    g = np.repeat(cand, T, axis=0)
+    r_hat = env.compute_reward(ag2, g, {})  # (T*T,)
+    done_hat = env.compute_terminated(ag2, g, {}).astype(np.float64)
+    y = bellman_target(agent, r_hat, o2, g, done_hat, gamma, bounds)
+    q, _ = q_value(agent.critic, o, a, g)
+    delta = ((q - y) ** 2).reshape(T, T).sum(axis=1)  # Eq. (9)-(10): sum over t, (T,)
+    return cand[np.argmax(delta)], delta
+
+
+def relabel_max(ep, ctx):
+    """Max HER: the whole episode replayed with the candidate of largest delta."""
+    g_new, _ = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds)
+    return np.arange(ep.T), np.repeat(g_new[None], ep.T, axis=0)
+
+
+STRATEGIES = {
+    "none": relabel_none,
+    "final": relabel_final,
+    "future": relabel_future,
+    "episode": relabel_episode,
+    "random": relabel_random,
+    "max": relabel_max,
+}
+
+
+def relabelled_transitions(ep, t, goals, env):
+    """Transitions t of ``ep`` with new goals; reward *and* done recomputed for them."""
+    ag2 = ep.ag[t + 1]
+    r = env.compute_reward(ag2, goals, {})
+    done = env.compute_terminated(ag2, goals, {}).astype(np.float64)
+    return ep.obs[t], ep.actions[t], r, ep.obs[t + 1], goals, done
+
+
+# ----------------------------------------------------------------------------
+# Evaluation and Q-landscape snapshots
+# ----------------------------------------------------------------------------
+def evaluate(actor, envs, seeds, record=False):
+    """Run one noise-free episode in each env (reset with its seed), in lockstep.
+
+    Returns success (n,), return (n,) and, if ``record``, each episode's
+    achieved goals (list of (T_i+1, goal_dim)) and desired goal.
+    """
+    obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
+    n = len(envs)
+    success, ret = np.zeros(n, dtype=bool), np.zeros(n)
+    paths = [[o["achieved_goal"]] for o in obs]
+    goals = [o["desired_goal"] for o in obs]
+    active = list(range(n))
+    while active:
+        o = np.stack([obs[i]["observation"] for i in active])
+        g = np.stack([obs[i]["desired_goal"] for i in active])
+        a, _ = policy(actor, o, g)  # (n_active, act_dim)
+        still = []
+        for row, i in enumerate(active):
+            obs[i], r, terminated, truncated, info = envs[i].step(a[row])
+            ret[i] += r
+            success[i] |= bool(info.get("is_success", terminated))
+            if record:
+                paths[i].append(obs[i]["achieved_goal"])
+            if not (terminated or truncated):
+                still.append(i)
+        active = still
+    out = {"success": success, "return": ret}
+    if record:
+        out["paths"] = [np.array(p) for p in paths]
+        out["goals"] = np.array(goals)
+    return out
+
+
+def q_landscape(critic, env, n=41):
+    """Fig. 5 / Fig. 6 grids with the goal fixed at 0.
+
+    1-D state: Q(s, a, g=0) over s (columns) x a (rows).
+    2-D state: Q(s=[x, y], a=0, g=0) over x (columns) x y (rows).
+    Returns (grid (rows, cols), column axis, row axis), or None for other shapes.
+    """
+    box, act = env.observation_space["observation"], env.action_space
+    if box.shape == (1,) and act.shape == (1,):
+        xs = np.linspace(box.low[0], box.high[0], n)
+        ys = np.linspace(act.low[0], act.high[0], n)
+        s, a = np.meshgrid(xs, ys)  # (n, n) each
+        o, a = s.reshape(-1, 1), a.reshape(-1, 1)
+    elif box.shape == (2,):
+        xs = np.linspace(box.low[0], box.high[0], n)
+        ys = np.linspace(box.low[1], box.high[1], n)
+        x, y = np.meshgrid(xs, ys)
+        o = np.stack([x.ravel(), y.ravel()], axis=1)
+        a = np.zeros((n * n,) + act.shape)
+    else:
+        return None
+    g = np.zeros((n * n, env.observation_space["desired_goal"].shape[0]))
+    q, _ = q_value(critic, o, a, g)
+    return q.reshape(n, n), xs, ys
+
+
+# ----------------------------------------------------------------------------
+# Training: the episode loop of Algorithm 1
+# ----------------------------------------------------------------------------
+class Diverged(RuntimeError):
+    """A loss became non-finite; the message says where."""
+
+
+def make_env(cfg):
+    """The paper's task for this config."""
+    return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
+
+
+def first_reach(curve, level=0.9):
+    """1-based index of the first episode where ``curve`` >= level, or None."""
+    hits = np.flatnonzero(np.asarray(curve) >= level)
+    return int(hits[0]) + 1 if len(hits) else None
+
+
+def trailing_mean(x, window=10):
+    """Mean of the last ``window`` entries at every episode; NaN until the window is full."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.full(len(x), np.nan)
+    if len(x) >= window:
+        c = np.cumsum(np.concatenate([[0.0], x]))
+        out[window - 1:] = (c[window:] - c[:-window]) / window
+    return out
+
+
+METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
+           "actor_loss", "eval_success", "eval_return", "relabel_success", "wall_time")
+
+
+def train(cfg, env_factory=None, callback=None):
+    """Train one agent; returns the history (a dict of arrays, see README).
+
+    ``env_factory()`` builds an environment following the goal-env conventions of
+    envs.py (default: the paper's task for ``cfg``).  ``callback(episode, row)``
+    is called after every episode with that episode's metrics (a dict).
+    """
+    cfg = cfg.resolved()
+    factory = env_factory or (lambda: make_env(cfg))
+    seeds = np.random.SeedSequence(cfg.seed).spawn(6)
+    init_rng, env_rng, explore_rng, replay_rng, relabel_rng, eval_rng = (
+        np.random.default_rng(s) for s in seeds)
+    env = factory()
+    eval_envs = [factory() for _ in range(cfg.n_eval)]
+    obs_dim = env.observation_space["observation"].shape[0]
+    goal_dim = env.observation_space["desired_goal"].shape[0]
+    act_dim = env.action_space.shape[0]
+    agent = Agent(obs_dim, act_dim, goal_dim, cfg, init_rng)
+    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size)
+    bounds = target_bounds(cfg, getattr(env, "reward_range", None))
+    relabel = STRATEGIES[cfg.strategy]
+    archive = GoalArchive(goal_dim, cfg.buffer_size)
+    rows = {m: [] for m in METRICS}
+    snapshots = {"episode": [], "q": []}
+    hist = {"config": dataclasses.asdict(cfg), "diverged": None}
+    eps = cfg.eps_start
+    start = time.perf_counter()
+    first_obs, _ = env.reset(seed=int(env_rng.integers(2 ** 63)))
+
+    for episode in range(cfg.episodes):
+        obs = first_obs if episode == 0 else env.reset()[0]
+        o, g = obs["observation"], obs["desired_goal"]
+        ep_obs, ep_ag, ep_act = [o], [obs["achieved_goal"]], []
+        ret, success, losses = 0.0, False, []
+        done = False
+        while not done:
+            # Sec. IV-B: with probability eps a uniform random action, else mu(s, g).
+            if explore_rng.random() < eps:
+                a = env.action_space.sample(explore_rng)
+            else:
+                a = agent.act(o, g)
+            obs, r, terminated, truncated, info = env.step(a)
+            o2 = obs["observation"]
+            buffer.add(o[None], a[None], np.array([r]), o2[None], g[None], np.array([float(terminated)]))
+            ep_obs.append(o2), ep_ag.append(obs["achieved_goal"]), ep_act.append(a)
+            ret += r
+            success |= bool(info.get("is_success", terminated))
+            if buffer.n >= cfg.batch_size:  # one optimisation step per env step (Alg. 1)
+                loss_q, loss_pi = update(agent, buffer.sample(cfg.batch_size, replay_rng), cfg, bounds)
+                if not (np.isfinite(loss_q) and np.isfinite(loss_pi)):
+                    hist["diverged"] = (f"non-finite loss at episode {episode + 1}, "
+                                        f"step {len(ep_act)} (critic {loss_q}, actor {loss_pi})")
+                    break
+                losses.append((loss_q, loss_pi))
+            if cfg.eps_schedule == "step":
+                eps = max(cfg.eps_min, eps * cfg.eps_decay)
+            o = o2
+            done = terminated or truncated
+        if hist["diverged"]:
+            break
+        if cfg.eps_schedule == "episode":
+            eps = max(cfg.eps_min, eps * cfg.eps_decay)
+
+        # Hindsight: replay the episode with goals chosen by the strategy.
+        ep = Episode(np.array(ep_obs), np.array(ep_ag), np.array(ep_act), g)
+        archive.add(ep.ag[1:])
+        ctx = RelabelContext(relabel_rng, cfg.k, agent, env, cfg.gamma, bounds, archive.seen())
+        t, goals = relabel(ep, ctx)
+        new = relabelled_transitions(ep, t, goals, env)
+        if len(t):
+            buffer.add(*new)
+
+        if cfg.n_eval:
+            ev = evaluate(agent.actor, eval_envs, eval_rng.integers(2 ** 63, size=cfg.n_eval))
+            eval_success, eval_return = ev["success"].mean(), ev["return"].mean()
+        else:
+            eval_success = eval_return = np.nan
+        loss = np.mean(losses, axis=0) if losses else (np.nan, np.nan)
+        row = dict(zip(METRICS, (ret, success, ep.T, eps, loss[0], loss[1], eval_success,
+                                 eval_return, np.mean(new[5]) if len(t) else np.nan,
+                                 time.perf_counter() - start)))
+        for m, v in row.items():
+            rows[m].append(v)
+        if cfg.snapshot_every and ((episode + 1) % cfg.snapshot_every == 0 or episode == 0):
+            land = q_landscape(agent.critic, env)
+            if land is not None:
+                snapshots["episode"].append(episode + 1)
+                snapshots["q"].append(land[0])
+                snapshots["axes"] = land[1:]
+        if callback is not None:
+            callback(episode + 1, row)
+
+    return _finish(hist, rows, snapshots, agent)
+
+
+def _finish(hist, rows, snapshots, agent):
+    """Assemble the history dict from the per-episode rows."""
+    out = dict(hist)
+    for m in METRICS:
+        out[m] = np.array(rows[m], dtype=np.float64)
+    out["episode"] = np.arange(1, len(out["train_return"]) + 1)
+    out["train_success_last10"] = trailing_mean(out["train_success"])
+    out["train_return_last10"] = trailing_mean(out["train_return"])
+    out["episodes_to_90_eval"] = first_reach(out["eval_success"])
+    out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
+    out["q_snapshots"] = {"episode": np.array(snapshots["episode"]),
+                          "q": np.array(snapshots["q"]), "axes": snapshots.get("axes")}
+    out["agent"] = agent
+    return out

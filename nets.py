@@ -1,0 +1,190 @@
+"""Tiny multilayer perceptrons with hand-written backprop, Adam, and Eq. (7).
+
+Everything here is NumPy, float64, and written to be read beside the paper:
+
+    MLP.forward(x)          -> (y, cache)      nothing is kept on the object
+    MLP.backward(dy, cache) -> (grads, dx)     grads mirrors MLP.params
+    Adam(params).step(grads)                   Kingma & Ba, in place
+    soft_update(target, source, tau)           Eq. (7)
+
+A network's parameters live in one flat vector; ``params["W1"]`` etc. are
+*views* into it.  That changes nothing in the maths -- ``params`` reads as an
+ordinary ordered dict of arrays -- but it lets Adam and the soft update be a
+handful of whole-vector operations instead of a Python loop over layers.
+"""
+
+import os
+import tempfile
+
+import numpy as np
+
+
+class Params(dict):
+    """Ordered ``name -> array`` where every array is a view into ``self.flat``.
+
+    Writing ``params["W1"][0, 0] = 3.0`` changes ``params.flat`` and vice versa.
+    """
+
+    def __init__(self, shapes):
+        super().__init__()
+        self.shapes = list(shapes)  # [(name, shape), ...] in layer order
+        self.flat = np.zeros(sum(int(np.prod(s)) for _, s in self.shapes))
+        offset = 0
+        for name, shape in self.shapes:
+            size = int(np.prod(shape))
+            super().__setitem__(name, self.flat[offset:offset + size].reshape(shape))
+            offset += size
+
+    def __setitem__(self, name, value):
+        # Assigning must write into the view, never rebind it (that would
+        # silently detach the entry from .flat).
+        self[name][...] = value
+
+    def zeros_like(self):
+        return Params(self.shapes)
+
+    def copy(self):
+        out = Params(self.shapes)
+        out.flat[:] = self.flat
+        return out
+
+
+class MLP:
+    """``sizes = [n_in, hidden..., n_out]``; ReLU on hidden layers.
+
+    ``out_activation`` is ``None`` (linear output: the critic) or ``"tanh"``
+    (the actor, whose action must lie in [-1, 1], Sec. IV-A).
+
+    Initialisation is PyTorch's default for ``nn.Linear`` (the paper's networks
+    were PyTorch ones): every weight and bias ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+    Weights are stored as ``(n_in, n_out)`` so a layer is ``x @ W + b``.
+    """
+
+    def __init__(self, sizes, out_activation=None, rng=None):
+        if out_activation not in (None, "tanh"):
+            raise ValueError(f"out_activation must be None or 'tanh', got {out_activation!r}")
+        if len(sizes) < 2 or any(int(n) < 1 for n in sizes):
+            raise ValueError(f"sizes must list at least two positive layer widths, got {sizes!r}")
+        self.sizes = [int(n) for n in sizes]
+        self.out_activation = out_activation
+        self.n_layers = len(self.sizes) - 1
+        shapes = []
+        for i, (m, n) in enumerate(zip(self.sizes[:-1], self.sizes[1:]), start=1):
+            shapes += [(f"W{i}", (m, n)), (f"b{i}", (n,))]
+        self.params = Params(shapes)
+        rng = np.random.default_rng() if rng is None else rng
+        for i, m in enumerate(self.sizes[:-1], start=1):
+            bound = 1.0 / np.sqrt(m)
+            for name in (f"W{i}", f"b{i}"):
+                self.params[name] = rng.uniform(-bound, bound, self.params[name].shape)
+
+    def forward(self, x):
+        """x: (B, n_in) -> y: (B, n_out), cache for backward."""
+        h = x
+        cache = [x]  # the input of every layer, then the output
+        for i in range(1, self.n_layers + 1):
+            z = h @ self.params[f"W{i}"] + self.params[f"b{i}"]  # (B, n_i)
+            if i < self.n_layers:
+                h = np.maximum(z, 0.0)  # ReLU
+            elif self.out_activation == "tanh":
+                h = np.tanh(z)
+            else:
+                h = z
+            cache.append(h)
+        return h, cache
+
+    def backward(self, dy, cache):
+        """dy = dL/dy, (B, n_out) -> (grads like params, dx = dL/dx (B, n_in))."""
+        grads = self.params.zeros_like()
+        dz = dy * (1.0 - cache[-1] ** 2) if self.out_activation == "tanh" else dy  # backprop through tanh
+        for i in range(self.n_layers, 0, -1):
+            h_in = cache[i - 1]
+            np.matmul(h_in.T, dz, out=grads[f"W{i}"])  # dL/dW = h_in^T dz
+            dz.sum(axis=0, out=grads[f"b{i}"])  # dL/db = sum over the batch
+            dh = dz @ self.params[f"W{i}"].T  # backprop through the affine map
+            if i > 1:
+                dz = dh * (h_in > 0.0)  # backprop through ReLU (h_in = relu(z))
+        return grads, dh
+
+    def copy(self):
+        """An independent network with the same parameters (Alg. 1, line 2)."""
+        other = MLP.__new__(MLP)
+        other.sizes = list(self.sizes)
+        other.out_activation = self.out_activation
+        other.n_layers = self.n_layers
+        other.params = self.params.copy()
+        return other
+
+    def save(self, path):
+        """Write the parameters to ``path`` (.npz), atomically."""
+        arrays = {name: value for name, value in self.params.items()}
+        atomic_write(path, lambda f: np.savez(f, **arrays))
+
+    def load(self, path):
+        """Read parameters saved by :meth:`save`; shapes must match this network."""
+        try:
+            with np.load(path) as data:
+                stored = {name: data[name] for name in data.files}
+        except FileNotFoundError:
+            raise FileNotFoundError(f"no parameter file at {path}") from None
+        except (OSError, ValueError) as err:
+            raise ValueError(f"{path} is not a readable .npz parameter file ({err})") from None
+        expected = {name: shape for name, shape in self.params.shapes}
+        got = {name: value.shape for name, value in stored.items()}
+        if got != expected:
+            raise ValueError(f"{path} holds parameters {got}, but this network "
+                             f"(sizes {self.sizes}) needs {expected}")
+        for name, value in stored.items():
+            self.params[name] = value
+        return self
+
+
+class Adam:
+    """Adam (Kingma & Ba, 2015) with bias correction, updating ``params`` in place.
+
+        m <- b1 m + (1 - b1) g          v <- b2 v + (1 - b2) g^2
+        m^ = m / (1 - b1^t)             v^ = v / (1 - b2^t)
+        theta <- theta - lr m^ / (sqrt(v^) + eps)
+    """
+
+    def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8):
+        self.params = params
+        self.lr, self.eps = float(lr), float(eps)
+        self.b1, self.b2 = (float(b) for b in betas)
+        self.m = np.zeros_like(params.flat)
+        self.v = np.zeros_like(params.flat)
+        self.t = 0
+
+    def step(self, grads):
+        g = grads.flat  # one vector holding every layer's gradient
+        self.t += 1
+        self.m *= self.b1
+        self.m += (1.0 - self.b1) * g
+        self.v *= self.b2
+        self.v += (1.0 - self.b2) * g * g
+        m_hat = self.m / (1.0 - self.b1 ** self.t)  # bias corrections
+        v_hat = self.v / (1.0 - self.b2 ** self.t)
+        self.params.flat -= self.lr * m_hat / (np.sqrt(v_hat) + self.eps)
+
+
+def soft_update(target, source, tau):
+    """Eq. (7): theta' <- tau theta + (1 - tau) theta', for every parameter."""
+    target.params.flat *= 1.0 - tau
+    target.params.flat += tau * source.params.flat
+
+
+def atomic_write(path, write):
+    """Call ``write(file)`` on a temporary file beside ``path``, then rename it.
+
+    A reader (or a crash) never sees a half-written ``path``.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
