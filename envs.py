@@ -96,14 +96,15 @@ class PointGoalEnv:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action must be finite, got {action.tolist()}")
-        action = np.clip(action, self.action_space.low, self.action_space.high)
+        action = np.minimum(np.maximum(action, self.action_space.low), self.action_space.high)
         box = self.observation_space["observation"]
-        self._pos = np.clip(self._pos + action * self.dt, box.low, box.high)  # s' = s + a dt
+        pos = self._pos + action * self.dt  # s' = s + a dt
+        self._pos = np.minimum(np.maximum(pos, box.low), box.high)  # stop at the walls
         self._t += 1
         obs = self._obs()
-        info = {"is_success": bool(self.compute_terminated(obs["achieved_goal"], self._goal, {}))}
-        reward = float(self.compute_reward(obs["achieved_goal"], self._goal, info))
-        terminated = info["is_success"]
+        terminated = bool(self.compute_terminated(obs["achieved_goal"], self._goal, {}))
+        info = {"is_success": terminated}
+        reward = self.goal_reward if terminated else self.step_reward
         truncated = (self._t >= self.max_steps) and not terminated
         self._done = terminated or truncated
         return obs, reward, terminated, truncated, info
@@ -116,7 +117,7 @@ class PointGoalEnv:
     def compute_terminated(self, achieved_goal, desired_goal, info):
         """True where the achieved goal is within tolerance of the desired one (vectorised)."""
         gap = np.asarray(achieved_goal, dtype=np.float64) - np.asarray(desired_goal, dtype=np.float64)
-        return np.linalg.norm(gap, axis=-1) <= self.tolerance
+        return np.sqrt(np.sum(gap * gap, axis=-1)) <= self.tolerance  # Euclidean distance
 
     def _obs(self):
         return {"observation": self._pos.copy(), "achieved_goal": self._pos.copy(),

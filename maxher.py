@@ -26,6 +26,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
@@ -40,6 +41,9 @@ from nets import MLP, Adam, atomic_write, soft_update
 # ----------------------------------------------------------------------------
 def _field(default, help):
     return field(default=default, metadata={"help": help})
+
+
+EPS_SCHEDULES = ("step", "episode")
 
 
 @dataclass(frozen=True)
@@ -57,7 +61,7 @@ class Config:
     gamma: float = _field(0.98, "discount factor (paper silent)")
     tau: float = _field(0.05, "soft-update rate of Eq. (7), tau << 1 (paper silent)")
     lr_actor: float = _field(1e-3, "Adam learning rate of the actor (paper silent)")
-    lr_critic: float = _field(1e-3, "Adam learning rate of the critic (paper silent)")
+    lr_critic: float = _field(3e-2, "Adam learning rate of the critic; large because Q spans [-50, 100] (paper silent)")
     batch_size: int = _field(64, "minibatch size N of Alg. 1 (paper silent)")
     buffer_size: int = _field(100_000, "replay buffer capacity (paper silent)")
     k: int = _field(4, "relabelled goals per transition for future/episode/random (HER paper's 4)")
@@ -67,7 +71,7 @@ class Config:
     eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (see README errata)")
     clip_target: bool = _field(True, "clip the Bellman target to [r_min / (1 - gamma), r_max]")
     n_eval: int = _field(10, "noise-free evaluation episodes after every training episode (Sec. VI-A)")
-    snapshot_every: int = _field(10, "episodes between snapshots of the Q-landscape (Fig. 5, 6); 0: none")
+    snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also after the first and last; 0: none")
 
     def __post_init__(self):
         checks = [
@@ -87,7 +91,7 @@ class Config:
             (self.k >= 1, "k must be positive"),
             (0 <= self.eps_min <= self.eps_start <= 1, "need 0 <= eps_min <= eps_start <= 1"),
             (0 < self.eps_decay <= 1, "eps_decay must lie in (0, 1]"),
-            (self.eps_schedule in ("step", "episode"), "eps_schedule must be 'step' or 'episode'"),
+            (self.eps_schedule in EPS_SCHEDULES, "eps_schedule must be 'step' or 'episode'"),
             (self.n_eval >= 0, "n_eval must be non-negative"),
             (self.snapshot_every >= 0, "snapshot_every must be non-negative"),
         ]
@@ -509,7 +513,8 @@ def train(cfg, env_factory=None, callback=None):
             ret += r
             success |= bool(info.get("is_success", terminated))
             if buffer.n >= cfg.batch_size:  # one optimisation step per env step (Alg. 1)
-                loss_q, loss_pi = update(agent, buffer.sample(cfg.batch_size, replay_rng), cfg, bounds)
+                with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+                    loss_q, loss_pi = update(agent, buffer.sample(cfg.batch_size, replay_rng), cfg, bounds)
                 if not (np.isfinite(loss_q) and np.isfinite(loss_pi)):
                     hist["diverged"] = (f"non-finite loss at episode {episode + 1}, "
                                         f"step {len(ep_act)} (critic {loss_q}, actor {loss_pi})")
@@ -544,7 +549,7 @@ def train(cfg, env_factory=None, callback=None):
                                  time.perf_counter() - start)))
         for m, v in row.items():
             rows[m].append(v)
-        if cfg.snapshot_every and ((episode + 1) % cfg.snapshot_every == 0 or episode == 0):
+        if cfg.snapshot_every and ((episode + 1) % cfg.snapshot_every == 0 or episode in (0, cfg.episodes - 1)):
             land = q_landscape(agent.critic, env)
             if land is not None:
                 snapshots["episode"].append(episode + 1)
@@ -570,3 +575,329 @@ def _finish(hist, rows, snapshots, agent):
                           "q": np.array(snapshots["q"]), "axes": snapshots.get("axes")}
     out["agent"] = agent
     return out
+
+
+# ----------------------------------------------------------------------------
+# Many runs, run folders, plots
+# ----------------------------------------------------------------------------
+def run_many(configs, jobs=1, on_done=None):
+    """Train every config, in ``jobs`` worker processes; histories in input order.
+
+    Each run seeds its own generators from its config, so the result does not
+    depend on ``jobs`` or on the order in which workers finish.
+    """
+    if jobs <= 1 or len(configs) == 1:
+        out = []
+        for cfg in configs:
+            out.append(train(cfg))
+            if on_done:
+                on_done(len(out), out[-1])
+        return out
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(train, cfg) for cfg in configs]
+        out = []
+        for fut in futures:
+            out.append(fut.result())
+            if on_done:
+                on_done(len(out), out[-1])
+        return out
+
+
+def summarize(hist):
+    """A few numbers that describe one run (what summary.json holds)."""
+    tail = slice(-10, None)
+    return {
+        "strategy": hist["config"]["strategy"], "seed": hist["config"]["seed"],
+        "episodes": int(len(hist["episode"])),
+        "episodes_to_90_eval": hist["episodes_to_90_eval"],
+        "episodes_to_90_train": hist["episodes_to_90_train"],
+        "final_eval_success": float(np.mean(hist["eval_success"][tail])) if len(hist["episode"]) else None,
+        "final_train_success": float(np.mean(hist["train_success"][tail])) if len(hist["episode"]) else None,
+        "wall_time": float(hist["wall_time"][-1]) if len(hist["episode"]) else 0.0,
+        "diverged": hist["diverged"],
+    }
+
+
+def _json_bytes(obj):
+    return (json.dumps(obj, indent=2) + "\n").encode()
+
+
+def save_run(hist, folder):
+    """Write one run's config, metrics, snapshots, networks and summary into ``folder``."""
+    os.makedirs(folder, exist_ok=True)
+    put = lambda name, data: atomic_write(os.path.join(folder, name), lambda f: f.write(data))
+    put("config.json", _json_bytes(hist["config"]))
+    columns = ["episode", *METRICS, "train_success_last10", "train_return_last10"]
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(columns)
+    for row in zip(*(hist[c] for c in columns)):
+        writer.writerow([f"{v:.10g}" for v in row])
+    put("metrics.csv", text.getvalue().encode())
+    snaps = hist["q_snapshots"]
+    arrays = {c: hist[c] for c in columns}
+    arrays.update(q_episode=snaps["episode"], q_grid=snaps["q"])
+    if snaps["axes"] is not None:
+        arrays.update(q_x=snaps["axes"][0], q_y=snaps["axes"][1])
+    atomic_write(os.path.join(folder, "history.npz"), lambda f: np.savez(f, **arrays))
+    hist["agent"].actor.save(os.path.join(folder, "actor.npz"))
+    hist["agent"].critic.save(os.path.join(folder, "critic.npz"))
+    put("summary.json", _json_bytes(summarize(hist)))
+
+
+def load_history(folder):
+    """Read back what :func:`save_run` wrote (without the networks)."""
+    with open(os.path.join(folder, "config.json")) as f:
+        config = json.load(f)
+    with np.load(os.path.join(folder, "history.npz")) as data:
+        hist = {name: data[name] for name in data.files}
+    hist["config"] = config
+    hist["q_snapshots"] = {"episode": hist.pop("q_episode"), "q": hist.pop("q_grid"),
+                           "axes": (hist.pop("q_x"), hist.pop("q_y")) if "q_x" in hist else None}
+    with open(os.path.join(folder, "summary.json")) as f:
+        hist.update({k: v for k, v in json.load(f).items() if k.startswith("episodes_to") or k == "diverged"})
+    return hist
+
+
+def by_strategy(histories):
+    """Group histories into {strategy: [history, ...]} in registry order."""
+    groups = {}
+    for h in histories:
+        groups.setdefault(h["config"]["strategy"], []).append(h)
+    return {s: groups[s] for s in STRATEGIES if s in groups}
+
+
+PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes (Fig. 1)"),
+          ("eval_return", "average return, 10 evaluation episodes (Fig. 2)"),
+          ("train_success_last10", "success rate, last 10 training episodes (Fig. 3)"),
+          ("train_return_last10", "average return, last 10 training episodes (Fig. 4)"))
+
+
+def plot_curves(groups, title=""):
+    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    for ax, (key, label) in zip(axes.ravel(), PANELS):
+        for strategy, hists in groups.items():
+            n = min(len(h[key]) for h in hists)
+            ys = np.array([h[key][:n] for h in hists])
+            x = np.arange(1, n + 1)
+            with warnings.catch_warnings():  # all-NaN columns (before a full window) are fine
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+            line, = ax.plot(x, mean, label=f"{strategy} ({len(hists)} seeds)")
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("training episode")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title + "  (line: mean over seeds; band: +-1 std)", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig, path):
+    """Write a matplotlib figure as PNG, atomically."""
+    import matplotlib.pyplot as plt
+
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    plt.close(fig)
+
+
+def plot_trajectories(result, dim):
+    """Noise-free evaluation episodes: 1D position against time; 2D paths to the goal."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for path, goal in zip(result["paths"], result["goals"]):
+        if dim == 1:
+            line, = ax.plot(np.arange(len(path)), path[:, 0])
+            ax.axhline(goal[0], color=line.get_color(), ls=":", lw=1)
+        else:
+            line, = ax.plot(path[:, 0], path[:, 1])
+            ax.plot(*path[0], "o", color=line.get_color(), ms=4)
+            ax.plot(*goal, "*", color=line.get_color(), ms=10)
+    if dim == 1:
+        ax.set(xlabel="step", ylabel="position", title="position against time (dotted: goal)")
+    else:
+        ax.set(xlabel="x", ylabel="y", xlim=(-1.5, 1.5), ylim=(-1.5, 1.5), aspect="equal",
+               title="paths from start (o) to goal (*)")
+    fig.tight_layout()
+    return fig
+
+
+# ----------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def build_parser():
+    """Flags: one per Config field (generated from it), plus how to run and report."""
+    p = argparse.ArgumentParser(
+        prog="maxher.py", description="DDPG + HER with Max HER goal selection on the paper's "
+        "1D and 2D point-robot tasks.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        kind = {"dim": int, "episodes": _positive_int, "hidden": _positive_int}.get(f.name, type(f.default))
+        if f.name == "eps_schedule":
+            p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
+        elif f.name == "strategy":
+            p.add_argument(flag, choices=[*STRATEGIES, "all"], default=f.default, help=f.metadata["help"] +
+                           "; 'all' trains every one")
+        elif f.name == "dim":
+            p.add_argument(flag, type=int, choices=(1, 2), default=f.default, help=f.metadata["help"])
+        elif kind is bool:
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                           help=f.metadata["help"])
+        else:
+            p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"])
+    p.add_argument("--seeds", type=_positive_int, default=1, help="repeat over seeds seed, seed+1, ...")
+    p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+                   help="worker processes for several runs")
+    p.add_argument("--out", default="runs", help="folder in which the run folder is made")
+    p.add_argument("--no-plot", action="store_true", help="write no PNG")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--eval", metavar="RUN_DIR", help="evaluate a trained run instead of training")
+    p.add_argument("--eval-episodes", type=_positive_int, default=20, help="episodes for --eval")
+    return p
+
+
+def new_run_folder(out, name):
+    """``out/name``, or ``out/name-2``, ... if that exists."""
+    os.makedirs(out, exist_ok=True)
+    path, i = os.path.join(out, name), 1
+    while True:
+        try:
+            os.mkdir(path)
+            return path
+        except FileExistsError:
+            i += 1
+            path = os.path.join(out, f"{name}-{i}")
+
+
+def summary_table(groups):
+    """Per strategy: median and range of episodes to 90% (both protocols), final success."""
+    lines = [f"{'strategy':9s} {'runs':>4s}  {'to 90% (eval) median [min-max]':>31s}  "
+             f"{'to 90% (last 10 train)':>23s}  {'final eval':>10s}  {'final train':>11s}"]
+    for strategy, hists in groups.items():
+        cells = []
+        for key in ("episodes_to_90_eval", "episodes_to_90_train"):
+            hits = [h[key] for h in hists if h[key] is not None]
+            missed = len(hists) - len(hits)
+            cell = (f"{np.median(hits):g} [{min(hits)}-{max(hits)}]" if hits else "never")
+            cells.append(cell + (f", {missed} never" if hits and missed else ""))
+        done = [h for h in hists if len(h["episode"])]
+        fe = np.mean([np.mean(h["eval_success"][-10:]) for h in done]) if done else np.nan
+        ft = np.mean([np.mean(h["train_success"][-10:]) for h in done]) if done else np.nan
+        lines.append(f"{strategy:9s} {len(hists):4d}  {cells[0]:>31s}  {cells[1]:>23s}  {fe:10.2f}  {ft:11.2f}")
+    return "\n".join(lines)
+
+
+def find_trained_run(folder):
+    """The folder holding actor.npz and config.json: ``folder`` itself or its only run."""
+    if all(os.path.isfile(os.path.join(folder, name)) for name in ("config.json", "actor.npz")):
+        return folder
+    leaves = sorted(os.path.dirname(os.path.join(root, "config.json")) for root, _, files in
+                    os.walk(folder) if "config.json" in files and "actor.npz" in files)
+    if len(leaves) == 1:
+        return leaves[0]
+    if not leaves:
+        raise FileNotFoundError(f"{folder} holds no trained run (no config.json with actor.npz)")
+    raise FileNotFoundError(f"{folder} holds {len(leaves)} runs; pass one of them, e.g. {leaves[0]}")
+
+
+def evaluate_run(folder, episodes, seed):
+    """--eval: load a run's actor and critic, run noise-free episodes, plot them."""
+    folder = find_trained_run(folder)
+    with open(os.path.join(folder, "config.json")) as f:
+        cfg = Config(**json.load(f))
+    env = make_env(cfg)
+    agent = Agent(env.observation_space["observation"].shape[0], env.action_space.shape[0],
+                  env.observation_space["desired_goal"].shape[0], cfg, np.random.default_rng(0))
+    for name, net in (("actor.npz", agent.actor), ("critic.npz", agent.critic)):
+        net.load(os.path.join(folder, name))
+    seeds = np.random.default_rng(seed).integers(2 ** 63, size=episodes)
+    result = evaluate(agent.actor, [make_env(cfg) for _ in range(episodes)], seeds, record=True)
+    return folder, cfg, result
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    if args.eval:
+        try:
+            folder, cfg, result = evaluate_run(args.eval, args.eval_episodes, args.seed)
+        except (FileNotFoundError, ValueError, TypeError, json.JSONDecodeError) as err:
+            parser.error(f"--eval {args.eval}: {err}")
+        print(f"{folder}: success rate {result['success'].mean():.2f} over {len(result['success'])} "
+              f"noise-free episodes, average return {result['return'].mean():.1f}")
+        if not args.no_plot:
+            path = os.path.join(folder, "eval_trajectories.png")
+            save_figure(plot_trajectories(result, cfg.dim), path)
+            print(f"trajectories: {path}")
+        return 0
+
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
+    try:
+        configs = [Config(**{**fields, "strategy": s, "seed": args.seed + i})
+                   for s in strategies for i in range(args.seeds)]
+    except ValueError as err:
+        parser.error(str(err))
+    tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}d_{args.strategy}_seed{args.seed}"
+    folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
+    show = not args.quiet
+    in_place = sys.stderr.isatty()  # a terminal: one line updated in place; a log: every 10%
+    start, end = ("\r", "") if in_place else ("", "\n")
+    total = configs[0].resolved().episodes
+
+    def progress(episode, row):
+        if show and (in_place or episode % max(1, total // 10) == 0):
+            print(f"{start}{args.dim}D {configs[0].strategy} seed {configs[0].seed}:"
+                  f" episode {episode}/{total}  eval success {row['eval_success']:.2f}"
+                  f"  return {row['train_return']:7.1f}  eps {row['epsilon']:.3f}",
+                  end=end, file=sys.stderr, flush=True)
+
+    def run_done(n, hist):
+        save_run(hist, os.path.join(folder, hist["config"]["strategy"], f"seed{hist['config']['seed']}"))
+        if show and len(configs) > 1:
+            print(f"{start}runs done: {n}/{len(configs)}", end=end, file=sys.stderr, flush=True)
+
+    if len(configs) == 1:
+        hist = train(configs[0], callback=progress)
+        run_done(1, hist)
+        histories = [hist]
+    else:
+        histories = run_many(configs, args.jobs, on_done=run_done)
+    if show and in_place:
+        print(file=sys.stderr)
+    groups = by_strategy(histories)
+    table = summary_table(groups)
+    atomic_write(os.path.join(folder, "summary.txt"), lambda f: f.write((table + "\n").encode()))
+    atomic_write(os.path.join(folder, "summary.json"),
+                 lambda f: f.write(_json_bytes([summarize(h) for h in histories])))
+    if not args.no_plot:
+        save_figure(plot_curves(groups, f"{args.dim}D task"), os.path.join(folder, "curves.png"))
+    print(table)
+    print(f"results: {folder}")
+    diverged = [h["diverged"] for h in histories if h["diverged"]]
+    for message in diverged:
+        print(f"maxher.py: training stopped: {message}; results so far are in {folder}", file=sys.stderr)
+    return 1 if diverged else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

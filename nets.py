@@ -13,6 +13,7 @@ ordinary ordered dict of arrays -- but it lets Adam and the soft update be a
 handful of whole-vector operations instead of a Python loop over layers.
 """
 
+import math
 import os
 import tempfile
 
@@ -28,10 +29,10 @@ class Params(dict):
     def __init__(self, shapes):
         super().__init__()
         self.shapes = list(shapes)  # [(name, shape), ...] in layer order
-        self.flat = np.zeros(sum(int(np.prod(s)) for _, s in self.shapes))
+        sizes = [math.prod(shape) for _, shape in self.shapes]
+        self.flat = np.zeros(sum(sizes))
         offset = 0
-        for name, shape in self.shapes:
-            size = int(np.prod(shape))
+        for (name, shape), size in zip(self.shapes, sizes):
             super().__setitem__(name, self.flat[offset:offset + size].reshape(shape))
             offset += size
 
@@ -40,13 +41,22 @@ class Params(dict):
         # silently detach the entry from .flat).
         self[name][...] = value
 
+    def __reduce__(self):
+        # Pickle (e.g. to a worker process) as (shapes, flat), so that the
+        # entries are rebuilt as views of the flat vector, not as copies.
+        return Params._from_flat, (self.shapes, self.flat)
+
+    @staticmethod
+    def _from_flat(shapes, flat):
+        out = Params(shapes)
+        out.flat[:] = flat
+        return out
+
     def zeros_like(self):
         return Params(self.shapes)
 
     def copy(self):
-        out = Params(self.shapes)
-        out.flat[:] = self.flat
-        return out
+        return Params._from_flat(self.shapes, self.flat)
 
 
 class MLP:

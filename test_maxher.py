@@ -299,3 +299,374 @@ def test_env_rejects_bad_actions(action, message):
 def test_env_rejects_bad_dim():
     with pytest.raises(ValueError, match="dim"):
         PointGoalEnv(dim=3)
+
+
+# ----------------------------------------------------------------------------
+# maxher.py: goal strategies on a hand-made episode
+# ----------------------------------------------------------------------------
+from envs import Box  # noqa: E402
+from maxher import (STRATEGIES, Agent, Config, Episode, RelabelContext, bellman_target,  # noqa: E402
+                    first_reach, max_her_scores, q_value, policy, relabelled_transitions,
+                    run_many, trailing_mean, train)
+
+
+def hand_episode(positions=(0.0, 1.0, 2.0, 3.0), goal=10.0):
+    """A 1D episode visiting ``positions`` (T = len - 1 transitions, each +1 step)."""
+    p = np.array(positions)[:, None]
+    return Episode(obs=p.copy(), ag=p.copy(), actions=np.diff(p, axis=0), goal=np.array([goal]))
+
+
+def hand_env():
+    return PointGoalEnv(dim=1, dt=1.0, tolerance=0.25)
+
+
+def relabel(strategy, ep, rng=0, k=4, seen=None, agent=None, bounds=(-np.inf, np.inf), gamma=0.98):
+    ctx = RelabelContext(np.random.default_rng(rng), k, agent, hand_env(), gamma, bounds, seen)
+    t, goals = STRATEGIES[strategy](ep, ctx)
+    return t, goals, relabelled_transitions(ep, t, goals, hand_env())
+
+
+def test_registry_lists_every_strategy_of_the_paper():
+    assert list(STRATEGIES) == ["none", "final", "future", "episode", "random", "max"]
+
+
+def test_none_adds_nothing():
+    t, goals, (o, a, r, o2, g, done) = relabel("none", hand_episode())
+    assert len(t) == 0 and len(r) == 0 and goals.shape == (0, 1)
+
+
+def test_final_uses_the_last_achieved_state():
+    t, goals, (o, a, r, o2, g, done) = relabel("final", hand_episode())
+    assert t.tolist() == [0, 1, 2]
+    assert goals[:, 0].tolist() == [3.0, 3.0, 3.0]
+    # transitions reach 1, 2, 3: only the last one reaches the goal 3
+    assert r.tolist() == [-1.0, -1.0, 100.0]
+    assert done.tolist() == [0.0, 0.0, 1.0]
+    assert o[:, 0].tolist() == [0.0, 1.0, 2.0] and o2[:, 0].tolist() == [1.0, 2.0, 3.0]
+
+
+def test_future_never_looks_backwards_and_covers_every_later_state():
+    ep = hand_episode()
+    seen_pairs = set()
+    for seed in range(30):
+        t, goals, (o, a, r, o2, g, done) = relabel("future", ep, rng=seed, k=4)
+        assert len(t) == 3 * 4 and np.bincount(t).tolist() == [4, 4, 4]
+        for ti, gi, ri, di in zip(t, goals[:, 0], r, done):
+            assert gi in ep.ag[ti + 1:, 0]  # achieved at or after s_{t+1}
+            assert (ri, di) == ((100.0, 1.0) if gi == ep.ag[ti + 1, 0] else (-1.0, 0.0))
+            seen_pairs.add((int(ti), float(gi)))
+    assert seen_pairs == {(0, 1.0), (0, 2.0), (0, 3.0), (1, 2.0), (1, 3.0), (2, 3.0)}
+
+
+def test_episode_draws_from_the_whole_episode():
+    ep = hand_episode()
+    pairs = set()
+    for seed in range(30):
+        t, goals, (_, _, r, _, _, done) = relabel("episode", ep, rng=seed, k=4)
+        assert set(goals[:, 0]) <= {1.0, 2.0, 3.0}
+        assert np.array_equal(done == 1.0, goals[:, 0] == ep.ag[t + 1, 0])
+        assert np.array_equal(r, np.where(done == 1.0, 100.0, -1.0))
+        pairs |= {(int(ti), float(gi)) for ti, gi in zip(t, goals[:, 0])}
+    assert (2, 1.0) in pairs  # unlike future, it may look backwards
+    assert len(pairs) == 9
+
+
+def test_random_only_uses_states_already_seen():
+    seen = np.array([[7.0], [2.0]])
+    t, goals, (_, _, r, _, _, done) = relabel("random", hand_episode(), seen=seen, k=3)
+    assert set(goals[:, 0]) <= {7.0, 2.0} and len(t) == 9
+    # goal 2 is reached by transition 1 only
+    for ti, gi, ri, di in zip(t, goals[:, 0], r, done):
+        assert (ri, di) == ((100.0, 1.0) if (ti, gi) == (1, 2.0) else (-1.0, 0.0))
+
+
+def constant_critic_agent(c, gamma=0.5):
+    """An agent whose critic (and target critic) output the constant c everywhere."""
+    agent = Agent(1, 1, 1, Config(hidden=3, gamma=gamma).resolved(), np.random.default_rng(0))
+    for net in (agent.critic, agent.critic_targ):
+        net.params.flat[:] = 0.0
+        net.params["b2"] = [c]
+    return agent
+
+
+@pytest.mark.parametrize("c, expected_delta, expected_goal", [
+    # Q = Q' = 0, gamma 0.5.  A transition that reaches the candidate: y = 100, error 100^2;
+    # any other: y = -1 + 0.5 * 0 = -1, error 1.  Candidates ag[1..3] = 1, 1, 3;
+    # goal 1 is reached twice (t = 0, 1), goal 3 once (t = 2).
+    (0.0, [2 * 100.0 ** 2 + 1, 2 * 100.0 ** 2 + 1, 100.0 ** 2 + 2], 1.0),
+    # Q = Q' = 200: reached y = 100, error 100^2; other y = -1 + 100 = 99, error 101^2.
+    (200.0, [2 * 100.0 ** 2 + 101.0 ** 2] * 2 + [100.0 ** 2 + 2 * 101.0 ** 2], 3.0),
+])
+def test_max_her_on_a_critic_with_a_known_landscape(c, expected_delta, expected_goal):
+    ep = hand_episode((0.0, 1.0, 1.0, 3.0))
+    agent = constant_critic_agent(c)
+    g_new, delta = max_her_scores(ep, agent, hand_env(), 0.5, (-np.inf, np.inf))
+    assert delta == pytest.approx(expected_delta, rel=1e-12)
+    assert g_new[0] == expected_goal
+    t, goals, (_, _, r, _, _, done) = relabel("max", ep, agent=agent, gamma=0.5)
+    assert t.tolist() == [0, 1, 2] and goals[:, 0].tolist() == [expected_goal] * 3
+    assert done.tolist() == ([1.0, 1.0, 0.0] if expected_goal == 1.0 else [0.0, 0.0, 1.0])
+
+
+def test_max_her_batched_scores_equal_a_plain_double_loop():
+    rng = np.random.default_rng(4)
+    env = PointGoalEnv(dim=2)
+    agent = Agent(2, 2, 2, Config(dim=2).resolved(), rng)
+    for net in (agent.actor_targ, agent.critic_targ):  # targets differ from the online nets
+        net.params.flat += rng.normal(scale=0.3, size=net.params.flat.shape)
+    T = 12
+    pos = np.cumsum(rng.uniform(-0.1, 0.1, size=(T + 1, 2)), axis=0)
+    pos[7] = pos[3] + 0.01  # some candidates reach other transitions' goals
+    ep = Episode(pos, pos.copy(), rng.uniform(-1, 1, size=(T, 2)), np.array([1.0, 1.0]))
+    gamma, bounds = 0.9, (-10.0, 100.0)
+    g_new, delta = max_her_scores(ep, agent, env, gamma, bounds)
+    loop = np.zeros(T)
+    for i in range(T):
+        g_hat = ep.ag[i + 1]
+        for t in range(T):
+            o, a, o2 = ep.obs[t][None], ep.actions[t][None], ep.obs[t + 1][None]
+            r = env.compute_reward(ep.ag[t + 1], g_hat, {})
+            d = float(env.compute_terminated(ep.ag[t + 1], g_hat, {}))
+            a2 = policy(agent.actor_targ, o2, g_hat[None])[0]
+            q2 = q_value(agent.critic_targ, o2, a2, g_hat[None])[0][0]
+            y = np.clip(r + gamma * (1 - d) * q2, *bounds)
+            q = q_value(agent.critic, o, a, g_hat[None])[0][0]
+            loop[i] += (q - y) ** 2
+    assert delta == pytest.approx(loop, rel=1e-10)
+    assert np.array_equal(g_new, ep.ag[1 + np.argmax(loop)])
+    assert np.ptp(delta) > 0  # a landscape, not a constant
+
+
+def test_bellman_target_terminal_does_not_bootstrap():
+    agent = constant_critic_agent(7.0)
+    r = np.array([100.0, -1.0, -1.0])
+    done = np.array([1.0, 0.0, 0.0])
+    o2, g = np.zeros((3, 1)), np.zeros((3, 1))
+    y = bellman_target(agent, r, o2, g, done, 0.5, (-np.inf, np.inf))
+    assert y.tolist() == [100.0, -1.0 + 0.5 * 7.0, -1.0 + 0.5 * 7.0]
+    y = bellman_target(agent, r, o2, g, done, 0.5, (-2.0, 50.0))
+    assert y.tolist() == [50.0, 2.5, 2.5]  # clipped to the attainable range
+
+
+# ----------------------------------------------------------------------------
+# maxher.py: training loop
+# ----------------------------------------------------------------------------
+class TinyGoalEnv:
+    """A goal env unlike PointGoalEnv: the observation (position, time left) is not the goal.
+
+    Reward 0 within 0.1 of the goal (terminal), else -1; 6 steps of 0.25 * action.
+    """
+
+    def __init__(self, nan_reward_at=None):
+        self.observation_space = {"observation": Box([-1.0, 0.0], [1.0, 1.0]),
+                                  "achieved_goal": Box([-1.0], [1.0]), "desired_goal": Box([-1.0], [1.0])}
+        self.action_space = Box([-1.0], [1.0])
+        self.reward_range = (-1.0, 0.0)
+        self.nan_reward_at = nan_reward_at  # (episode, step) that returns a NaN reward
+        self.episodes = 0
+        self.rng = None
+
+    def reset(self, seed=None):
+        if seed is not None or self.rng is None:
+            self.rng = np.random.default_rng(seed)
+        self.pos, self.goal, self.t = self.rng.uniform(-1, 1), self.rng.uniform(-1, 1), 0
+        self.episodes += 1
+        return self._obs(), {}
+
+    def _obs(self):
+        return {"observation": np.array([self.pos, 1 - self.t / 6]), "achieved_goal": np.array([self.pos]),
+                "desired_goal": np.array([self.goal])}
+
+    def step(self, a):
+        self.pos = float(np.clip(self.pos + 0.25 * np.clip(a[0], -1, 1), -1, 1))
+        self.t += 1
+        obs = self._obs()
+        terminated = bool(self.compute_terminated(obs["achieved_goal"], obs["desired_goal"], {}))
+        r = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
+        if (self.episodes, self.t) == self.nan_reward_at:
+            r = np.nan
+        return obs, r, terminated, self.t >= 6 and not terminated, {"is_success": terminated}
+
+    def compute_terminated(self, ag, g, info):
+        return np.abs(np.asarray(ag)[..., 0] - np.asarray(g)[..., 0]) <= 0.1
+
+    def compute_reward(self, ag, g, info):
+        return np.where(self.compute_terminated(ag, g, info), 0.0, -1.0)
+
+
+TINY = dict(hidden=5, episodes=6, batch_size=8, n_eval=2, snapshot_every=2)
+
+
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_train_runs_every_strategy_on_a_duck_typed_env(strategy):
+    hist = train(Config(strategy=strategy, **TINY), env_factory=TinyGoalEnv)
+    assert hist["diverged"] is None
+    assert len(hist["episode"]) == 6
+    for key in ("train_return", "eval_success", "critic_loss", "epsilon", "wall_time"):
+        assert hist[key].shape == (6,)
+    assert np.all(np.isfinite(hist["critic_loss"][2:]))
+    assert np.all((hist["eval_success"] >= 0) & (hist["eval_success"] <= 1))
+    assert hist["q_snapshots"]["episode"].tolist() == [1, 2, 4, 6]
+    assert (strategy == "none") == bool(np.all(np.isnan(hist["relabel_success"])))
+
+
+def test_time_limit_is_not_terminal_but_reaching_the_goal_is(monkeypatch):
+    """Spy on what train stores: the done flag of every real transition."""
+    import maxher
+
+    stored = []
+    original = maxher.ReplayBuffer.add
+
+    def spy(self, o, a, r, o2, g, done):
+        if len(r) == 1:  # a real transition (relabelled ones come as a batch)
+            stored.append((float(r[0]), float(done[0])))
+        return original(self, o, a, r, o2, g, done)
+
+    monkeypatch.setattr(maxher.ReplayBuffer, "add", spy)
+    hist = train(Config(strategy="none", **{**TINY, "episodes": 40}), env_factory=TinyGoalEnv)
+    lengths = hist["train_length"].astype(int)
+    ends = np.cumsum(lengths) - 1
+    assert all(d == (1.0 if r == 0.0 else 0.0) for r, d in stored)  # done exactly when reached
+    truncated = [e for e, s in zip(ends, hist["train_success"]) if not s]
+    assert truncated and all(stored[e][1] == 0.0 for e in truncated)
+    assert any(hist["train_success"])
+    assert all(lengths[~hist["train_success"].astype(bool)] == 6)
+
+
+def test_epsilon_decays_per_step_or_per_episode():
+    per_step = train(Config(strategy="none", eps_schedule="step", **TINY), env_factory=TinyGoalEnv)
+    steps = np.cumsum(per_step["train_length"])
+    assert per_step["epsilon"] == pytest.approx(np.maximum(0.05, 0.999 ** steps), rel=1e-12)
+    per_episode = train(Config(strategy="none", eps_schedule="episode", eps_decay=0.5, **TINY),
+                        env_factory=TinyGoalEnv)
+    assert per_episode["epsilon"].tolist() == [0.5, 0.25, 0.125, 0.0625, 0.05, 0.05]
+
+
+def test_same_seed_same_numbers_bit_for_bit():
+    def numbers(seed, strategy="max"):
+        h = train(Config(strategy=strategy, seed=seed, **TINY), env_factory=TinyGoalEnv)
+        keys = [k for k, v in h.items() if isinstance(v, np.ndarray) and k != "wall_time"]
+        return {k: h[k] for k in keys}, h["agent"].critic.params.flat, h["q_snapshots"]["q"]
+
+    a, b, c = numbers(3), numbers(3), numbers(4)
+    for k in a[0]:
+        assert np.array_equal(a[0][k], b[0][k], equal_nan=True), k
+    assert np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+    assert not np.array_equal(a[1], c[1])
+
+
+def test_paper_task_is_reproducible_and_parallel_runs_match_sequential():
+    cfgs = [Config(dim=d, strategy=s, episodes=3, seed=1) for d in (1, 2) for s in ("future", "max")]
+    seq = run_many(cfgs, jobs=1)
+    par = run_many(cfgs, jobs=2)
+    for h1, h2 in zip(seq, par):
+        assert h1["config"] == h2["config"]
+        for k in ("train_return", "eval_return", "critic_loss", "epsilon"):
+            assert np.array_equal(h1[k], h2[k], equal_nan=True)
+        assert np.array_equal(h1["agent"].actor.params.flat, h2["agent"].actor.params.flat)
+
+
+def test_non_finite_loss_stops_with_where_it_happened():
+    hist = train(Config(strategy="future", **{**TINY, "batch_size": 1, "episodes": 50}),
+                 env_factory=lambda: TinyGoalEnv(nan_reward_at=(3, 2)))
+    assert hist["diverged"].startswith("non-finite loss at episode ")
+    assert "step" in hist["diverged"]
+    n = len(hist["episode"])
+    assert 2 <= n < 50  # the episodes before the one that diverged are kept
+    assert all(len(hist[k]) == n for k in ("train_return", "eval_success", "critic_loss"))
+
+
+def test_first_reach_and_trailing_mean_by_hand():
+    assert first_reach([0.1, 0.95, 0.3, 1.0]) == 2
+    assert first_reach([0.1, 0.2]) is None
+    m = trailing_mean([1, 0, 1, 1], window=2)
+    assert np.isnan(m[0]) and m[1:].tolist() == [0.5, 0.5, 1.0]
+
+
+def test_config_rejects_invalid_values():
+    for bad in (dict(dim=3), dict(strategy="maxx"), dict(episodes=0), dict(gamma=1.0),
+                dict(eps_schedule="hour"), dict(batch_size=10, buffer_size=5)):
+        with pytest.raises(ValueError):
+            Config(**bad)
+    assert Config(dim=2).resolved().hidden == 20 and Config(dim=1).resolved().hidden == 4
+
+
+# ----------------------------------------------------------------------------
+# The command line
+# ----------------------------------------------------------------------------
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import maxher  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+
+
+@pytest.mark.parametrize("args", [["--strategy", "maxx"], ["--dim", "3"], ["--episodes", "0"],
+                                  ["--seeds", "0"], ["--episodes", "ten"], ["--gamma", "1.5"],
+                                  ["--eval", "/nonexistent/run"], ["--bogus"]])
+def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(args, tmp_path):
+    proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), *args, "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("maxher.py: error: ")
+    assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def test_cli_help_lists_the_registry():
+    proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), "--help"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0
+    assert all(s in proc.stdout for s in STRATEGIES) and "--eval" in proc.stdout
+
+
+def test_cli_run_folder_and_eval(tmp_path, capsys):
+    assert maxher.main(["--dim", "2", "--strategy", "future", "--episodes", "3", "--out", str(tmp_path),
+                        "--quiet"]) == 0
+    (run,) = tmp_path.iterdir()
+    leaf = run / "future" / "seed0"
+    for name in ("config.json", "metrics.csv", "history.npz", "actor.npz", "critic.npz", "summary.json"):
+        assert (leaf / name).is_file(), name
+    assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    lines = (leaf / "metrics.csv").read_text().splitlines()
+    assert lines[0].startswith("episode,train_return") and len(lines) == 4
+    assert json.loads((leaf / "config.json").read_text())["hidden"] == 20
+    hist = maxher.load_history(leaf)
+    assert hist["eval_success"].shape == (3,) and hist["q_snapshots"]["q"].shape == (2, 41, 41)
+    assert not [p for p in tmp_path.rglob(".tmp-*")]  # no half-written files
+    capsys.readouterr()
+    assert maxher.main(["--eval", str(run), "--eval-episodes", "4"]) == 0
+    assert "success rate" in capsys.readouterr().out
+    assert (leaf / "eval_trajectories.png").is_file()
+    # a critic of the wrong shape is a clear error, exit status 2
+    MLP([3, 7, 1]).save(leaf / "critic.npz")
+    with pytest.raises(SystemExit) as exit_info:
+        maxher.main(["--eval", str(leaf)])
+    assert exit_info.value.code == 2
+    assert "needs" in capsys.readouterr().err
+
+
+def test_cli_several_strategies_and_seeds(tmp_path, capsys):
+    assert maxher.main(["--strategy", "all", "--seeds", "2", "--episodes", "2", "--jobs", "2",
+                        "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    (run,) = tmp_path.iterdir()
+    assert sorted(p.name for p in run.iterdir() if p.is_dir()) == sorted(STRATEGIES)
+    assert (run / "max" / "seed1" / "actor.npz").is_file()
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(summary) == 2 * len(STRATEGIES)
+    out = capsys.readouterr().out
+    assert all(s in out for s in STRATEGIES)
+
+
+def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
+    code = maxher.main(["--episodes", "3", "--lr-critic", "1e200", "--no-clip-target",
+                        "--out", str(tmp_path), "--quiet", "--no-plot"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "training stopped: non-finite loss at episode" in err and "step" in err
+    (run,) = tmp_path.iterdir()
+    assert (run / "max" / "seed0" / "summary.json").is_file()
+    assert json.loads((run / "max" / "seed0" / "summary.json").read_text())["diverged"]
