@@ -25,7 +25,7 @@ class Box:
 
     def sample(self, rng):
         """A uniform draw from the box, using the given numpy Generator."""
-        return rng.uniform(self.low, self.high)
+        return self.low + (self.high - self.low) * rng.random(self.shape)
 
     def __repr__(self):
         return f"Box(low={self.low.tolist()}, high={self.high.tolist()})"

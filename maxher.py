@@ -112,7 +112,10 @@ class Config:
 # Networks: actor mu(s, g | theta^mu) and critic Q(s, a, g | theta^Q)  (UVFA, Sec. II-C)
 # ----------------------------------------------------------------------------
 class Agent:
-    """Actor, critic, their target copies (Alg. 1, lines 1-2) and optimisers."""
+    """Actor, critic, their target copies (Alg. 1, lines 1-2) and optimisers.
+
+    ``actor_grads``/``critic_grads`` are reused buffers for backward's ``out``.
+    """
 
     def __init__(self, obs_dim, act_dim, goal_dim, cfg, rng):
         h = cfg.hidden
@@ -123,6 +126,8 @@ class Agent:
         self.critic_targ = self.critic.copy()  # theta^Q' <- theta^Q
         self.actor_opt = Adam(self.actor.params, lr=cfg.lr_actor)
         self.critic_opt = Adam(self.critic.params, lr=cfg.lr_critic)
+        self.actor_grads = self.actor.params.zeros_like()
+        self.critic_grads = self.critic.params.zeros_like()
 
     def act(self, o, g):
         """mu(s, g) for one state: (obs_dim,), (goal_dim,) -> (act_dim,)."""
@@ -150,28 +155,36 @@ def ring_slots(ptr, m, size):
 
 
 class ReplayBuffer:
-    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten."""
+    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten.
+
+    One row per transition, columns [s | a | r | s' | g | done], so that a
+    minibatch is a single row gather; ``o``, ``a``, ... are column views.
+    """
 
     def __init__(self, obs_dim, act_dim, goal_dim, size):
         self.size, self.ptr, self.n = size, 0, 0
-        self.o = np.zeros((size, obs_dim))
-        self.a = np.zeros((size, act_dim))
-        self.r = np.zeros(size)
-        self.o2 = np.zeros((size, obs_dim))
-        self.g = np.zeros((size, goal_dim))
-        self.done = np.zeros(size)
+        widths = {"o": obs_dim, "a": act_dim, "r": 1, "o2": obs_dim, "g": goal_dim, "done": 1}
+        self.data = np.zeros((size, sum(widths.values())))
+        self.cols, start = {}, 0
+        for name, w in widths.items():
+            self.cols[name] = slice(start, start + w) if name not in ("r", "done") else start
+            start += w
+        for name, col in self.cols.items():
+            setattr(self, name, self.data[:, col])  # e.g. self.o: (size, obs_dim) view
 
     def add(self, o, a, r, o2, g, done):
         """Store M transitions; every argument has a leading axis of length M."""
-        i = ring_slots(self.ptr, len(r), self.size)
+        m = len(r)
+        # A slice where the ring does not wrap (the common case, and cheaper than indexing).
+        i = slice(self.ptr, self.ptr + m) if self.ptr + m <= self.size else ring_slots(self.ptr, m, self.size)
         self.o[i], self.a[i], self.r[i], self.o2[i], self.g[i], self.done[i] = o, a, r, o2, g, done
-        self.ptr = (self.ptr + len(r)) % self.size
-        self.n = min(self.n + len(r), self.size)
+        self.ptr = (self.ptr + m) % self.size
+        self.n = min(self.n + m, self.size)
 
     def sample(self, batch_size, rng):
         """A uniform minibatch (with replacement): o, a, r, o2, g, done."""
-        i = rng.integers(0, self.n, size=batch_size)
-        return self.o[i], self.a[i], self.r[i], self.o2[i], self.g[i], self.done[i]
+        rows = self.data.take(rng.integers(0, self.n, size=batch_size), axis=0)  # = self.data[i]
+        return tuple(rows[:, col] for col in self.cols.values())
 
 
 class GoalArchive:
@@ -215,7 +228,8 @@ def bellman_target(agent, r, o2, g, done, gamma, bounds):
     a2, _ = policy(agent.actor_targ, o2, g)  # mu'(s', g)      (B, act_dim)
     q2, _ = q_value(agent.critic_targ, o2, a2, g)  # Q'(s', mu', g)  (B,)
     y = r + gamma * (1.0 - done) * q2  # Eq. (5)
-    return np.clip(y, *bounds)
+    np.maximum(y, bounds[0], out=y)  # clip to the attainable range, = np.clip(y, *bounds)
+    return np.minimum(y, bounds[1], out=y)
 
 
 def compute_loss_q(agent, batch, gamma, bounds):
@@ -224,8 +238,8 @@ def compute_loss_q(agent, batch, gamma, bounds):
     y = bellman_target(agent, r, o2, g, done, gamma, bounds)  # no gradient flows into y
     q, cache = q_value(agent.critic, o, a, g)
     err = q - y  # (N,)
-    grads, _ = agent.critic.backward((2.0 / len(err)) * err[:, None], cache)  # d/dQ of mean(err^2)
-    return float(np.mean(err ** 2)), grads
+    grads, _ = agent.critic.backward((2.0 / len(err)) * err[:, None], cache, out=agent.critic_grads)  # d/dQ mean(err^2)
+    return float(err @ err) / len(err), grads
 
 
 def compute_loss_pi(agent, o, g):
@@ -237,10 +251,10 @@ def compute_loss_pi(agent, o, g):
     a, actor_cache = policy(agent.actor, o, g)  # a = mu(s, g)     (N, act_dim)
     q, critic_cache = q_value(agent.critic, o, a, g)
     dq = np.full((len(q), 1), -1.0 / len(q))  # d(-J)/dQ
-    _, dx = agent.critic.backward(dq, critic_cache)  # dx = d(-J)/d[s, a, g]
+    _, dx = agent.critic.backward(dq, critic_cache, param_grads=False)  # dx = d(-J)/d[s, a, g]
     da = dx[:, agent.obs_dim:agent.obs_dim + agent.act_dim]  # keep the action columns
-    grads, _ = agent.actor.backward(da, actor_cache)  # backprop through mu
-    return -float(np.mean(q)), grads
+    grads, _ = agent.actor.backward(da, actor_cache, out=agent.actor_grads)  # backprop through mu
+    return -float(q.sum()) / len(q), grads
 
 
 def update(agent, batch, cfg, bounds):

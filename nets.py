@@ -13,11 +13,22 @@ ordinary ordered dict of arrays -- but it lets Adam and the soft update be a
 handful of whole-vector operations instead of a Python loop over layers.
 """
 
+import functools
 import math
 import os
 import tempfile
 
 import numpy as np
+
+
+@functools.lru_cache(maxsize=None)
+def _layout(shapes):
+    """For ((name, shape), ...): each entry's (start, stop) in the flat vector, and its length."""
+    spans, offset = [], 0
+    for _, shape in shapes:
+        spans.append((offset, offset + math.prod(shape)))
+        offset = spans[-1][1]
+    return tuple(spans), offset
 
 
 class Params(dict):
@@ -28,13 +39,13 @@ class Params(dict):
 
     def __init__(self, shapes):
         super().__init__()
-        self.shapes = list(shapes)  # [(name, shape), ...] in layer order
-        sizes = [math.prod(shape) for _, shape in self.shapes]
-        self.flat = np.zeros(sum(sizes))
-        offset = 0
-        for (name, shape), size in zip(self.shapes, sizes):
-            super().__setitem__(name, self.flat[offset:offset + size].reshape(shape))
-            offset += size
+        self.shapes = tuple((name, tuple(shape)) for name, shape in shapes)  # in layer order
+        spans, size = _layout(self.shapes)
+        self.flat = np.zeros(size)
+        for (name, shape), (start, stop) in zip(self.shapes, spans):
+            super().__setitem__(name, self.flat[start:stop].reshape(shape))
+        views = list(self.values())
+        self.layers = list(zip(views[0::2], views[1::2]))  # [(W1, b1), (W2, b2), ...]
 
     def __setitem__(self, name, value):
         # Assigning must write into the view, never rebind it (that would
@@ -87,31 +98,51 @@ class MLP:
             bound = 1.0 / np.sqrt(m)
             for name in (f"W{i}", f"b{i}"):
                 self.params[name] = rng.uniform(-bound, bound, self.params[name].shape)
+        self._bind()
+
+    def _bind(self):
+        self.layers = self.params.layers  # [(W1, b1), ...]: the views params["W1"], ..., looked up once
+
+    def __getstate__(self):  # pickling: rebuild the layer views from params on load
+        return {k: v for k, v in self.__dict__.items() if k != "layers"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._bind()
 
     def forward(self, x):
         """x: (B, n_in) -> y: (B, n_out), cache for backward."""
         h = x
         cache = [x]  # the input of every layer, then the output
-        for i in range(1, self.n_layers + 1):
-            z = h @ self.params[f"W{i}"] + self.params[f"b{i}"]  # (B, n_i)
-            if i < self.n_layers:
-                h = np.maximum(z, 0.0)  # ReLU
+        last = self.n_layers - 1
+        for i, (W, b) in enumerate(self.layers):
+            z = h @ W  # (B, n_i)
+            z += b
+            if i < last:
+                np.maximum(z, 0.0, out=z)  # ReLU
             elif self.out_activation == "tanh":
-                h = np.tanh(z)
-            else:
-                h = z
+                np.tanh(z, out=z)
+            h = z
             cache.append(h)
         return h, cache
 
-    def backward(self, dy, cache):
-        """dy = dL/dy, (B, n_out) -> (grads like params, dx = dL/dx (B, n_in))."""
-        grads = self.params.zeros_like()
+    def backward(self, dy, cache, param_grads=True, out=None):
+        """dy = dL/dy, (B, n_out) -> (grads like params, dx = dL/dx (B, n_in)).
+
+        ``param_grads=False`` skips dL/dtheta and returns (None, dx): the actor
+        update only needs the critic's input gradient.  ``out``: a Params (from
+        ``params.zeros_like()``) to write the gradients into instead of a new one.
+        """
+        grads = (out if out is not None else self.params.zeros_like()) if param_grads else None
         dz = dy * (1.0 - cache[-1] ** 2) if self.out_activation == "tanh" else dy  # backprop through tanh
         for i in range(self.n_layers, 0, -1):
             h_in = cache[i - 1]
-            np.matmul(h_in.T, dz, out=grads[f"W{i}"])  # dL/dW = h_in^T dz
-            dz.sum(axis=0, out=grads[f"b{i}"])  # dL/db = sum over the batch
-            dh = dz @ self.params[f"W{i}"].T  # backprop through the affine map
+            W = self.layers[i - 1][0]
+            if param_grads:
+                gW, gb = grads.layers[i - 1]
+                np.dot(h_in.T, dz, out=gW)  # dL/dW = h_in^T dz
+                np.add.reduce(dz, axis=0, out=gb)  # dL/db = sum of dz over the batch
+            dh = dz @ W.T  # backprop through the affine map
             if i > 1:
                 dz = dh * (h_in > 0.0)  # backprop through ReLU (h_in = relu(z))
         return grads, dh
@@ -123,6 +154,7 @@ class MLP:
         other.out_activation = self.out_activation
         other.n_layers = self.n_layers
         other.params = self.params.copy()
+        other._bind()
         return other
 
     def save(self, path):
@@ -172,9 +204,12 @@ class Adam:
         self.m += (1.0 - self.b1) * g
         self.v *= self.b2
         self.v += (1.0 - self.b2) * g * g
-        m_hat = self.m / (1.0 - self.b1 ** self.t)  # bias corrections
-        v_hat = self.v / (1.0 - self.b2 ** self.t)
-        self.params.flat -= self.lr * m_hat / (np.sqrt(v_hat) + self.eps)
+        # lr m^ / (sqrt(v^) + eps) with m^ = m / c1, v^ = v / c2, rearranged so that
+        # the bias corrections c1, c2 touch scalars only (the same number, fewer array ops):
+        c1, c2 = 1.0 - self.b1 ** self.t, 1.0 - self.b2 ** self.t
+        denom = np.sqrt(self.v)
+        denom += self.eps * np.sqrt(c2)
+        self.params.flat -= (self.lr * np.sqrt(c2) / c1) * self.m / denom
 
 
 def soft_update(target, source, tau):

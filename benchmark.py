@@ -1,0 +1,260 @@
+"""Speed and memory of maxher, measured (not tested).
+
+    python benchmark.py                 # prints a table, writes benchmark.json
+    python benchmark.py --quick         # fewer repeats, for a smoke run
+
+Every timing is ``time.perf_counter`` over repeated runs after a warm-up; the
+table reports medians.  What is measured:
+
+1. training throughput (environment steps per second, each with its one
+   optimisation step), 1D and 2D, for ``future`` and ``max``;
+2. Max HER goal selection per episode: the batched scorer against a plain double
+   loop over candidates and transitions, for T = 25, 50, 100, 200;
+3. Max HER's share of a run's wall time, against ``future``'s;
+4. a seed sweep's wall time with 1 worker and with 2;
+5. peak memory of a default run and of Max HER scoring at the largest T;
+6. if PyTorch is importable: the same training loop with PyTorch networks
+   (CPU, one thread, same sizes and batch) as a baseline.  Never a dependency.
+"""
+
+import argparse
+import json
+import multiprocessing
+import os
+import platform
+import statistics
+import time
+import tracemalloc
+
+import numpy as np
+
+import maxher
+from maxher import Agent, Config, Episode, max_her_scores, policy, q_value, run_many, train
+from nets import atomic_write
+
+
+def median_time(fn, repeats, warmup=1):
+    """Median wall time of fn() over ``repeats`` calls, after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def throughput(cfg, repeats):
+    """Environment steps per second of train(cfg) (evaluation off: it is not training)."""
+    steps = []
+
+    def run():
+        steps.append(train(cfg)["train_length"].sum())
+
+    seconds = median_time(run, repeats)
+    return float(np.median(steps)) / seconds
+
+
+# ----------------------------------------------------------------------------
+# Max HER: batched scorer against the plain double loop
+# ----------------------------------------------------------------------------
+def random_episode(T, rng, dim=2):
+    pos = np.clip(np.cumsum(rng.uniform(-0.1, 0.1, size=(T + 1, dim)), axis=0), -1.5, 1.5)
+    return Episode(pos, pos.copy(), rng.uniform(-1, 1, size=(T, dim)), rng.uniform(-1.5, 1.5, dim))
+
+
+def max_her_double_loop(ep, agent, env, gamma, bounds):
+    """Max HER scored one (candidate, transition) pair at a time: what the batch replaces."""
+    delta = np.zeros(ep.T)
+    for i in range(ep.T):
+        g = ep.ag[i + 1][None]
+        for t in range(ep.T):
+            r = env.compute_reward(ep.ag[t + 1], g[0], {})
+            done = float(env.compute_terminated(ep.ag[t + 1], g[0], {}))
+            y = maxher.bellman_target(agent, np.array([r]), ep.obs[t + 1][None], g, np.array([done]),
+                                      gamma, bounds)
+            q, _ = q_value(agent.critic, ep.obs[t][None], ep.actions[t][None], g)
+            delta[i] += (q[0] - y[0]) ** 2
+    return ep.ag[1 + np.argmax(delta)], delta
+
+
+def max_her_rows(lengths, repeats):
+    cfg = Config(dim=2).resolved()
+    env = maxher.make_env(cfg)
+    agent = Agent(2, 2, 2, cfg, np.random.default_rng(0))
+    bounds = maxher.target_bounds(cfg, env.reward_range)
+    rows = []
+    for T in lengths:
+        ep = random_episode(T, np.random.default_rng(T))
+        batched = median_time(lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds), repeats)
+        loop_repeats = max(1, repeats // 3) if T <= 100 else 1
+        loop = median_time(lambda: max_her_double_loop(ep, agent, env, cfg.gamma, bounds), loop_repeats, 0)
+        same = np.allclose(max_her_scores(ep, agent, env, cfg.gamma, bounds)[1],
+                           max_her_double_loop(ep, agent, env, cfg.gamma, bounds)[1], rtol=1e-10)
+        rows.append({"T": T, "batched_ms": 1e3 * batched, "double_loop_ms": 1e3 * loop,
+                     "speedup": loop / batched, "batched_us_per_pair": 1e6 * batched / T ** 2,
+                     "agree": bool(same)})
+    return rows
+
+
+# ----------------------------------------------------------------------------
+# PyTorch baseline: the same loop with torch networks, written plainly
+# ----------------------------------------------------------------------------
+def torch_throughput(cfg, repeats):
+    """Steps per second of the training loop with PyTorch networks, or None without torch."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    torch.set_num_threads(1)
+    cfg = cfg.resolved()
+
+    def run():
+        env = maxher.make_env(cfg)
+        rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        d, h = cfg.dim, cfg.hidden
+        actor = torch.nn.Sequential(torch.nn.Linear(2 * d, h), torch.nn.ReLU(), torch.nn.Linear(h, d),
+                                    torch.nn.Tanh()).double()
+        critic = torch.nn.Sequential(torch.nn.Linear(3 * d, h), torch.nn.ReLU(),
+                                     torch.nn.Linear(h, 1)).double()
+        actor_targ, critic_targ = [torch.nn.Sequential(*[type(m)(*([m.in_features, m.out_features]
+                                   if isinstance(m, torch.nn.Linear) else [])) for m in net]).double()
+                                   for net in (actor, critic)]
+        actor_targ.load_state_dict(actor.state_dict())
+        critic_targ.load_state_dict(critic.state_dict())
+        opt_a = torch.optim.Adam(actor.parameters(), lr=cfg.lr_actor)
+        opt_q = torch.optim.Adam(critic.parameters(), lr=cfg.lr_critic)
+        buf = maxher.ReplayBuffer(d, d, d, cfg.buffer_size)
+        lo, hi = maxher.target_bounds(cfg, env.reward_range)
+        eps, steps = cfg.eps_start, 0
+        obs, _ = env.reset(seed=cfg.seed)
+        for episode in range(cfg.episodes):
+            obs = obs if episode == 0 else env.reset()[0]
+            o, g = obs["observation"], obs["desired_goal"]
+            ep_obs, ep_ag, ep_act, done = [o], [obs["achieved_goal"]], [], False
+            while not done:
+                if rng.random() < eps:
+                    a = env.action_space.sample(rng)
+                else:
+                    with torch.no_grad():
+                        a = actor(torch.as_tensor(np.concatenate([o, g]))).numpy()
+                obs, r, term, trunc, _ = env.step(a)
+                buf.add(o[None], a[None], np.array([r]), obs["observation"][None], g[None],
+                        np.array([float(term)]))
+                ep_obs.append(obs["observation"]), ep_ag.append(obs["achieved_goal"]), ep_act.append(a)
+                if buf.n >= cfg.batch_size:
+                    bo, ba, br, bo2, bg, bd = (torch.as_tensor(x) for x in buf.sample(cfg.batch_size, rng))
+                    with torch.no_grad():
+                        a2 = actor_targ(torch.cat([bo2, bg], 1))
+                        y = br + cfg.gamma * (1 - bd) * critic_targ(torch.cat([bo2, a2, bg], 1))[:, 0]
+                        y = y.clamp(lo, hi)
+                    loss_q = ((critic(torch.cat([bo, ba, bg], 1))[:, 0] - y) ** 2).mean()
+                    opt_q.zero_grad()
+                    loss_q.backward()
+                    opt_q.step()
+                    loss_pi = -critic(torch.cat([bo, actor(torch.cat([bo, bg], 1)), bg], 1)).mean()
+                    opt_a.zero_grad()
+                    loss_pi.backward()
+                    opt_a.step()
+                    with torch.no_grad():
+                        for net, targ in ((critic, critic_targ), (actor, actor_targ)):
+                            for p, pt in zip(net.parameters(), targ.parameters()):
+                                pt.mul_(1 - cfg.tau).add_(cfg.tau * p)
+                eps = max(cfg.eps_min, eps * cfg.eps_decay)
+                o, done, steps = obs["observation"], term or trunc, steps + 1
+            ep = Episode(np.array(ep_obs), np.array(ep_ag), np.array(ep_act), g)
+            t, goals = maxher.relabel_future(ep, maxher.RelabelContext(rng, cfg.k))
+            buf.add(*maxher.relabelled_transitions(ep, t, goals, env))
+        return steps
+
+    counts = []
+    seconds = median_time(lambda: counts.append(run()), repeats)
+    return float(np.median(counts)) / seconds
+
+
+# ----------------------------------------------------------------------------
+def peak_memory_mb(fn):
+    tracemalloc.start()
+    fn()
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return peak / 2 ** 20
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="fewer repeats and episodes (a smoke run)")
+    p.add_argument("--out", default="benchmark.json", help="where to write the results as JSON")
+    args = p.parse_args(argv)
+    reps = 2 if args.quick else 5
+    episodes = 10 if args.quick else 40
+    result = {"machine": {"python": platform.python_version(), "numpy": np.__version__,
+                          "processor": platform.processor() or platform.machine(),
+                          "cores": os.cpu_count()}}
+
+    rows = {}
+    for dim in (1, 2):
+        for strategy in ("future", "max"):
+            cfg = Config(dim=dim, strategy=strategy, episodes=episodes, n_eval=0, snapshot_every=0)
+            rows[f"{dim}D {strategy}"] = throughput(cfg, reps)
+    result["throughput_steps_per_s"] = rows
+    torch_rows = {}
+    for dim in (1, 2):
+        sps = torch_throughput(Config(dim=dim, strategy="future", episodes=episodes), max(1, reps // 2))
+        torch_rows[f"{dim}D future"] = sps
+    result["torch_steps_per_s"] = torch_rows
+
+    result["max_her_scoring"] = max_her_rows((25, 50, 100, 200), reps * 4)
+
+    share = {}
+    for strategy in ("future", "max"):
+        cfg = Config(dim=2, strategy=strategy, episodes=episodes, n_eval=0, snapshot_every=0, max_steps=100)
+        share[strategy] = median_time(lambda: train(cfg), reps) / episodes
+    result["seconds_per_episode_2d"] = share
+    result["max_vs_future_slowdown"] = share["max"] / share["future"] - 1
+
+    sweep = [Config(dim=1, strategy="future", episodes=episodes, seed=s, n_eval=0) for s in range(4)]
+    one = median_time(lambda: run_many(sweep, jobs=1), max(1, reps // 2))
+    two = median_time(lambda: run_many(sweep, jobs=2), max(1, reps // 2))
+    result["sweep_seconds"] = {"jobs=1": one, "jobs=2": two, "speedup": one / two}
+
+    result["peak_memory_mb"] = {
+        "default 1D max run": peak_memory_mb(lambda: train(Config(dim=1, strategy="max"))),
+        "Max HER scoring, T=200": peak_memory_mb(lambda: max_her_scores(
+            random_episode(200, np.random.default_rng(0)), Agent(2, 2, 2, Config(dim=2).resolved(),
+                                                                 np.random.default_rng(0)),
+            maxher.make_env(Config(dim=2)), 0.98, (-50.0, 100.0))),
+    }
+    print_table(result)
+    atomic_write(args.out, lambda f: f.write((json.dumps(result, indent=2) + "\n").encode()))
+    print(f"\nwritten: {args.out}")
+
+
+def print_table(r):
+    m = r["machine"]
+    print(f"machine: {m['processor']}, {m['cores']} cores, Python {m['python']}, NumPy {m['numpy']}\n")
+    print("training throughput (env steps/s, one optimisation step each)")
+    for key, sps in r["throughput_steps_per_s"].items():
+        torch_sps = r["torch_steps_per_s"].get(key)
+        vs = f"   PyTorch {torch_sps:7.0f}   ratio {sps / torch_sps:5.1f}x" if torch_sps else (
+            "   PyTorch: not installed, skipped" if key.endswith("future") else "")
+        print(f"  {key:10s} {sps:8.0f} ({1e6 / sps:5.0f} us/step){vs}")
+    print("\nMax HER goal selection per episode (T x T critic evaluations)")
+    print(f"  {'T':>4s} {'batched ms':>11s} {'loop ms':>10s} {'speed-up':>9s} {'us/pair':>8s}")
+    for row in r["max_her_scoring"]:
+        print(f"  {row['T']:4d} {row['batched_ms']:11.2f} {row['double_loop_ms']:10.1f} "
+              f"{row['speedup']:8.0f}x {row['batched_us_per_pair']:8.3f}" + ("" if row["agree"] else "  DISAGREE"))
+    s = r["seconds_per_episode_2d"]
+    print(f"\n2D training, seconds per episode: future {s['future']:.4f}, max {s['max']:.4f} "
+          f"(max is {100 * r['max_vs_future_slowdown']:+.1f}%)")
+    w = r["sweep_seconds"]
+    print(f"seed sweep (4 runs): 1 worker {w['jobs=1']:.2f} s, 2 workers {w['jobs=2']:.2f} s, "
+          f"speed-up {w['speedup']:.2f}x")
+    print("peak memory (tracemalloc): " + ", ".join(f"{k} {v:.1f} MB" for k, v in r["peak_memory_mb"].items()))
+
+
+if __name__ == "__main__":
+    multiprocessing.freeze_support()
+    main()
