@@ -26,6 +26,13 @@ import statistics
 import time
 import tracemalloc
 
+if __name__ == "__main__":
+    # One BLAS thread per process, unless the user chose otherwise: the matrices
+    # here are tiny (threads only add overhead) and seed sweeps run one process
+    # per core.  Must happen before NumPy is imported.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import numpy as np
 
 import maxher

@@ -30,6 +30,13 @@ import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
+if __name__ == "__main__":
+    # One BLAS thread per process, unless the user chose otherwise: the matrices
+    # here are tiny (threads only add overhead) and seed sweeps run one process
+    # per core.  Must happen before NumPy is imported.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import numpy as np
 
 from envs import PointGoalEnv
@@ -63,7 +70,7 @@ class Config:
     lr_actor: float = _field(1e-3, "Adam learning rate of the actor (paper silent)")
     lr_critic: float = _field(3e-2, "Adam learning rate of the critic; large because Q spans [-50, 100] (paper silent)")
     batch_size: int = _field(64, "minibatch size N of Alg. 1 (paper silent)")
-    buffer_size: int = _field(100_000, "replay buffer capacity (paper silent)")
+    buffer_size: int = _field(200_000, "replay buffer capacity; no default run overwrites anything (paper silent)")
     k: int = _field(4, "relabelled goals per transition for future/episode/random (HER paper's 4)")
     eps_start: float = _field(1.0, "initial exploration factor epsilon (Sec. IV-B)")
     eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
@@ -688,7 +695,7 @@ PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes (Fig
 
 
 def plot_curves(groups, title=""):
-    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std."""
+    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std (clipped to the data's range)."""
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
@@ -701,7 +708,9 @@ def plot_curves(groups, title=""):
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
             line, = ax.plot(x, mean, label=f"{strategy} ({len(hists)} seeds)")
-            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
+            lo, hi = np.nanmin(ys), np.nanmax(ys)  # keep the band within the values the seeds took
+            ax.fill_between(x, np.clip(mean - std, lo, hi), np.clip(mean + std, lo, hi),
+                            color=line.get_color(), alpha=0.2, lw=0)
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
