@@ -707,8 +707,8 @@ def plot_curves(groups, title=""):
             with warnings.catch_warnings():  # all-NaN columns (before a full window) are fine
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+                lo, hi = np.nanmin(ys), np.nanmax(ys)  # keep the band within the values the seeds took
             line, = ax.plot(x, mean, label=f"{strategy} ({len(hists)} seeds)")
-            lo, hi = np.nanmin(ys), np.nanmax(ys)  # keep the band within the values the seeds took
             ax.fill_between(x, np.clip(mean - std, lo, hi), np.clip(mean + std, lo, hi),
                             color=line.get_color(), alpha=0.2, lw=0)
         ax.set_title(label, fontsize=9)
