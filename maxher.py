@@ -240,7 +240,11 @@ def bellman_target(agent, r, o2, g, done, gamma, bounds):
 
 
 def compute_loss_q(agent, batch, gamma, bounds):
-    """Eq. (4): L = 1/N sum (y - Q(s, a, g))^2.  Returns L and dL/dtheta^Q."""
+    """Eq. (4): L = 1/N sum (y - Q(s, a, g))^2.  Returns L and dL/dtheta^Q.
+
+    The gradient is written into the agent's reusable buffer: copy it to keep it
+    past the next call (compute_loss_pi likewise).
+    """
     o, a, r, o2, g, done = batch
     y = bellman_target(agent, r, o2, g, done, gamma, bounds)  # no gradient flows into y
     q, cache = q_value(agent.critic, o, a, g)
@@ -483,7 +487,21 @@ def trailing_mean(x, window=10):
 
 
 METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
-           "actor_loss", "eval_success", "eval_return", "relabel_success", "wall_time")
+           "actor_loss", "eval_success", "eval_return", "relabel_success", "relabel_time",
+           "relabel_distance", "wall_time")
+
+
+def relabel_stats(ep, t, goals, done):
+    """What the relabelling added: (fraction of successful transitions, mean time of the
+    goal in the episode as j / T for goal = ag[j] (NaN if from elsewhere), mean
+    distance of the goal to the episode's true goal).  NaNs when nothing was added."""
+    if len(t) == 0:
+        return np.nan, np.nan, np.nan
+    match = np.all(goals[:, None, :] == ep.ag[None, 1:, :], axis=2)  # (M, T): goal == ag[j]
+    j = np.where(match.any(axis=1), match.argmax(axis=1) + 1.0, np.nan)
+    when = float(np.nanmean(j)) / ep.T if np.isfinite(j).any() else np.nan
+    distance = np.sqrt(np.sum((goals - ep.goal) ** 2, axis=1))
+    return float(np.mean(done)), when, float(np.mean(distance))
 
 
 def train(cfg, env_factory=None, callback=None):
@@ -565,9 +583,8 @@ def train(cfg, env_factory=None, callback=None):
         else:
             eval_success = eval_return = np.nan
         loss = np.mean(losses, axis=0) if losses else (np.nan, np.nan)
-        row = dict(zip(METRICS, (ret, success, ep.T, eps, loss[0], loss[1], eval_success,
-                                 eval_return, np.mean(new[5]) if len(t) else np.nan,
-                                 time.perf_counter() - start)))
+        row = dict(zip(METRICS, (ret, success, ep.T, eps, loss[0], loss[1], eval_success, eval_return,
+                                 *relabel_stats(ep, t, goals, new[5]), time.perf_counter() - start)))
         for m, v in row.items():
             rows[m].append(v)
         if cfg.snapshot_every and ((episode + 1) % cfg.snapshot_every == 0 or episode in (0, cfg.episodes - 1)):

@@ -119,6 +119,26 @@ def test_actor_chain_gradient_matches_finite_differences():
     assert np.array_equal(agent.critic.params.flat, critic_before)
 
 
+def test_critic_loss_gradient_matches_finite_differences():
+    """dL/dtheta^Q of Eq. (4) from compute_loss_q; the target y is held fixed (target networks)."""
+    from maxher import Agent, Config, compute_loss_q
+
+    rng = np.random.default_rng(3)
+    agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
+    batch = (rng.normal(size=(8, 2)), rng.uniform(-1, 1, (8, 2)), np.where(rng.random(8) < 0.3, 100.0, -1.0),
+             rng.normal(size=(8, 2)), rng.normal(size=(8, 2)), (rng.random(8) < 0.3).astype(float))
+    loss, grads = compute_loss_q(agent, batch, 0.98, (-50.0, 100.0))
+    analytic = {name: grads[name].copy() for name in grads}  # the agent reuses its gradient buffer
+
+    def loss_only():
+        return compute_loss_q(agent, batch, 0.98, (-50.0, 100.0))[0]
+
+    # h = 1e-3: the loss is in the thousands, so a tiny h loses small entries to rounding;
+    # centred differences are exact for this piecewise-quadratic loss unless h crosses a ReLU kink.
+    for name in analytic:
+        assert rel_error(analytic[name], numerical_grad(loss_only, agent.critic.params[name], h=1e-3)) < 1e-6, name
+
+
 def test_adam_first_two_steps_by_hand():
     p = MLP([1, 1], rng=np.random.default_rng(0))  # W1 (1, 1), b1 (1,)
     p.params["W1"] = [[1.0]]
@@ -358,17 +378,29 @@ def test_future_never_looks_backwards_and_covers_every_later_state():
     assert seen_pairs == {(0, 1.0), (0, 2.0), (0, 3.0), (1, 2.0), (1, 3.0), (2, 3.0)}
 
 
-def test_episode_draws_from_the_whole_episode():
+def check_episode_strategy(fn):
+    """Exercise check (notebook): ``fn(ep, ctx) -> (t, goals)`` behaves as the `episode` strategy."""
     ep = hand_episode()
     pairs = set()
     for seed in range(30):
-        t, goals, (_, _, r, _, _, done) = relabel("episode", ep, rng=seed, k=4)
-        assert set(goals[:, 0]) <= {1.0, 2.0, 3.0}
+        ctx = RelabelContext(np.random.default_rng(seed), 4, env=hand_env())
+        t, goals = fn(ep, ctx)
+        t, goals = np.asarray(t), np.asarray(goals)
+        assert t.shape == (12,) and goals.shape == (12, 1), "k = 4 goals for each of the 3 transitions"
+        assert np.bincount(t, minlength=3).tolist() == [4, 4, 4], "k goals for every transition"
+        assert set(goals[:, 0]) <= {1.0, 2.0, 3.0}, "goals must be states achieved in this episode"
+        _, _, r, _, _, done = relabelled_transitions(ep, t, goals, hand_env())
         assert np.array_equal(done == 1.0, goals[:, 0] == ep.ag[t + 1, 0])
         assert np.array_equal(r, np.where(done == 1.0, 100.0, -1.0))
         pairs |= {(int(ti), float(gi)) for ti, gi in zip(t, goals[:, 0])}
-    assert (2, 1.0) in pairs  # unlike future, it may look backwards
-    assert len(pairs) == 9
+    assert (2, 1.0) in pairs, "unlike future, episode may pick a state reached before the transition"
+    assert len(pairs) == 9, "every (transition, achieved state) pair should be possible"
+
+
+def test_episode_draws_from_the_whole_episode():
+    check_episode_strategy(STRATEGIES["episode"])
+    with pytest.raises(AssertionError):
+        check_episode_strategy(STRATEGIES["future"])  # the check tells them apart
 
 
 def test_random_only_uses_states_already_seen():
@@ -670,3 +702,128 @@ def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
     (run,) = tmp_path.iterdir()
     assert (run / "max" / "seed0" / "summary.json").is_file()
     assert json.loads((run / "max" / "seed0" / "summary.json").read_text())["diverged"]
+
+
+def test_relabel_stats_by_hand():
+    from maxher import relabel_stats
+
+    ep = hand_episode()  # ag = 0, 1, 2, 3; true goal 10
+    t = np.array([0, 1, 2])
+    goals = np.array([[3.0], [2.0], [7.0]])  # ag[3], ag[2], and one from elsewhere
+    done = np.array([0.0, 1.0, 0.0])
+    success, when, distance = relabel_stats(ep, t, goals, done)
+    assert success == pytest.approx(1 / 3)
+    assert when == pytest.approx((3 / 3 + 2 / 3) / 2)  # the goal from elsewhere is left out
+    assert distance == pytest.approx((7 + 8 + 3) / 3)
+    assert np.all(np.isnan(relabel_stats(ep, t[:0], goals[:0], done[:0])))
+
+
+# ----------------------------------------------------------------------------
+# Exercise checks used by the notebook's self-check cells (each tested here)
+# ----------------------------------------------------------------------------
+def check_layer_backward(backward):
+    """``backward(dy, x, W, b) -> (dx, dW, db)`` for y = tanh(x @ W + b), against finite differences."""
+    rng = np.random.default_rng(0)
+    x, W, b = rng.normal(size=(5, 3)), rng.normal(size=(3, 4)), rng.normal(size=4)
+    w = rng.normal(size=(5, 4))
+
+    def loss():
+        return np.sum(w * np.tanh(x @ W + b))
+
+    dx, dW, db = backward(w, x, W, b)
+    for name, got, arr in (("dx", dx, x), ("dW", dW, W), ("db", db, b)):
+        assert np.shape(got) == arr.shape, f"{name} must have shape {arr.shape}"
+        assert rel_error(np.asarray(got), numerical_grad(loss, arr)) < 1e-6, f"{name} is wrong"
+
+
+def test_check_layer_backward_accepts_the_right_answer_only():
+    def right(dy, x, W, b):
+        dz = dy * (1 - np.tanh(x @ W + b) ** 2)
+        return dz @ W.T, x.T @ dz, dz.sum(axis=0)
+
+    check_layer_backward(right)
+    with pytest.raises(AssertionError):
+        check_layer_backward(lambda dy, x, W, b: (dy @ W.T, x.T @ dy, dy.sum(axis=0)))  # forgot tanh'
+
+
+def check_dense_reward_env(env):
+    """``env.compute_reward`` returns -distance to the goal, vectorised, and the env still works."""
+    ag = np.array([[0.0, 0.0], [0.3, 0.4], [1.0, 1.0]])[:, :env.dim]
+    g = np.zeros_like(ag)
+    r = np.asarray(env.compute_reward(ag, g, {}))
+    assert r.shape == (3,), "compute_reward must be vectorised: (B, dim) -> (B,)"
+    assert np.allclose(r, -np.linalg.norm(ag, axis=1)), "reward must be minus the distance"
+    env.reset(seed=0)
+    _, reward, *_ = env.step(np.zeros(env.dim))
+    assert np.isfinite(reward)
+
+
+def test_check_dense_reward_env():
+    class Dense(PointGoalEnv):
+        def compute_reward(self, achieved_goal, desired_goal, info):
+            return -np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
+
+    check_dense_reward_env(Dense(dim=2))
+    with pytest.raises(AssertionError):
+        check_dense_reward_env(PointGoalEnv(dim=2))
+
+
+def check_online_max_her(fn):
+    """``fn(ep, agent, env, gamma, bounds) -> (g_new, delta)``: Max HER scored with the *online*
+    networks in the target.  It must agree with max_her_scores when the targets equal the
+    online networks, and must not read the target networks at all."""
+    rng = np.random.default_rng(2)
+    env = PointGoalEnv(dim=2)
+    agent = Agent(2, 2, 2, Config(dim=2).resolved(), rng)
+    T = 15
+    pos = np.cumsum(rng.uniform(-0.1, 0.1, size=(T + 1, 2)), axis=0)
+    pos[9] = pos[4]
+    ep = Episode(pos, pos.copy(), rng.uniform(-1, 1, size=(T, 2)), np.ones(2))
+    same = max_her_scores(ep, agent, env, 0.98, (-50.0, 100.0))  # targets are still copies
+    for net in (agent.actor_targ, agent.critic_targ):
+        net.params.flat[:] = np.nan  # an online-only scorer never sees these
+    g_new, delta = fn(ep, agent, env, 0.98, (-50.0, 100.0))
+    assert np.all(np.isfinite(delta)), "the target networks were used"
+    assert np.allclose(delta, same[1], rtol=1e-10), "the scores differ from Max HER with online targets"
+    assert np.array_equal(g_new, same[0])
+
+
+def test_check_online_max_her():
+    import copy
+
+    def online(ep, agent, env, gamma, bounds):
+        view = copy.copy(agent)
+        view.actor_targ, view.critic_targ = agent.actor, agent.critic
+        return max_her_scores(ep, view, env, gamma, bounds)
+
+    check_online_max_her(online)
+    with pytest.raises(AssertionError):
+        check_online_max_her(max_her_scores)
+
+
+# ----------------------------------------------------------------------------
+# The notebook: executed headless from a clean kernel; every cell must succeed
+# ----------------------------------------------------------------------------
+def test_notebook_executes_cleanly():
+    import nbclient
+    import nbformat
+
+    nb = nbformat.read(HERE / "experiments.ipynb", as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                                     resources={"metadata": {"path": str(HERE)}})
+    client.execute()  # raises CellExecutionError on the first failing cell
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if o.get("output_type") == "error"]
+    assert not errors
+
+
+def test_committed_notebook_carries_its_outputs_and_is_small():
+    import nbformat
+
+    path = HERE / "experiments.ipynb"
+    nb = nbformat.read(path, as_version=4)
+    code_cells = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.get("execution_count") for c in code_cells), "run the notebook before committing it"
+    pngs = sum("image/png" in o.get("data", {}) for c in code_cells for o in c.get("outputs", []))
+    assert pngs >= 6  # delta landscape, Fig. 1-4 for 1D and 2D, Fig. 5, Fig. 6, goal statistics
+    assert path.stat().st_size < 5 * 2 ** 20
