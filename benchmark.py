@@ -181,6 +181,27 @@ def torch_throughput(cfg, repeats):
     return float(np.median(counts)) / seconds
 
 
+def scoring_share(cfg):
+    """Fraction of a Max HER run's wall time spent inside max_her_scores."""
+    spent = []
+    original = maxher.max_her_scores
+
+    def timed(*args):
+        start = time.perf_counter()
+        out = original(*args)
+        spent.append(time.perf_counter() - start)
+        return out
+
+    maxher.max_her_scores = timed
+    try:
+        start = time.perf_counter()
+        train(cfg)
+        total = time.perf_counter() - start
+    finally:
+        maxher.max_her_scores = original
+    return sum(spent) / total
+
+
 # ----------------------------------------------------------------------------
 def peak_memory_mb(fn):
     tracemalloc.start()
@@ -215,14 +236,12 @@ def main(argv=None):
 
     result["max_her_scoring"] = max_her_rows((25, 50, 100, 200), reps * 4)
 
-    share = {}
-    for strategy in ("future", "max"):
-        cfg = Config(dim=2, strategy=strategy, episodes=episodes, n_eval=0, snapshot_every=0, max_steps=100)
-        share[strategy] = median_time(lambda: train(cfg), reps) / episodes
-    result["seconds_per_episode_2d"] = share
-    result["max_vs_future_slowdown"] = share["max"] / share["future"] - 1
+    # Max HER against future on runs of the same length: time per environment step.
+    result["max_vs_future_slowdown"] = {f"{d}D": rows[f"{d}D future"] / rows[f"{d}D max"] - 1 for d in (1, 2)}
+    cfg = Config(dim=2, strategy="max", episodes=episodes, n_eval=0, snapshot_every=0)
+    result["max_her_scoring_share_2d"] = scoring_share(cfg)
 
-    sweep = [Config(dim=1, strategy="future", episodes=episodes, seed=s, n_eval=0) for s in range(4)]
+    sweep = [Config(dim=2, strategy="future", episodes=episodes, seed=s, n_eval=0) for s in range(4)]
     one = median_time(lambda: run_many(sweep, jobs=1), max(1, reps // 2))
     two = median_time(lambda: run_many(sweep, jobs=2), max(1, reps // 2))
     result["sweep_seconds"] = {"jobs=1": one, "jobs=2": two, "speedup": one / two}
@@ -253,11 +272,11 @@ def print_table(r):
     for row in r["max_her_scoring"]:
         print(f"  {row['T']:4d} {row['batched_ms']:11.2f} {row['double_loop_ms']:10.1f} "
               f"{row['speedup']:8.0f}x {row['batched_us_per_pair']:8.3f}" + ("" if row["agree"] else "  DISAGREE"))
-    s = r["seconds_per_episode_2d"]
-    print(f"\n2D training, seconds per episode: future {s['future']:.4f}, max {s['max']:.4f} "
-          f"(max is {100 * r['max_vs_future_slowdown']:+.1f}%)")
+    s = r["max_vs_future_slowdown"]
+    print("\nMax HER against future, time per step: " + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in s.items())
+          + f"; share of a 2D Max HER run spent scoring goals: {100 * r['max_her_scoring_share_2d']:.1f}%")
     w = r["sweep_seconds"]
-    print(f"seed sweep (4 runs): 1 worker {w['jobs=1']:.2f} s, 2 workers {w['jobs=2']:.2f} s, "
+    print(f"seed sweep (4 runs of 2D future): 1 worker {w['jobs=1']:.2f} s, 2 workers {w['jobs=2']:.2f} s, "
           f"speed-up {w['speedup']:.2f}x")
     print("peak memory (tracemalloc): " + ", ".join(f"{k} {v:.1f} MB" for k, v in r["peak_memory_mb"].items()))
 

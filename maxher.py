@@ -72,6 +72,7 @@ class Config:
     batch_size: int = _field(64, "minibatch size N of Alg. 1 (paper silent)")
     buffer_size: int = _field(200_000, "replay buffer capacity; no default run overwrites anything (paper silent)")
     k: int = _field(4, "relabelled goals per transition for future/episode/random (HER paper's 4)")
+    alpha: float = _field(1.0, "max-soft: P(goal) proportional to delta(goal)^alpha (0: episode; large: max)")
     eps_start: float = _field(1.0, "initial exploration factor epsilon (Sec. IV-B)")
     eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
     eps_min: float = _field(0.05, "floor of epsilon (Sec. IV-B)")
@@ -96,6 +97,7 @@ class Config:
             (self.batch_size >= 1, "batch_size must be positive"),
             (self.buffer_size >= self.batch_size, "buffer_size must be at least batch_size"),
             (self.k >= 1, "k must be positive"),
+            (self.alpha >= 0, "alpha must be non-negative"),
             (0 <= self.eps_min <= self.eps_start <= 1, "need 0 <= eps_min <= eps_start <= 1"),
             (0 < self.eps_decay <= 1, "eps_decay must lie in (0, 1]"),
             (self.eps_schedule in EPS_SCHEDULES, "eps_schedule must be 'step' or 'episode'"),
@@ -310,6 +312,7 @@ class RelabelContext:
     gamma: float = 0.98
     bounds: tuple = (-np.inf, np.inf)
     seen: np.ndarray = None  # (M, goal_dim) goals achieved so far in training (random)
+    alpha: float = 1.0  # max-soft's exponent
 
 
 def relabel_none(ep, ctx):
@@ -344,6 +347,17 @@ def relabel_random(ep, ctx):
     return t, ctx.seen[j]
 
 
+def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds):
+    """(Q(s_t, a_t, g) - y_t(g))^2 for transitions ``t`` of ``ep``, each with its own goal: (M,).
+
+    r^ and done^ are recomputed for each goal, and y uses the target networks (Eq. 5).
+    """
+    o, a, r_hat, o2, g, done_hat = relabelled_transitions(ep, t, goals, env)
+    y = bellman_target(agent, r_hat, o2, g, done_hat, gamma, bounds)
+    q, _ = q_value(agent.critic, o, a, g)
+    return (q - y) ** 2
+
+
 def max_her_scores(ep, agent, env, gamma, bounds):
     """Max HER (Alg. 1, bottom; Eq. 9-10).  Returns (g_new, delta for every candidate).
 
@@ -358,17 +372,9 @@ def max_her_scores(ep, agent, env, gamma, bounds):
     """
     T = ep.T
     cand = ep.ag[1:]  # (T, goal_dim) candidate goals
-    # Row i*T + t pairs candidate i with transition t.                        (T*T, .)
-    o = np.tile(ep.obs[:-1], (T, 1))
-    a = np.tile(ep.actions, (T, 1))
-    o2 = np.tile(ep.obs[1:], (T, 1))
-    ag2 = np.tile(ep.ag[1:], (T, 1))
-    g = np.repeat(cand, T, axis=0)
-    r_hat = env.compute_reward(ag2, g, {})  # (T*T,)
-    done_hat = env.compute_terminated(ag2, g, {}).astype(np.float64)
-    y = bellman_target(agent, r_hat, o2, g, done_hat, gamma, bounds)
-    q, _ = q_value(agent.critic, o, a, g)
-    delta = ((q - y) ** 2).reshape(T, T).sum(axis=1)  # Eq. (9)-(10): sum over t, (T,)
+    t = np.tile(np.arange(T), T)  # row i*T + t pairs candidate i with transition t   (T*T,)
+    g = np.repeat(cand, T, axis=0)  # (T*T, goal_dim)
+    delta = squared_bellman_errors(ep, t, g, agent, env, gamma, bounds).reshape(T, T).sum(axis=1)  # Eq. (9)-(10)
     return cand[np.argmax(delta)], delta
 
 
@@ -378,6 +384,51 @@ def relabel_max(ep, ctx):
     return np.arange(ep.T), np.repeat(g_new[None], ep.T, axis=0)
 
 
+# -- Beyond the paper: variants of Bellman-error goal selection (README, "Beyond the paper") --
+def relabel_max_soft(ep, ctx):
+    """Max-soft: k goals per transition, each ag[j] drawn with probability proportional to delta(ag[j])^alpha.
+
+    Prioritized Experience Replay's idea (sample by TD error to a power alpha)
+    applied to goals instead of transitions: alpha = 0 is `episode`, and as
+    alpha -> infinity every draw lands on Max HER's goal.  No importance weights:
+    the critic is conditioned on the goal, so which goals it is trained on
+    changes where it is accurate but not the Bellman target of any (s, a, g).
+    """
+    _, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds)
+    top = delta.max()
+    p = (delta / top) ** ctx.alpha if top > 0 else np.ones(ep.T)  # scaled by the max: no overflow
+    t = np.repeat(np.arange(ep.T), ctx.k)
+    j = ctx.rng.choice(ep.T, size=len(t), p=p / p.sum()) + 1
+    return t, ep.ag[j]
+
+
+def relabel_max_future(ep, ctx):
+    """Max-future: per transition, k future candidates as `future` draws them, keeping the one
+    with the largest squared Bellman error *for that transition*.
+
+    Scores (transition, goal) pairs rather than whole episodes, close to Hindsight
+    Goal Ranking (Luu & Yoo, 2019), which ranks relabelled goals by TD error.
+    Unweighted, for the reason given in relabel_max_soft.
+    """
+    t = np.repeat(np.arange(ep.T), ctx.k)
+    j = ctx.rng.integers(t + 1, ep.T + 1)  # as in relabel_future: never looks backwards
+    err = squared_bellman_errors(ep, t, ep.ag[j], ctx.agent, ctx.env, ctx.gamma, ctx.bounds)
+    best = j.reshape(ep.T, ctx.k)[np.arange(ep.T), err.reshape(ep.T, ctx.k).argmax(axis=1)]
+    return np.arange(ep.T), ep.ag[best]
+
+
+def relabel_future_max(ep, ctx):
+    """Future + max: future's k goals per transition, plus the episode once more with Max HER's goal.
+
+    Keeps future's coverage of reachable goals and adds the goal the critic is
+    most wrong about, a mixture in the spirit of curriculum-guided HER (Fang et
+    al., 2019), which trades goal proximity against diversity.
+    """
+    t1, g1 = relabel_future(ep, ctx)
+    t2, g2 = relabel_max(ep, ctx)
+    return np.concatenate([t1, t2]), np.concatenate([g1, g2])
+
+
 STRATEGIES = {
     "none": relabel_none,
     "final": relabel_final,
@@ -385,6 +436,9 @@ STRATEGIES = {
     "episode": relabel_episode,
     "random": relabel_random,
     "max": relabel_max,
+    "max-soft": relabel_max_soft,
+    "max-future": relabel_max_future,
+    "future+max": relabel_future_max,
 }
 
 
@@ -571,7 +625,7 @@ def train(cfg, env_factory=None, callback=None):
         # Hindsight: replay the episode with goals chosen by the strategy.
         ep = Episode(np.array(ep_obs), np.array(ep_ag), np.array(ep_act), g)
         archive.add(ep.ag[1:])
-        ctx = RelabelContext(relabel_rng, cfg.k, agent, env, cfg.gamma, bounds, archive.seen())
+        ctx = RelabelContext(relabel_rng, cfg.k, agent, env, cfg.gamma, bounds, archive.seen(), cfg.alpha)
         t, goals = relabel(ep, ctx)
         new = relabelled_transitions(ep, t, goals, env)
         if len(t):

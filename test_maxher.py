@@ -340,14 +340,15 @@ def hand_env():
     return PointGoalEnv(dim=1, dt=1.0, tolerance=0.25)
 
 
-def relabel(strategy, ep, rng=0, k=4, seen=None, agent=None, bounds=(-np.inf, np.inf), gamma=0.98):
-    ctx = RelabelContext(np.random.default_rng(rng), k, agent, hand_env(), gamma, bounds, seen)
+def relabel(strategy, ep, rng=0, k=4, seen=None, agent=None, bounds=(-np.inf, np.inf), gamma=0.98, alpha=1.0):
+    ctx = RelabelContext(np.random.default_rng(rng), k, agent, hand_env(), gamma, bounds, seen, alpha)
     t, goals = STRATEGIES[strategy](ep, ctx)
     return t, goals, relabelled_transitions(ep, t, goals, hand_env())
 
 
-def test_registry_lists_every_strategy_of_the_paper():
-    assert list(STRATEGIES) == ["none", "final", "future", "episode", "random", "max"]
+def test_registry_lists_every_strategy_of_the_paper_then_the_variants():
+    assert list(STRATEGIES) == ["none", "final", "future", "episode", "random", "max",
+                                "max-soft", "max-future", "future+max"]
 
 
 def test_none_adds_nothing():
@@ -438,6 +439,54 @@ def test_max_her_on_a_critic_with_a_known_landscape(c, expected_delta, expected_
     t, goals, (_, _, r, _, _, done) = relabel("max", ep, agent=agent, gamma=0.5)
     assert t.tolist() == [0, 1, 2] and goals[:, 0].tolist() == [expected_goal] * 3
     assert done.tolist() == ([1.0, 1.0, 0.0] if expected_goal == 1.0 else [0.0, 0.0, 1.0])
+
+
+def goal_frequencies(strategy, ep, agent, alpha, k=3000, seed=0):
+    t, goals, _ = relabel(strategy, ep, rng=seed, k=k, agent=agent, gamma=0.5, alpha=alpha)
+    values, counts = np.unique(goals[:, 0], return_counts=True)
+    return dict(zip(values.tolist(), (counts / len(t)).tolist())), t
+
+
+@pytest.mark.parametrize("alpha, expected", [
+    # delta = [20001, 20001, 10002] for candidates ag[1..3] = 1, 1, 3 (worked out above, Q = 0)
+    (0.0, {1.0: 2 / 3, 3.0: 1 / 3}),  # alpha = 0: uniform over the candidates, as `episode`
+    (1.0, {1.0: 40002 / 50004, 3.0: 10002 / 50004}),  # proportional to delta
+    (200.0, {1.0: 1.0}),  # alpha large: every draw is Max HER's goal
+])
+def test_max_soft_samples_goals_by_delta_to_the_alpha(alpha, expected):
+    ep = hand_episode((0.0, 1.0, 1.0, 3.0))
+    agent = constant_critic_agent(0.0)
+    freq, t = goal_frequencies("max-soft", ep, agent, alpha)
+    assert np.bincount(t).tolist() == [3000] * 3
+    assert set(freq) == set(expected)
+    for goal, p in expected.items():
+        assert freq[goal] == pytest.approx(p, abs=0.015)
+
+
+@pytest.mark.parametrize("c, expected_goals", [
+    # Q = Q' = 0, gamma 0.5: reaching the goal costs error 100^2, missing it 1, so each
+    # transition keeps the candidate it reaches itself, ag[t+1], whenever it was drawn.
+    (0.0, [1.0, 2.0, 3.0]),
+    # Q = Q' = 200: reaching costs 100^2, missing 101^2, so each keeps a *later* state that it
+    # misses; the last transition has only ag[3] to choose from.
+    (200.0, [3.0, 3.0, 3.0]),
+])
+def test_max_future_keeps_the_largest_error_among_future_candidates(c, expected_goals):
+    ep = hand_episode()  # 0, 1, 2, 3
+    t, goals, (_, _, r, _, _, done) = relabel("max-future", ep, rng=0, k=8, agent=constant_critic_agent(c),
+                                              gamma=0.5)
+    assert t.tolist() == [0, 1, 2]
+    assert goals[:, 0].tolist() == expected_goals
+    assert done.tolist() == [float(gi == ep.ag[ti + 1, 0]) for ti, gi in zip(t, goals[:, 0])]
+
+
+def test_future_plus_max_is_future_then_the_max_goal():
+    ep = hand_episode((0.0, 1.0, 1.0, 3.0))
+    agent = constant_critic_agent(0.0)
+    t, goals, _ = relabel("future+max", ep, rng=3, k=4, agent=agent, gamma=0.5)
+    t_future, goals_future, _ = relabel("future", ep, rng=3, k=4)
+    assert np.array_equal(t[:12], t_future) and np.array_equal(goals[:12], goals_future)
+    assert t[12:].tolist() == [0, 1, 2] and goals[12:, 0].tolist() == [1.0, 1.0, 1.0]
 
 
 def test_max_her_batched_scores_equal_a_plain_double_loop():
@@ -827,3 +876,55 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
     pngs = sum("image/png" in o.get("data", {}) for c in code_cells for o in c.get("outputs", []))
     assert pngs >= 6  # delta landscape, Fig. 1-4 for 1D and 2D, Fig. 5, Fig. 6, goal statistics
     assert path.stat().st_size < 5 * 2 ** 20
+
+
+# ----------------------------------------------------------------------------
+# sweep.py: the statistics, against values worked out by hand
+# ----------------------------------------------------------------------------
+import math  # noqa: E402
+
+import sweep  # noqa: E402
+
+
+def test_mann_whitney_without_ties_by_hand():
+    # x all below y: U_x = 0, mean n1 n2 / 2 = 4.5, variance n1 n2 (n + 1) / 12 = 5.25,
+    # z = (4.5 - 0.5) / sqrt(5.25), two-sided p = erfc(z / sqrt 2) = 0.0808556
+    u, p = sweep.mann_whitney_u([1, 2, 3], [4, 5, 6])
+    assert u == 0.0
+    assert p == pytest.approx(math.erfc(4 / math.sqrt(5.25) / math.sqrt(2)), rel=1e-12)
+    assert p == pytest.approx(0.0808556, abs=1e-7)
+    assert sweep.mann_whitney_u([4, 5, 6], [1, 2, 3])[0] == 9.0
+
+
+def test_mann_whitney_with_ties_by_hand():
+    # pooled 1,1,1 -> rank 2; 2,2,2 -> 5; 3,3 -> 7.5; 5 -> 9.  R_x = 2+2+5+9 = 18, U_x = 18 - 10 = 8.
+    # tie term sum(t^3 - t) = 24 + 24 + 6 = 54; var = 20/12 * (10 - 54/72) = 15.41667
+    u, p = sweep.mann_whitney_u([1, 1, 2, 5], [1, 2, 2, 3, 3])
+    assert u == 8.0
+    assert p == pytest.approx(math.erfc((2 - 0.5) / math.sqrt(20 / 12 * 9.25) / math.sqrt(2)), rel=1e-12)
+    assert sweep.mann_whitney_u([3, 3], [3, 3, 3]) == (3.0, 1.0)  # all tied: no evidence
+    assert sweep.average_ranks([3, 1, 3, 2]).tolist() == [3.5, 1.0, 3.5, 2.0]
+
+
+def test_bootstrap_intervals():
+    rng = np.random.default_rng(0)
+    assert sweep.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
+    x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
+    lo, hi = sweep.bootstrap_ci(x, np.mean, rng)
+    half = 1.96 * x.std() / math.sqrt(len(x))  # the normal-theory interval it should approach
+    assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
+    lo, hi = sweep.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
+    assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)
+
+
+def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
+    out = tmp_path / "s"
+    sweep.main(["--seeds", "2", "--tasks", "1D", "--strategies", "future", "max", "--episodes", "3",
+                "--jobs", "1", "--out", str(out)])
+    saved = json.loads((tmp_path / "s.json").read_text())
+    assert [r["strategy"] for r in saved["runs"]["1D"]] == ["future", "future", "max", "max"]
+    assert set(saved["table"]["1D"]) == {"future", "max"} and "p_vs_future" in saved["table"]["1D"]["max"]
+    text = (tmp_path / "s.md").read_text()
+    assert "| max |" in text and "Mann-Whitney" in text
+    sweep.main(["--from", str(tmp_path / "s.json")])
+    assert (tmp_path / "s.md").read_text() == text  # the same tables from the saved numbers

@@ -1,0 +1,188 @@
+"""Beyond the paper: do Bellman-error goal variants beat `future`?  Measured over many seeds.
+
+    python sweep.py --seeds 20                    # train, then write results/sweep.json and results/sweep.md
+    python sweep.py --from results/sweep.json     # recompute the tables from saved per-run numbers
+
+Tasks: the paper's 1D and 2D tasks, and "2D-hard": the 2D task with the goal
+tolerance cut from 0.05 to 0.02 (``--hard-tolerance``), so that the robot must
+slow down to land on the goal (a step can move 0.1) and reached states are rarer.
+
+Per task and strategy, over the seeds:
+  * episodes to 90% evaluation success: median with a bootstrap 95% CI (a run
+    that never gets there counts as episodes + 1, worse than any that did);
+  * final success (mean evaluation success over the last 10 episodes) and the
+    area under the evaluation-success curve (its mean over all episodes), each
+    with a bootstrap 95% CI of the mean;
+  * against `future`: a two-sided Mann-Whitney U test on episodes-to-90%, and a
+    bootstrap 95% CI of the difference in AUC.
+Everything is NumPy; nothing here is used by training.
+"""
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+
+if __name__ == "__main__":
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as in maxher.py: tiny matrices, one process per core
+
+import numpy as np
+
+from maxher import Config, run_many
+from nets import atomic_write
+
+VARIANTS = ("future", "max", "max-soft", "max-future", "future+max")
+
+
+# ----------------------------------------------------------------------------
+# Statistics
+# ----------------------------------------------------------------------------
+def bootstrap_ci(x, stat, rng, n_boot=10_000, level=0.95):
+    """Percentile bootstrap confidence interval of stat(x): (low, high)."""
+    x = np.asarray(x, dtype=np.float64)
+    samples = x[rng.integers(0, len(x), size=(n_boot, len(x)))]  # (n_boot, n)
+    values = stat(samples, axis=1)
+    tail = 100 * (1 - level) / 2
+    return tuple(float(v) for v in np.percentile(values, [tail, 100 - tail]))
+
+
+def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95):
+    """Percentile bootstrap CI of stat(x) - stat(y), resampling each group on its own."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    bx = stat(x[rng.integers(0, len(x), size=(n_boot, len(x)))], axis=1)
+    by = stat(y[rng.integers(0, len(y), size=(n_boot, len(y)))], axis=1)
+    tail = 100 * (1 - level) / 2
+    return tuple(float(v) for v in np.percentile(bx - by, [tail, 100 - tail]))
+
+
+def average_ranks(x):
+    """Ranks 1..n of x, ties sharing the mean of their ranks."""
+    x = np.asarray(x, dtype=np.float64)
+    order = np.argsort(x, kind="stable")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    sums = np.bincount(inverse, weights=ranks)
+    return sums[inverse] / counts[inverse]
+
+
+def mann_whitney_u(x, y):
+    """Two-sided Mann-Whitney U test of x against y (normal approximation, tie and
+    continuity corrections).  Returns (U of x, p-value); U > n_x n_y / 2 means x tends larger."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    n1, n2 = len(x), len(y)
+    n = n1 + n2
+    both = np.concatenate([x, y])
+    ranks = average_ranks(both)
+    u1 = ranks[:n1].sum() - n1 * (n1 + 1) / 2
+    mu = n1 * n2 / 2
+    _, counts = np.unique(both, return_counts=True)
+    var = n1 * n2 / 12 * ((n + 1) - np.sum(counts ** 3 - counts) / (n * (n - 1)))
+    if var == 0:
+        return float(u1), 1.0
+    z = (abs(u1 - mu) - 0.5) / math.sqrt(var)
+    return float(u1), float(min(1.0, math.erfc(max(z, 0.0) / math.sqrt(2))))
+
+
+# ----------------------------------------------------------------------------
+# Sweep
+# ----------------------------------------------------------------------------
+def task_configs(args):
+    """{task name: base Config}."""
+    return {"1D": Config(dim=1), "2D": Config(dim=2), "2D-hard": Config(dim=2, tolerance=args.hard_tolerance)}
+
+
+def run_numbers(hist):
+    """The per-run numbers the tables are built from."""
+    episodes = len(hist["episode"])
+    e90 = hist["episodes_to_90_eval"]
+    return {"strategy": hist["config"]["strategy"], "seed": hist["config"]["seed"], "episodes": episodes,
+            "episodes_to_90": e90 if e90 is not None else episodes + 1, "reached_90": e90 is not None,
+            "final_success": float(np.mean(hist["eval_success"][-10:])),
+            "auc": float(np.mean(hist["eval_success"])), "diverged": hist["diverged"]}
+
+
+def analyse(runs, rng):
+    """Per task and strategy: medians, means and CIs, and the comparison with future."""
+    table = {}
+    for task, task_runs in runs.items():
+        by = {}
+        for r in task_runs:
+            by.setdefault(r["strategy"], []).append(r)
+        base = by["future"]
+        rows = {}
+        for strategy, rs in by.items():
+            e90 = [r["episodes_to_90"] for r in rs]
+            fin = [r["final_success"] for r in rs]
+            auc = [r["auc"] for r in rs]
+            row = {"seeds": len(rs), "never": sum(not r["reached_90"] for r in rs),
+                   "median_e90": float(np.median(e90)), "median_e90_ci": bootstrap_ci(e90, np.median, rng),
+                   "final": float(np.mean(fin)), "final_ci": bootstrap_ci(fin, np.mean, rng),
+                   "auc": float(np.mean(auc)), "auc_ci": bootstrap_ci(auc, np.mean, rng)}
+            if strategy != "future":
+                u, p = mann_whitney_u(e90, [r["episodes_to_90"] for r in base])
+                row.update(u_vs_future=u, p_vs_future=p,
+                           auc_diff_ci=bootstrap_diff_ci(auc, [r["auc"] for r in base], np.mean, rng))
+            rows[strategy] = row
+        table[task] = rows
+    return table
+
+
+def markdown(table, seeds):
+    lines = []
+    for task, rows in table.items():
+        lines += [f"**{task}** ({seeds} seeds per strategy)", "",
+                  "| strategy | episodes to 90% eval success, median [95% CI] | never | final success [95% CI] "
+                  "| AUC [95% CI] | vs future: Mann-Whitney p (episodes to 90%) | vs future: AUC difference [95% CI] |",
+                  "|---|---|---|---|---|---|---|"]
+        for strategy, r in rows.items():
+            lo, hi = r["median_e90_ci"]
+            cmp = ("–", "–") if strategy == "future" else (
+                f"{r['p_vs_future']:.3f}", f"{r['auc'] - rows['future']['auc']:+.3f} "
+                f"[{r['auc_diff_ci'][0]:+.3f}, {r['auc_diff_ci'][1]:+.3f}]")
+            lines.append(f"| {strategy} | {r['median_e90']:g} [{lo:g}, {hi:g}] | {r['never']}/{r['seeds']} | "
+                         f"{r['final']:.2f} [{r['final_ci'][0]:.2f}, {r['final_ci'][1]:.2f}] | "
+                         f"{r['auc']:.3f} [{r['auc_ci'][0]:.3f}, {r['auc_ci'][1]:.3f}] | {cmp[0]} | {cmp[1]} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Bellman-error goal variants against future, over many seeds.")
+    p.add_argument("--seeds", type=int, default=20, help="seeds per strategy and task (from 1000 up)")
+    p.add_argument("--strategies", nargs="+", default=list(VARIANTS), help="must include future")
+    p.add_argument("--tasks", nargs="+", default=["1D", "2D", "2D-hard"], choices=["1D", "2D", "2D-hard"])
+    p.add_argument("--hard-tolerance", type=float, default=0.02, help="goal tolerance of 2D-hard")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: Config's, per dim)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", default="results/sweep", help="writes OUT.json and OUT.md")
+    p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables, train nothing")
+    args = p.parse_args(argv)
+    if "future" not in args.strategies:
+        p.error("--strategies must include future, the baseline")
+    if args.source:
+        with open(args.source) as f:
+            saved = json.load(f)
+        runs, seeds, args.hard_tolerance = saved["runs"], saved["seeds"], saved["hard_tolerance"]
+    else:
+        runs, seeds = {}, args.seeds
+        for task, base in task_configs(args).items():
+            if task not in args.tasks:
+                continue
+            configs = [dataclasses.replace(base, strategy=s, seed=1000 + k, episodes=args.episodes)
+                       for s in args.strategies for k in range(seeds)]
+            runs[task] = [run_numbers(h) for h in run_many(configs, args.jobs)]
+            print(f"{task}: {len(configs)} runs done", flush=True)
+    table = analyse(runs, np.random.default_rng(0))
+    text = markdown(table, seeds)
+    out = os.path.splitext(args.source)[0] if args.source else args.out
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    atomic_write(out + ".json", lambda f: f.write(json.dumps(
+        {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table}, indent=1).encode()))
+    atomic_write(out + ".md", lambda f: f.write(text.encode()))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
