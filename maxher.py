@@ -9,7 +9,8 @@ Replay", in reading order:
     compute_loss_q .... Bellman target and critic loss            Eq. (4), (5)
     compute_loss_pi ... deterministic policy gradient             Eq. (6)
     update ............ one optimisation step + soft update       Eq. (7)
-    STRATEGIES ........ none, final, future, episode, random, max
+    STRATEGIES ........ none, final, future, episode, random, max;
+                        beyond the paper: max-soft, max-future, future+max
     max_her_scores .... Max HER's delta(g^) for every candidate   Eq. (9)-(10)
     train ............. the episode loop of Algorithm 1
     main .............. the command line:  python maxher.py --dim 1 --strategy max
@@ -601,8 +602,11 @@ def train(cfg, env_factory=None, callback=None):
                 a = agent.act(o, g)
             obs, r, terminated, truncated, info = env.step(a)
             o2 = obs["observation"]
+            # Alg. 1: store (s_t, a_t, r_t, s_{t+1}, g) in R, and (s_t, a_t, s_{t+1}) in E.
             buffer.add(o[None], a[None], np.array([r]), o2[None], g[None], np.array([float(terminated)]))
-            ep_obs.append(o2), ep_ag.append(obs["achieved_goal"]), ep_act.append(a)
+            ep_obs.append(o2)
+            ep_ag.append(obs["achieved_goal"])
+            ep_act.append(a)
             ret += r
             success |= bool(info.get("is_success", terminated))
             if buffer.n >= cfg.batch_size:  # one optimisation step per env step (Alg. 1)
@@ -619,10 +623,11 @@ def train(cfg, env_factory=None, callback=None):
             done = terminated or truncated
         if hist["diverged"]:
             break
-        if cfg.eps_schedule == "episode":
+        if cfg.eps_schedule == "episode":  # Alg. 1: "Decay exploration factor" (README, erratum 4)
             eps = max(cfg.eps_min, eps * cfg.eps_decay)
 
-        # Hindsight: replay the episode with goals chosen by the strategy.
+        # Alg. 1, after the episode: the strategy picks new goals; r^ and done^ are recomputed
+        # for them and the relabelled transitions are stored in R.
         ep = Episode(np.array(ep_obs), np.array(ep_ag), np.array(ep_act), g)
         archive.add(ep.ag[1:])
         ctx = RelabelContext(relabel_rng, cfg.k, agent, env, cfg.gamma, bounds, archive.seen(), cfg.alpha)

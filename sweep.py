@@ -67,6 +67,14 @@ def average_ranks(x):
     return sums[inverse] / counts[inverse]
 
 
+def spearman(x, y):
+    """Spearman's rank correlation: the Pearson correlation of the average ranks."""
+    rx, ry = average_ranks(x), average_ranks(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denom = math.sqrt(float(rx @ rx) * float(ry @ ry))
+    return float(rx @ ry) / denom if denom > 0 else float("nan")
+
+
 def mann_whitney_u(x, y):
     """Two-sided Mann-Whitney U test of x against y (normal approximation, tie and
     continuity corrections).  Returns (U of x, p-value); U > n_x n_y / 2 means x tends larger."""
@@ -139,7 +147,7 @@ def markdown(table, seeds):
         for strategy, r in rows.items():
             lo, hi = r["median_e90_ci"]
             cmp = ("–", "–") if strategy == "future" else (
-                f"{r['p_vs_future']:.3f}", f"{r['auc'] - rows['future']['auc']:+.3f} "
+                f"{r['p_vs_future']:.2g}", f"{r['auc'] - rows['future']['auc']:+.3f} "
                 f"[{r['auc_diff_ci'][0]:+.3f}, {r['auc_diff_ci'][1]:+.3f}]")
             lines.append(f"| {strategy} | {r['median_e90']:g} [{lo:g}, {hi:g}] | {r['never']}/{r['seeds']} | "
                          f"{r['final']:.2f} [{r['final_ci'][0]:.2f}, {r['final_ci'][1]:.2f}] | "

@@ -928,3 +928,11 @@ def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
     assert "| max |" in text and "Mann-Whitney" in text
     sweep.main(["--from", str(tmp_path / "s.json")])
     assert (tmp_path / "s.md").read_text() == text  # the same tables from the saved numbers
+
+
+def test_spearman_by_hand():
+    assert sweep.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert sweep.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks (1, 2, 3) against (1, 3, 2): 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 24 = 0.5
+    assert sweep.spearman([1, 2, 3], [5, 9, 7]) == pytest.approx(0.5)
+    assert np.isnan(sweep.spearman([1, 1, 1], [1, 2, 3]))
