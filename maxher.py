@@ -886,7 +886,8 @@ def new_run_folder(out, name):
 
 def summary_table(groups):
     """Per strategy: median and range of episodes to 90% (both protocols), final success."""
-    lines = [f"{'strategy':9s} {'runs':>4s}  {'to 90% (eval) median [min-max]':>31s}  "
+    width = max(len("strategy"), *map(len, groups))
+    lines = [f"{'strategy':{width}s} {'runs':>4s}  {'to 90% (eval) median [min-max]':>31s}  "
              f"{'to 90% (last 10 train)':>23s}  {'final eval':>10s}  {'final train':>11s}"]
     for strategy, hists in groups.items():
         cells = []
@@ -898,7 +899,7 @@ def summary_table(groups):
         done = [h for h in hists if len(h["episode"])]
         fe = np.mean([np.mean(h["eval_success"][-10:]) for h in done]) if done else np.nan
         ft = np.mean([np.mean(h["train_success"][-10:]) for h in done]) if done else np.nan
-        lines.append(f"{strategy:9s} {len(hists):4d}  {cells[0]:>31s}  {cells[1]:>23s}  {fe:10.2f}  {ft:11.2f}")
+        lines.append(f"{strategy:{width}s} {len(hists):4d}  {cells[0]:>31s}  {cells[1]:>23s}  {fe:10.2f}  {ft:11.2f}")
     return "\n".join(lines)
 
 
