@@ -35,6 +35,7 @@ class Params(dict):
     """Ordered ``name -> array`` where every array is a view into ``self.flat``.
 
     Writing ``params["W1"][0, 0] = 3.0`` changes ``params.flat`` and vice versa.
+    Entries come in (weight, bias) pairs, one per layer; ``layers`` lists the pairs.
     """
 
     def __init__(self, shapes):
@@ -98,24 +99,13 @@ class MLP:
             bound = 1.0 / np.sqrt(m)
             for name in (f"W{i}", f"b{i}"):
                 self.params[name] = rng.uniform(-bound, bound, self.params[name].shape)
-        self._bind()
-
-    def _bind(self):
-        self.layers = self.params.layers  # [(W1, b1), ...]: the views params["W1"], ..., looked up once
-
-    def __getstate__(self):  # pickling: rebuild the layer views from params on load
-        return {k: v for k, v in self.__dict__.items() if k != "layers"}
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._bind()
 
     def forward(self, x):
         """x: (B, n_in) -> y: (B, n_out), cache for backward."""
         h = x
         cache = [x]  # the input of every layer, then the output
         last = self.n_layers - 1
-        for i, (W, b) in enumerate(self.layers):
+        for i, (W, b) in enumerate(self.params.layers):
             z = h @ W  # (B, n_i)
             z += b
             if i < last:
@@ -137,7 +127,7 @@ class MLP:
         dz = dy * (1.0 - cache[-1] ** 2) if self.out_activation == "tanh" else dy  # backprop through tanh
         for i in range(self.n_layers, 0, -1):
             h_in = cache[i - 1]
-            W = self.layers[i - 1][0]
+            W = self.params.layers[i - 1][0]
             if param_grads:
                 gW, gb = grads.layers[i - 1]
                 np.dot(h_in.T, dz, out=gW)  # dL/dW = h_in^T dz
@@ -154,7 +144,6 @@ class MLP:
         other.out_activation = self.out_activation
         other.n_layers = self.n_layers
         other.params = self.params.copy()
-        other._bind()
         return other
 
     def save(self, path):

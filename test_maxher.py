@@ -184,6 +184,19 @@ def test_copy_is_independent():
     assert a.params["W1"][0, 0] != b.params["W1"][0, 0]
 
 
+def test_pickled_network_keeps_its_parameters_as_views():
+    """Worker processes receive networks by pickle: the entries must still be views of .flat."""
+    import pickle
+
+    a = MLP([2, 3, 1], out_activation="tanh", rng=np.random.default_rng(0))
+    b = pickle.loads(pickle.dumps(a))
+    x = np.array([[0.5, -1.0]])
+    assert np.array_equal(a.forward(x)[0], b.forward(x)[0])
+    b.params.flat[:] = 0.0  # through the flat vector ...
+    assert np.all(b.params["W1"] == 0.0) and np.all(b.forward(x)[0] == 0.0)  # ... every layer sees it
+    assert np.any(a.params["W1"] != 0.0)
+
+
 def test_save_load_roundtrip_and_shape_mismatch(tmp_path):
     a = MLP([2, 3, 1], rng=np.random.default_rng(0))
     a.save(tmp_path / "a.npz")
