@@ -949,3 +949,12 @@ def test_spearman_by_hand():
     # ranks (1, 2, 3) against (1, 3, 2): 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 24 = 0.5
     assert sweep.spearman([1, 2, 3], [5, 9, 7]) == pytest.approx(0.5)
     assert np.isnan(sweep.spearman([1, 1, 1], [1, 2, 3]))
+
+
+def test_ci_runs_the_readme_test_command():
+    readme = (HERE / "README.md").read_text()
+    ci = (HERE / ".ci" / "run").read_text()
+    command = "python -m pytest -q"
+    assert f"pip install -r requirements.txt && {command}" in readme.split("## ")[0]  # the first screen
+    assert ci.strip().splitlines()[-1] == command
+    assert "pip install" in ci and "-r requirements.txt" in ci
