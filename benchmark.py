@@ -241,7 +241,7 @@ def main(argv=None):
     cfg = Config(dim=2, strategy="max", episodes=episodes, n_eval=0, snapshot_every=0)
     result["max_her_scoring_share_2d"] = scoring_share(cfg)
 
-    sweep = [Config(dim=2, strategy="future", episodes=episodes, seed=s, n_eval=0) for s in range(4)]
+    sweep = [Config(dim=2, strategy="future", episodes=episodes, seed=s, n_eval=0) for s in range(8)]
     one = median_time(lambda: run_many(sweep, jobs=1), max(1, reps // 2))
     two = median_time(lambda: run_many(sweep, jobs=2), max(1, reps // 2))
     result["sweep_seconds"] = {"jobs=1": one, "jobs=2": two, "speedup": one / two}
@@ -276,7 +276,7 @@ def print_table(r):
     print("\nMax HER against future, time per step: " + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in s.items())
           + f"; share of a 2D Max HER run spent scoring goals: {100 * r['max_her_scoring_share_2d']:.1f}%")
     w = r["sweep_seconds"]
-    print(f"seed sweep (4 runs of 2D future): 1 worker {w['jobs=1']:.2f} s, 2 workers {w['jobs=2']:.2f} s, "
+    print(f"seed sweep (8 runs of 2D future): 1 worker {w['jobs=1']:.2f} s, 2 workers {w['jobs=2']:.2f} s, "
           f"speed-up {w['speedup']:.2f}x")
     print("peak memory (tracemalloc): " + ", ".join(f"{k} {v:.1f} MB" for k, v in r["peak_memory_mb"].items()))
 
