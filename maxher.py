@@ -543,20 +543,22 @@ def trailing_mean(x, window=10):
 
 METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
            "actor_loss", "eval_success", "eval_return", "relabel_success", "relabel_time",
-           "relabel_distance", "wall_time")
+           "relabel_distance", "relabel_spread", "wall_time")
 
 
 def relabel_stats(ep, t, goals, done):
     """What the relabelling added: (fraction of successful transitions, mean time of the
     goal in the episode as j / T for goal = ag[j] (NaN if from elsewhere), mean
-    distance of the goal to the episode's true goal).  NaNs when nothing was added."""
+    distance of the goal to the episode's true goal, spread of the goals = RMS distance
+    from their mean).  NaNs when nothing was added."""
     if len(t) == 0:
-        return np.nan, np.nan, np.nan
+        return np.nan, np.nan, np.nan, np.nan
     match = np.all(goals[:, None, :] == ep.ag[None, 1:, :], axis=2)  # (M, T): goal == ag[j]
     j = np.where(match.any(axis=1), match.argmax(axis=1) + 1.0, np.nan)
     when = float(np.nanmean(j)) / ep.T if np.isfinite(j).any() else np.nan
     distance = np.sqrt(np.sum((goals - ep.goal) ** 2, axis=1))
-    return float(np.mean(done)), when, float(np.mean(distance))
+    spread = np.sqrt(np.mean(np.sum((goals - goals.mean(axis=0)) ** 2, axis=1)))
+    return float(np.mean(done)), when, float(np.mean(distance)), float(spread)
 
 
 def train(cfg, env_factory=None, callback=None):

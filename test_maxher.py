@@ -773,10 +773,12 @@ def test_relabel_stats_by_hand():
     t = np.array([0, 1, 2])
     goals = np.array([[3.0], [2.0], [7.0]])  # ag[3], ag[2], and one from elsewhere
     done = np.array([0.0, 1.0, 0.0])
-    success, when, distance = relabel_stats(ep, t, goals, done)
+    success, when, distance, spread = relabel_stats(ep, t, goals, done)
     assert success == pytest.approx(1 / 3)
     assert when == pytest.approx((3 / 3 + 2 / 3) / 2)  # the goal from elsewhere is left out
     assert distance == pytest.approx((7 + 8 + 3) / 3)
+    assert spread == pytest.approx(np.sqrt(((3 - 4) ** 2 + (2 - 4) ** 2 + (7 - 4) ** 2) / 3))  # mean goal 4
+    assert relabel_stats(ep, t, np.full((3, 1), 3.0), done)[3] == 0.0  # one goal for the whole episode
     assert np.all(np.isnan(relabel_stats(ep, t[:0], goals[:0], done[:0])))
 
 
