@@ -104,7 +104,7 @@ class PointGoalEnv:
         obs = self._obs()
         terminated = bool(self.compute_terminated(obs["achieved_goal"], self._goal, {}))
         info = {"is_success": terminated}
-        reward = self.goal_reward if terminated else self.step_reward
+        reward = float(self.compute_reward(obs["achieved_goal"], self._goal, info))  # one definition
         truncated = (self._t >= self.max_steps) and not terminated
         self._done = terminated or truncated
         return obs, reward, terminated, truncated, info

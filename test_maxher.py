@@ -818,8 +818,9 @@ def check_dense_reward_env(env):
     assert r.shape == (3,), "compute_reward must be vectorised: (B, dim) -> (B,)"
     assert np.allclose(r, -np.linalg.norm(ag, axis=1)), "reward must be minus the distance"
     env.reset(seed=0)
-    _, reward, *_ = env.step(np.zeros(env.dim))
-    assert np.isfinite(reward)
+    obs, reward, *_ = env.step(np.zeros(env.dim))
+    assert reward == pytest.approx(-np.linalg.norm(obs["achieved_goal"] - obs["desired_goal"])), \
+        "step must pay the reward compute_reward defines"
 
 
 def test_check_dense_reward_env():
@@ -960,3 +961,15 @@ def test_ci_runs_the_readme_test_command():
     assert f"pip install -r requirements.txt && {command}" in readme.split("## ")[0]  # the first screen
     assert ci.strip().splitlines()[-1] == command
     assert "pip install" in ci and "-r requirements.txt" in ci
+
+
+def test_step_pays_the_reward_that_compute_reward_defines():
+    """One definition of the reward: a subclass overriding compute_reward changes step's reward too."""
+    class Dense(PointGoalEnv):
+        def compute_reward(self, achieved_goal, desired_goal, info):
+            return -np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
+
+    env = Dense(dim=1, dt=1.0)
+    put(env, [0.0], [3.0])
+    _, r, *_ = env.step(np.array([1.0]))
+    assert r == -2.0
