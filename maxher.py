@@ -20,6 +20,7 @@ README's "Errata" and "Choices the paper leaves open".
 """
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import io
@@ -685,20 +686,18 @@ def run_many(configs, jobs=1, on_done=None):
     Each run seeds its own generators from its config, so the result does not
     depend on ``jobs`` or on the order in which workers finish.
     """
-    if jobs <= 1 or len(configs) == 1:
+    parallel = jobs > 1 and len(configs) > 1
+    with ProcessPoolExecutor(max_workers=jobs) if parallel else contextlib.nullcontext() as pool:
+        if parallel:
+            futures = [pool.submit(train, cfg) for cfg in configs]
+            results = (fut.result() for fut in futures)
+        else:
+            results = map(train, configs)
         out = []
-        for cfg in configs:
-            out.append(train(cfg))
+        for hist in results:
+            out.append(hist)
             if on_done:
-                on_done(len(out), out[-1])
-        return out
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(train, cfg) for cfg in configs]
-        out = []
-        for fut in futures:
-            out.append(fut.result())
-            if on_done:
-                on_done(len(out), out[-1])
+                on_done(len(out), hist)
         return out
 
 
@@ -849,7 +848,7 @@ def build_parser():
         "1D and 2D point-robot tasks.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Config):
         flag = "--" + f.name.replace("_", "-")
-        kind = {"dim": int, "episodes": _positive_int, "hidden": _positive_int}.get(f.name, type(f.default))
+        kind = {"episodes": _positive_int, "hidden": _positive_int}.get(f.name, type(f.default))
         if f.name == "eps_schedule":
             p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
         elif f.name == "strategy":

@@ -123,7 +123,9 @@ class MLP:
         update only needs the critic's input gradient.  ``out``: a Params (from
         ``params.zeros_like()``) to write the gradients into instead of a new one.
         """
-        grads = (out if out is not None else self.params.zeros_like()) if param_grads else None
+        grads = None
+        if param_grads:
+            grads = out if out is not None else self.params.zeros_like()
         dz = dy * (1.0 - cache[-1] ** 2) if self.out_activation == "tanh" else dy  # backprop through tanh
         for i in range(self.n_layers, 0, -1):
             h_in = cache[i - 1]
