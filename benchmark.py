@@ -37,7 +37,7 @@ import numpy as np
 
 import maxher
 from maxher import Agent, Config, Episode, max_her_scores, policy, q_value, run_many, train
-from nets import atomic_write
+from nets import atomic_write_text
 
 
 def median_time(fn, repeats, warmup=1):
@@ -254,7 +254,7 @@ def main(argv=None):
             maxher.make_env(Config(dim=2)), 0.98, (-50.0, 100.0))),
     }
     print_table(result)
-    atomic_write(args.out, lambda f: f.write((json.dumps(result, indent=2) + "\n").encode()))
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(f"\nwritten: {args.out}")
 
 

@@ -42,7 +42,7 @@ if __name__ == "__main__":
 import numpy as np
 
 from envs import PointGoalEnv
-from nets import MLP, Adam, atomic_write, soft_update
+from nets import MLP, Adam, atomic_write, atomic_write_text, soft_update
 
 
 # ----------------------------------------------------------------------------
@@ -716,22 +716,21 @@ def summarize(hist):
     }
 
 
-def _json_bytes(obj):
-    return (json.dumps(obj, indent=2) + "\n").encode()
+def _json_text(obj):
+    return json.dumps(obj, indent=2) + "\n"
 
 
 def save_run(hist, folder):
     """Write one run's config, metrics, snapshots, networks and summary into ``folder``."""
     os.makedirs(folder, exist_ok=True)
-    put = lambda name, data: atomic_write(os.path.join(folder, name), lambda f: f.write(data))
-    put("config.json", _json_bytes(hist["config"]))
+    atomic_write_text(os.path.join(folder, "config.json"), _json_text(hist["config"]))
     columns = ["episode", *METRICS, "train_success_last10", "train_return_last10"]
     text = io.StringIO()
     writer = csv.writer(text, lineterminator="\n")
     writer.writerow(columns)
     for row in zip(*(hist[c] for c in columns)):
         writer.writerow([f"{v:.10g}" for v in row])
-    put("metrics.csv", text.getvalue().encode())
+    atomic_write_text(os.path.join(folder, "metrics.csv"), text.getvalue())
     snaps = hist["q_snapshots"]
     arrays = {c: hist[c] for c in columns}
     arrays.update(q_episode=snaps["episode"], q_grid=snaps["q"])
@@ -740,7 +739,7 @@ def save_run(hist, folder):
     atomic_write(os.path.join(folder, "history.npz"), lambda f: np.savez(f, **arrays))
     hist["agent"].actor.save(os.path.join(folder, "actor.npz"))
     hist["agent"].critic.save(os.path.join(folder, "critic.npz"))
-    put("summary.json", _json_bytes(summarize(hist)))
+    atomic_write_text(os.path.join(folder, "summary.json"), _json_text(summarize(hist)))
 
 
 def load_history(folder):
@@ -987,9 +986,8 @@ def main(argv=None):
         print(file=sys.stderr)
     groups = by_strategy(histories)
     table = summary_table(groups)
-    atomic_write(os.path.join(folder, "summary.txt"), lambda f: f.write((table + "\n").encode()))
-    atomic_write(os.path.join(folder, "summary.json"),
-                 lambda f: f.write(_json_bytes([summarize(h) for h in histories])))
+    atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
+    atomic_write_text(os.path.join(folder, "summary.json"), _json_text([summarize(h) for h in histories]))
     if not args.no_plot:
         save_figure(plot_curves(groups, f"{args.dim}D task"), os.path.join(folder, "curves.png"))
     print(table)

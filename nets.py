@@ -227,3 +227,8 @@ def atomic_write(path, write):
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def atomic_write_text(path, text):
+    """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`atomic_write`."""
+    atomic_write(path, lambda f: f.write(text.encode()))
