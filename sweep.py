@@ -30,7 +30,7 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import Config, run_many
-from nets import atomic_write
+from nets import atomic_write_text
 
 VARIANTS = ("future", "max", "max-soft", "max-future", "future+max")
 
@@ -38,22 +38,26 @@ VARIANTS = ("future", "max", "max-soft", "max-future", "future+max")
 # ----------------------------------------------------------------------------
 # Statistics
 # ----------------------------------------------------------------------------
-def bootstrap_ci(x, stat, rng, n_boot=10_000, level=0.95):
-    """Percentile bootstrap confidence interval of stat(x): (low, high)."""
+def _bootstrap(x, stat, rng, n_boot):
+    """stat of n_boot resamples (with replacement) of x: (n_boot,)."""
     x = np.asarray(x, dtype=np.float64)
-    samples = x[rng.integers(0, len(x), size=(n_boot, len(x)))]  # (n_boot, n)
-    values = stat(samples, axis=1)
+    return stat(x[rng.integers(0, len(x), size=(n_boot, len(x)))], axis=1)
+
+
+def _percentiles(values, level):
     tail = 100 * (1 - level) / 2
     return tuple(float(v) for v in np.percentile(values, [tail, 100 - tail]))
 
 
+def bootstrap_ci(x, stat, rng, n_boot=10_000, level=0.95):
+    """Percentile bootstrap confidence interval of stat(x): (low, high)."""
+    return _percentiles(_bootstrap(x, stat, rng, n_boot), level)
+
+
 def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95):
     """Percentile bootstrap CI of stat(x) - stat(y), resampling each group on its own."""
-    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    bx = stat(x[rng.integers(0, len(x), size=(n_boot, len(x)))], axis=1)
-    by = stat(y[rng.integers(0, len(y), size=(n_boot, len(y)))], axis=1)
-    tail = 100 * (1 - level) / 2
-    return tuple(float(v) for v in np.percentile(bx - by, [tail, 100 - tail]))
+    bx = _bootstrap(x, stat, rng, n_boot)
+    return _percentiles(bx - _bootstrap(y, stat, rng, n_boot), level)
 
 
 def average_ranks(x):
@@ -186,9 +190,9 @@ def main(argv=None):
     text = markdown(table, seeds)
     out = os.path.splitext(args.source)[0] if args.source else args.out
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    atomic_write(out + ".json", lambda f: f.write(json.dumps(
-        {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table}, indent=1).encode()))
-    atomic_write(out + ".md", lambda f: f.write(text.encode()))
+    saved = {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table}
+    atomic_write_text(out + ".json", json.dumps(saved, indent=1))
+    atomic_write_text(out + ".md", text)
     print(text)
 
 
