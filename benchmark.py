@@ -13,7 +13,9 @@ table reports medians.  What is measured:
 3. Max HER's share of a run's wall time, against ``future``'s;
 4. a seed sweep's wall time with 1 worker and with 2;
 5. peak memory of a default run and of Max HER scoring at the largest T;
-6. if PyTorch is importable: the same training loop with PyTorch networks
+6. the one optimisation kept in the algorithm's code, against its plain form,
+   as a share of a training step: reused gradient buffers (backward's ``out=``);
+7. if PyTorch is importable: the same training loop with PyTorch networks
    (CPU, one thread, same sizes and batch) as a baseline.  Never a dependency.
 """
 
@@ -26,18 +28,16 @@ import statistics
 import time
 import tracemalloc
 
+import tooling
+
 if __name__ == "__main__":
-    # One BLAS thread per process, unless the user chose otherwise: the matrices
-    # here are tiny (threads only add overhead) and seed sweeps run one process
-    # per core.  Must happen before NumPy is imported.
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    tooling.one_blas_thread()  # before NumPy is imported
 
 import numpy as np
 
 import maxher
 from maxher import Agent, Config, Episode, max_her_scores, policy, q_value, run_many, train
-from nets import atomic_write_text
+from tooling import atomic_write_text
 
 
 def median_time(fn, repeats, warmup=1):
@@ -148,8 +148,7 @@ def torch_throughput(cfg, repeats):
                     with torch.no_grad():
                         a = actor(torch.as_tensor(np.concatenate([o, g]))).numpy()
                 obs, r, term, trunc, _ = env.step(a)
-                buf.add(o[None], a[None], np.array([r]), obs["observation"][None], g[None],
-                        np.array([float(term)]))
+                buf.add(maxher.Batch.one(o, a, r, obs["observation"], g, term))
                 ep_obs.append(obs["observation"]), ep_ag.append(obs["achieved_goal"]), ep_act.append(a)
                 if buf.n >= cfg.batch_size:
                     bo, ba, br, bo2, bg, bd = (torch.as_tensor(x) for x in buf.sample(cfg.batch_size, rng))
@@ -172,13 +171,38 @@ def torch_throughput(cfg, repeats):
                 eps = max(cfg.eps_min, eps * cfg.eps_decay)
                 o, done, steps = obs["observation"], term or trunc, steps + 1
             ep = Episode(np.array(ep_obs), np.array(ep_ag), np.array(ep_act), g)
-            t, goals = maxher.relabel_future(ep, maxher.RelabelContext(rng, cfg.k))
-            buf.add(*maxher.relabelled_transitions(ep, t, goals, env))
+            t, goals = maxher.relabel_future(ep, maxher.RelabelContext(rng=rng, k=cfg.k))
+            buf.add(maxher.relabelled_transitions(ep, t, goals, env))
         return steps
 
     counts = []
     seconds = median_time(lambda: counts.append(run()), repeats)
     return float(np.median(counts)) / seconds
+
+
+def gradient_buffer_gain(cfg, repeats):
+    """Time of one optimisation step with the reused gradient buffers (as train does) and with
+    fresh arrays (backward without out=), and the saving as a share of a whole training step."""
+    cfg = cfg.resolved()
+    rng = np.random.default_rng(0)
+    agent = Agent(cfg.dim, cfg.dim, cfg.dim, cfg, rng)
+    bounds = maxher.target_bounds(cfg, maxher.make_env(cfg).reward_range)
+    batch = maxher.Batch(rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)), rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)),
+                         np.full(cfg.batch_size, -1.0), rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)),
+                         rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)), np.zeros(cfg.batch_size))
+
+    def fresh():  # optimise() with every gradient in a new array: the plain form
+        loss_q, grads_q = maxher.compute_loss_q(agent, batch, cfg.gamma, bounds)
+        agent.critic_opt.step(grads_q)
+        loss_pi, grads_pi = maxher.compute_loss_pi(agent, batch.o, batch.g)
+        agent.actor_opt.step(grads_pi)
+        maxher.soft_update(agent.critic_targ, agent.critic, cfg.tau)
+        maxher.soft_update(agent.actor_targ, agent.actor, cfg.tau)
+
+    n = 2000
+    reused = median_time(lambda: [maxher.optimise(agent, batch, cfg, bounds) for _ in range(n)], repeats) / n
+    plain = median_time(lambda: [fresh() for _ in range(n)], repeats) / n
+    return {"reused_us": 1e6 * reused, "fresh_us": 1e6 * plain}
 
 
 def scoring_share(cfg):
@@ -235,6 +259,11 @@ def main(argv=None):
     result["torch_steps_per_s"] = torch_rows
 
     result["max_her_scoring"] = max_her_rows((25, 50, 100, 200), reps * 4)
+    result["gradient_buffers"] = {}
+    for d in (1, 2):
+        gain = gradient_buffer_gain(Config(dim=d), reps)
+        gain["share_of_step"] = (gain["fresh_us"] - gain["reused_us"]) * 1e-6 * rows[f"{d}D future"]
+        result["gradient_buffers"][f"{d}D"] = gain
 
     # Max HER against future on runs of the same length: time per environment step.
     result["max_vs_future_slowdown"] = {f"{d}D": rows[f"{d}D future"] / rows[f"{d}D max"] - 1 for d in (1, 2)}
@@ -272,6 +301,10 @@ def print_table(r):
     for row in r["max_her_scoring"]:
         print(f"  {row['T']:4d} {row['batched_ms']:11.2f} {row['double_loop_ms']:10.1f} "
               f"{row['speedup']:8.0f}x {row['batched_us_per_pair']:8.3f}" + ("" if row["agree"] else "  DISAGREE"))
+    print("\nreused gradient buffers (backward's out=) against fresh arrays, per optimisation step")
+    for key, row in r["gradient_buffers"].items():
+        print(f"  {key}: {row['reused_us']:.1f} us against {row['fresh_us']:.1f} us, "
+              f"{100 * row['share_of_step']:.1f}% of a training step saved")
     s = r["max_vs_future_slowdown"]
     print("\nMax HER against future, time per step: " + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in s.items())
           + f"; share of a 2D Max HER run spent scoring goals: {100 * r['max_her_scoring_share_2d']:.1f}%")

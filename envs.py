@@ -94,7 +94,7 @@ class PointGoalEnv:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
-        if not np.all(np.isfinite(action)):
+        if not np.isfinite(action).all():
             raise ValueError(f"action must be finite, got {action.tolist()}")
         action = np.minimum(np.maximum(action, self.action_space.low), self.action_space.high)
         box = self.observation_space["observation"]
@@ -117,7 +117,7 @@ class PointGoalEnv:
     def compute_terminated(self, achieved_goal, desired_goal, info):
         """True where the achieved goal is within tolerance of the desired one (vectorised)."""
         gap = np.asarray(achieved_goal, dtype=np.float64) - np.asarray(desired_goal, dtype=np.float64)
-        return np.sqrt(np.sum(gap * gap, axis=-1)) <= self.tolerance  # Euclidean distance
+        return np.sqrt((gap * gap).sum(axis=-1)) <= self.tolerance  # Euclidean distance
 
     def _obs(self):
         return {"observation": self._pos.copy(), "achieved_goal": self._pos.copy(),

@@ -8,12 +8,14 @@ Replay", in reading order:
     ReplayBuffer ...... preallocated ring of (s, a, r, s', g, done)
     compute_loss_q .... Bellman target and critic loss            Eq. (4), (5)
     compute_loss_pi ... deterministic policy gradient             Eq. (6)
-    update ............ one optimisation step + soft update       Eq. (7)
+    optimise .......... one optimisation step + soft update       Eq. (7)
     STRATEGIES ........ none, final, future, episode, random, max;
                         beyond the paper: max-soft, max-future, future+max
-    max_her_scores .... Max HER's delta(g^) for every candidate   Eq. (9)-(10)
-    train ............. the episode loop of Algorithm 1
-    main .............. the command line:  python maxher.py --dim 1 --strategy max
+    max_her_scores .... Max HER's delta(g^) for every candidate   Eq. (8)-(10)
+    train ............. the episode loop of Algorithm 1, line by line
+
+Below the divider, the tooling: recording metrics, evaluation, run folders,
+plots and the command line (python maxher.py --dim 1 --strategy max).
 
 Where the paper is wrong or silent, a comment says so and points to the
 README's "Errata" and "Choices the paper leaves open".
@@ -23,26 +25,28 @@ import argparse
 import contextlib
 import csv
 import dataclasses
+import functools
 import io
 import json
+import math
 import os
 import sys
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import tooling
 
 if __name__ == "__main__":
-    # One BLAS thread per process, unless the user chose otherwise: the matrices
-    # here are tiny (threads only add overhead) and seed sweeps run one process
-    # per core.  Must happen before NumPy is imported.
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    tooling.one_blas_thread()  # before NumPy is imported
 
 import numpy as np
 
 from envs import PointGoalEnv
-from nets import MLP, Adam, atomic_write, atomic_write_text, soft_update
+from nets import MLP, Adam, soft_update
+from tooling import atomic_write, atomic_write_text
 
 
 # ----------------------------------------------------------------------------
@@ -123,10 +127,7 @@ class Config:
 # Networks: actor mu(s, g | theta^mu) and critic Q(s, a, g | theta^Q)  (UVFA, Sec. II-C)
 # ----------------------------------------------------------------------------
 class Agent:
-    """Actor, critic, their target copies (Alg. 1, lines 1-2) and optimisers.
-
-    ``actor_grads``/``critic_grads`` are reused buffers for backward's ``out``.
-    """
+    """Actor, critic, their target copies (Alg. 1, lines 1-2) and their optimisers."""
 
     def __init__(self, obs_dim, act_dim, goal_dim, cfg, rng):
         h = cfg.hidden
@@ -137,7 +138,7 @@ class Agent:
         self.critic_targ = self.critic.copy()  # theta^Q' <- theta^Q
         self.actor_opt = Adam(self.actor.params, lr=cfg.lr_actor)
         self.critic_opt = Adam(self.critic.params, lr=cfg.lr_critic)
-        self.actor_grads = self.actor.params.zeros_like()
+        self.actor_grads = self.actor.params.zeros_like()  # what optimise() writes each step's gradients into
         self.critic_grads = self.critic.params.zeros_like()
 
     def act(self, o, g):
@@ -158,44 +159,53 @@ def policy(actor, o, g):
 
 
 # ----------------------------------------------------------------------------
-# Replay buffer
+# Replay buffer R
 # ----------------------------------------------------------------------------
+class Batch(NamedTuple):
+    """M transitions (s_t, a_t, r_t, s_{t+1}, g, done), each field with a leading axis of M."""
+
+    o: np.ndarray  # s_t        (M, obs_dim)
+    a: np.ndarray  # a_t        (M, act_dim)
+    r: np.ndarray  # r_t        (M,)
+    o2: np.ndarray  # s_{t+1}   (M, obs_dim)
+    g: np.ndarray  # the goal   (M, goal_dim)
+    done: np.ndarray  # 1.0 where s_{t+1} reached g: terminal, so the target does not bootstrap  (M,)
+
+    @classmethod
+    def one(cls, o, a, r, o2, g, terminated):
+        """A batch holding the single transition (s_t, a_t, r_t, s_{t+1}, g)."""
+        return cls(o[None], a[None], np.array([r]), o2[None], g[None], np.array([float(terminated)]))
+
+
 def ring_slots(ptr, m, size):
     """The m slots of a ring of ``size`` that follow ``ptr`` (wrapping round)."""
     return (ptr + np.arange(m)) % size
 
 
 class ReplayBuffer:
-    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten.
-
-    One row per transition, columns [s | a | r | s' | g | done], so that a
-    minibatch is a single row gather; ``o``, ``a``, ... are column views.
-    """
+    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten."""
 
     def __init__(self, obs_dim, act_dim, goal_dim, size):
         self.size, self.ptr, self.n = size, 0, 0
-        widths = {"o": obs_dim, "a": act_dim, "r": 1, "o2": obs_dim, "g": goal_dim, "done": 1}
-        self.data = np.zeros((size, sum(widths.values())))
-        self.cols, start = {}, 0
-        for name, w in widths.items():
-            self.cols[name] = slice(start, start + w) if name not in ("r", "done") else start
-            start += w
-        for name, col in self.cols.items():
-            setattr(self, name, self.data[:, col])  # e.g. self.o: (size, obs_dim) view
+        self.o = np.zeros((size, obs_dim))
+        self.a = np.zeros((size, act_dim))
+        self.r = np.zeros(size)
+        self.o2 = np.zeros((size, obs_dim))
+        self.g = np.zeros((size, goal_dim))
+        self.done = np.zeros(size)
 
-    def add(self, o, a, r, o2, g, done):
-        """Store M transitions; every argument has a leading axis of length M."""
-        m = len(r)
-        # A slice where the ring does not wrap (the common case, and cheaper than indexing).
+    def add(self, batch):
+        """Store the M transitions of a Batch."""
+        m = len(batch.r)
         i = slice(self.ptr, self.ptr + m) if self.ptr + m <= self.size else ring_slots(self.ptr, m, self.size)
-        self.o[i], self.a[i], self.r[i], self.o2[i], self.g[i], self.done[i] = o, a, r, o2, g, done
+        self.o[i], self.a[i], self.r[i], self.o2[i], self.g[i], self.done[i] = batch
         self.ptr = (self.ptr + m) % self.size
         self.n = min(self.n + m, self.size)
 
     def sample(self, batch_size, rng):
-        """A uniform minibatch (with replacement): o, a, r, o2, g, done."""
-        rows = self.data.take(rng.integers(0, self.n, size=batch_size), axis=0)  # = self.data[i]
-        return tuple(rows[:, col] for col in self.cols.values())
+        """A uniform minibatch of N transitions (with replacement), as a Batch."""
+        i = rng.integers(0, self.n, size=batch_size)  # x.take(i, axis=0) is x[i], the rows i
+        return Batch(*(x.take(i, axis=0) for x in (self.o, self.a, self.r, self.o2, self.g, self.done)))
 
 
 class GoalArchive:
@@ -215,7 +225,7 @@ class GoalArchive:
 
 
 # ----------------------------------------------------------------------------
-# DDPG losses and update, Eq. (4)-(7)
+# DDPG losses and the optimisation step, Eq. (4)-(7)
 # ----------------------------------------------------------------------------
 def target_bounds(cfg, reward_range):
     """The attainable range of Q, used to clip the Bellman target (README, choices).
@@ -232,33 +242,27 @@ def target_bounds(cfg, reward_range):
 def bellman_target(agent, r, o2, g, done, gamma, bounds):
     """y for a batch of transitions, computed with the target networks (Alg. 1).
 
-    Eq. (5): y = r + gamma * Q'(s', mu'(s', g), g); a transition that reached
-    its goal (done = 1) is terminal and does not bootstrap.  A time-limit cut-off
-    is not terminal: its done flag is 0.
+    A transition that reached its goal (done = 1) is terminal and does not
+    bootstrap (README, erratum 5).  A time-limit cut-off is not terminal: its
+    done flag is 0.
     """
     a2, _ = policy(agent.actor_targ, o2, g)  # mu'(s', g)      (B, act_dim)
     q2, _ = q_value(agent.critic_targ, o2, a2, g)  # Q'(s', mu', g)  (B,)
-    y = r + gamma * (1.0 - done) * q2  # Eq. (5)
-    np.maximum(y, bounds[0], out=y)  # clip to the attainable range, = np.clip(y, *bounds)
-    return np.minimum(y, bounds[1], out=y)
+    y = r + gamma * (1.0 - done) * q2  # Eq. (5): y = r + gamma Q'(s', mu'(s', g), g)
+    return np.clip(y, *bounds)  # clipped to the attainable range of Q (README, choices)
 
 
-def compute_loss_q(agent, batch, gamma, bounds):
-    """Eq. (4): L = 1/N sum (y - Q(s, a, g))^2.  Returns L and dL/dtheta^Q.
-
-    The gradient is written into the agent's reusable buffer: copy it to keep it
-    past the next call (compute_loss_pi likewise).
-    """
-    o, a, r, o2, g, done = batch
-    y = bellman_target(agent, r, o2, g, done, gamma, bounds)  # no gradient flows into y
-    q, cache = q_value(agent.critic, o, a, g)
+def compute_loss_q(agent, batch, gamma, bounds, out=None):
+    """Eq. (4): L = 1/N sum (y - Q(s, a, g))^2.  Returns L and dL/dtheta^Q (written into ``out`` if given)."""
+    y = bellman_target(agent, batch.r, batch.o2, batch.g, batch.done, gamma, bounds)  # no gradient flows into y
+    q, cache = q_value(agent.critic, batch.o, batch.a, batch.g)
     err = q - y  # (N,)
-    grads, _ = agent.critic.backward((2.0 / len(err)) * err[:, None], cache, out=agent.critic_grads)  # d/dQ mean(err^2)
+    grads, _ = agent.critic.backward((2.0 / len(err)) * err[:, None], cache, out=out)  # d/dQ of mean(err^2)
     return float(err @ err) / len(err), grads
 
 
-def compute_loss_pi(agent, o, g):
-    """Eq. (6): ascend J = 1/N sum Q(s, mu(s, g), g).  Returns -J and d(-J)/dtheta^mu.
+def compute_loss_pi(agent, o, g, out=None):
+    """Eq. (6): ascend J = 1/N sum Q(s, mu(s, g), g).  Returns -J and d(-J)/dtheta^mu (into ``out`` if given).
 
     The chain rule: dJ/dtheta^mu = dQ/da (from the critic's *input* gradient)
     times da/dtheta^mu (the actor's backward pass).  The critic is only read.
@@ -268,30 +272,41 @@ def compute_loss_pi(agent, o, g):
     dq = np.full((len(q), 1), -1.0 / len(q))  # d(-J)/dQ
     _, dx = agent.critic.backward(dq, critic_cache, param_grads=False)  # dx = d(-J)/d[s, a, g]
     da = dx[:, agent.obs_dim:agent.obs_dim + agent.act_dim]  # keep the action columns
-    grads, _ = agent.actor.backward(da, actor_cache, out=agent.actor_grads)  # backprop through mu
+    grads, _ = agent.actor.backward(da, actor_cache, out=out)  # backprop through mu
     return -float(q.sum()) / len(q), grads
 
 
-def update(agent, batch, cfg, bounds):
-    """One optimisation step of Alg. 1: critic, then actor, then both targets."""
-    loss_q, grads_q = compute_loss_q(agent, batch, cfg.gamma, bounds)
-    agent.critic_opt.step(grads_q)
-    o, _, _, _, g, _ = batch
-    loss_pi, grads_pi = compute_loss_pi(agent, o, g)
-    agent.actor_opt.step(grads_pi)
-    # Eq. (7) for both targets.  Alg. 1 prints theta^Q' <- tau theta^Q + (1 - tau) theta^Q,
-    # a typo for (1 - tau) theta^Q' (README, errata).
-    soft_update(agent.critic_targ, agent.critic, cfg.tau)
-    soft_update(agent.actor_targ, agent.actor, cfg.tau)
+class Diverged(RuntimeError):
+    """A loss became non-finite: training cannot go on."""
+
+
+def optimise(agent, batch, cfg, bounds):
+    """Alg. 1, "Perform one step of optimization" on a sampled minibatch: critic, actor, targets.
+
+    Returns (critic loss, actor loss); raises Diverged if either is not finite.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):  # a non-finite loss is reported below
+        # The gradients go into the agent's two reused buffers (out=): the same numbers as fresh
+        # arrays, about 10% of a training step faster (benchmark.py, "gradient buffers").
+        loss_q, grads_q = compute_loss_q(agent, batch, cfg.gamma, bounds, out=agent.critic_grads)  # y_t; Eq. (4)
+        agent.critic_opt.step(grads_q)  # update the critic by minimising L
+        loss_pi, grads_pi = compute_loss_pi(agent, batch.o, batch.g, out=agent.actor_grads)  # Eq. (6), updated critic
+        agent.actor_opt.step(grads_pi)  # one step of gradient ascent on J
+        # Eq. (7) for both targets.  Alg. 1 prints theta^Q' <- tau theta^Q + (1 - tau) theta^Q,
+        # a typo for (1 - tau) theta^Q' (README, erratum 1).
+        soft_update(agent.critic_targ, agent.critic, cfg.tau)
+        soft_update(agent.actor_targ, agent.actor, cfg.tau)
+    if not (math.isfinite(loss_q) and math.isfinite(loss_pi)):
+        raise Diverged(f"critic {loss_q}, actor {loss_pi}")
     return loss_q, loss_pi
 
 
 # ----------------------------------------------------------------------------
-# Goal strategies: one registry, one signature
+# Episodes and hindsight relabelling
 # ----------------------------------------------------------------------------
 @dataclass
 class Episode:
-    """One episode of T transitions: states obs[0..T], achieved goals ag[0..T]."""
+    """One episode E of T transitions: states obs[0..T], achieved goals ag[0..T]."""
 
     obs: np.ndarray  # (T+1, obs_dim)
     ag: np.ndarray  # (T+1, goal_dim): ag[t+1] is what transition t achieved
@@ -303,20 +318,29 @@ class Episode:
         return len(self.actions)
 
 
-@dataclass
+def relabelled_transitions(ep, t, goals, env):
+    """Transitions t of ``ep`` with new goals, as a Batch: reward *and* done recomputed for them."""
+    ag2 = ep.ag[t + 1]
+    r_hat = env.compute_reward(ag2, goals, {})  # r^_t for the new goal
+    done_hat = env.compute_terminated(ag2, goals, {}).astype(np.float64)  # reached the new goal: terminal
+    return Batch(ep.obs[t], ep.actions[t], r_hat, ep.obs[t + 1], goals, done_hat)
+
+
+@dataclass(kw_only=True)
 class RelabelContext:
     """What a strategy may use besides the episode."""
 
     rng: np.random.Generator
-    k: int  # goals per transition (future, episode, random)
+    k: int  # goals per transition (future, episode, random, max-soft, max-future)
     agent: Agent = None  # Max HER scores goals with the critic
     env: object = None  # for compute_reward / compute_terminated
-    gamma: float = 0.98
-    bounds: tuple = (-np.inf, np.inf)
+    gamma: float = None  # the discount in Max HER's target (Config.gamma)
+    bounds: tuple = (-np.inf, np.inf)  # the clip of the Bellman target (target_bounds)
     seen: np.ndarray = None  # (M, goal_dim) goals achieved so far in training (random)
-    alpha: float = 1.0  # max-soft's exponent
+    alpha: float = None  # max-soft's exponent (Config.alpha)
 
 
+# -- Goal strategies: one registry, one signature  relabel(ep, ctx) -> (t, goals) --
 def relabel_none(ep, ctx):
     """No HER: nothing is replayed with a new goal."""
     return np.zeros(0, dtype=int), np.zeros((0, len(ep.goal)))
@@ -350,14 +374,14 @@ def relabel_random(ep, ctx):
 
 
 def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds):
-    """(Q(s_t, a_t, g) - y_t(g))^2 for transitions ``t`` of ``ep``, each with its own goal: (M,).
+    """delta_t^2 of Eq. (8) for transitions ``t`` of ``ep``, each with its own goal: (M,).
 
     r^ and done^ are recomputed for each goal, and y uses the target networks (Eq. 5).
     """
-    o, a, r_hat, o2, g, done_hat = relabelled_transitions(ep, t, goals, env)
-    y = bellman_target(agent, r_hat, o2, g, done_hat, gamma, bounds)
-    q, _ = q_value(agent.critic, o, a, g)
-    return (q - y) ** 2
+    batch = relabelled_transitions(ep, t, goals, env)
+    y = bellman_target(agent, batch.r, batch.o2, batch.g, batch.done, gamma, bounds)
+    q, _ = q_value(agent.critic, batch.o, batch.a, batch.g)
+    return (q - y) ** 2  # Eq. (8): delta = Q(s_t, a_t, g) - y_t, squared
 
 
 def max_her_scores(ep, agent, env, gamma, bounds):
@@ -369,7 +393,7 @@ def max_her_scores(ep, agent, env, gamma, bounds):
         delta(g^) = sum_t ( Q(s_t, a_t, g^) - (r^_t + gamma Q'(s_{t+1}, mu'(s_{t+1}, g^), g^)) )^2
 
     with the *target* networks inside the target, as in the training target of
-    Alg. 1 (the paper writes theta^Q in Q' here; README, errata).  All T x T
+    Alg. 1 (the paper writes theta^Q in Q' here; README, erratum 3).  All T x T
     (candidate, transition) pairs go through the networks in one batch.
     """
     T = ep.T
@@ -377,7 +401,7 @@ def max_her_scores(ep, agent, env, gamma, bounds):
     t = np.tile(np.arange(T), T)  # row i*T + t pairs candidate i with transition t   (T*T,)
     g = np.repeat(cand, T, axis=0)  # (T*T, goal_dim)
     delta = squared_bellman_errors(ep, t, g, agent, env, gamma, bounds).reshape(T, T).sum(axis=1)  # Eq. (9)-(10)
-    return cand[np.argmax(delta)], delta
+    return cand[np.argmax(delta)], delta  # g_new: the candidate of largest delta (ties: the earliest)
 
 
 def relabel_max(ep, ctx):
@@ -444,12 +468,219 @@ STRATEGIES = {
 }
 
 
-def relabelled_transitions(ep, t, goals, env):
-    """Transitions t of ``ep`` with new goals; reward *and* done recomputed for them."""
-    ag2 = ep.ag[t + 1]
-    r = env.compute_reward(ag2, goals, {})
-    done = env.compute_terminated(ag2, goals, {}).astype(np.float64)
-    return ep.obs[t], ep.actions[t], r, ep.obs[t + 1], goals, done
+# ----------------------------------------------------------------------------
+# Exploration, Sec. IV-B
+# ----------------------------------------------------------------------------
+class EpsilonGreedy:
+    """With probability eps a uniform random action, else mu(s, g) (Sec. IV-B).
+
+    eps <- max(eps_min, eps_decay * eps) after every step or every episode,
+    as ``cfg.eps_schedule`` says (README, erratum 4).  Random actions are drawn
+    from the run's own Generator, not from the env's action space.
+    """
+
+    def __init__(self, cfg, action_space, rng):
+        self.cfg, self.rng, self.eps = cfg, rng, cfg.eps_start
+        self.low = np.asarray(action_space.low, dtype=np.float64)
+        self.high = np.asarray(action_space.high, dtype=np.float64)
+
+    def action(self, agent, o, g):
+        """a_t for state o and goal g."""
+        if self.rng.random() < self.eps:
+            return self.low + (self.high - self.low) * self.rng.random(self.low.shape)  # uniform over the box
+        return agent.act(o, g)
+
+    def decay(self, when):
+        """Decay eps if the schedule is ``when``: "step" or "episode"."""
+        if when == self.cfg.eps_schedule:
+            self.eps = max(self.cfg.eps_min, self.eps * self.cfg.eps_decay)
+
+
+# ----------------------------------------------------------------------------
+# Training: Algorithm 1
+# ----------------------------------------------------------------------------
+class RunGenerators(NamedTuple):
+    """A run's independent random streams, all from one seed: same seed, same numbers."""
+
+    init: np.random.Generator  # the networks' initial weights
+    env: np.random.Generator  # the seed of the training env
+    explore: np.random.Generator  # epsilon-greedy
+    replay: np.random.Generator  # minibatches
+    relabel: np.random.Generator  # the goal strategies
+    eval: np.random.Generator  # the seeds of the evaluation episodes
+
+    @classmethod
+    def from_seed(cls, seed):
+        return cls(*(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)))
+
+
+class EpisodeRecorder:
+    """Alg. 1's episode_transitions E, filled step by step, with the episode's return and success."""
+
+    def __init__(self, obs):
+        self.obs, self.ag, self.actions = [obs["observation"]], [obs["achieved_goal"]], []
+        self.goal = obs["desired_goal"]
+        self.ret, self.success, self.over = 0.0, False, False
+        self.losses = []  # (critic loss, actor loss) of each optimisation step during the episode
+
+    def add(self, a, obs, r, terminated, truncated, info):
+        """Add (s_t, a_t, s_{t+1}) to E.  The episode is over once terminated or truncated."""
+        self.obs.append(obs["observation"])
+        self.ag.append(obs["achieved_goal"])
+        self.actions.append(a)
+        self.ret += r
+        self.success |= bool(info.get("is_success", terminated))
+        self.over = terminated or truncated
+
+    def episode(self):
+        return Episode(np.array(self.obs), np.array(self.ag), np.array(self.actions), self.goal)
+
+
+def make_env(cfg):
+    """The paper's task for this config."""
+    return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
+
+
+def env_dims(env):
+    """(obs_dim, act_dim, goal_dim) of a goal env."""
+    space = env.observation_space
+    return space["observation"].shape[0], env.action_space.shape[0], space["desired_goal"].shape[0]
+
+
+def train(cfg, env_factory=None, callback=None):
+    """Train one agent by Algorithm 1; returns the history (a dict of arrays, see README).
+
+    ``env_factory()`` builds an environment following the goal-env conventions of
+    envs.py (default: the paper's task for ``cfg``).  ``callback(episode, row)``
+    is called after every episode with that episode's metrics (a dict).
+    """
+    cfg = cfg.resolved()
+    rng = RunGenerators.from_seed(cfg.seed)
+    make = env_factory or functools.partial(make_env, cfg)
+    env = make()
+    obs_dim, act_dim, goal_dim = env_dims(env)
+    relabel = STRATEGIES[cfg.strategy]
+    bounds = target_bounds(cfg, getattr(env, "reward_range", None))
+    agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
+    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size)  # line 3: initialise replay buffer R
+    explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
+    archive = GoalArchive(goal_dim, cfg.buffer_size)  # every achieved goal so far, for `random`
+    log = Recorder(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
+    env_seed = int(rng.env.integers(2 ** 63))
+    try:
+        for episode in range(1, cfg.episodes + 1):  # for episode = 1, M
+            E = EpisodeRecorder(env.reset(seed=env_seed if episode == 1 else None)[0])  # E = []; reset: s_t, g
+            o, g = E.obs[0], E.goal
+            while not E.over:  # for t = 1, T
+                a = explore.action(agent, o, g)  # select a_t by the exploration factor and the actor
+                obs, r, terminated, truncated, info = env.step(a)  # execute a_t, observe r_t and s_{t+1}
+                buffer.add(Batch.one(o, a, r, obs["observation"], g, terminated))  # store (s_t, a_t, r_t, s_t+1, g) in R
+                E.add(a, obs, r, terminated, truncated, info)  # add (s_t, a_t, s_{t+1}) to E
+                if buffer.n >= cfg.batch_size:  # perform one step of optimisation, Eq. (4)-(7)
+                    E.losses.append(optimise(agent, buffer.sample(cfg.batch_size, rng.replay), cfg, bounds))
+                explore.decay("step")
+                o = obs["observation"]
+            ep = E.episode()
+            archive.add(ep.ag[1:])
+            ctx = RelabelContext(rng=rng.relabel, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma,
+                                 bounds=bounds, seen=archive.seen(), alpha=cfg.alpha)
+            t, goals = relabel(ep, ctx)  # Max HER: delta(g^) for each g^ in E, g_new = the arg max (Eq. 9-10)
+            new = relabelled_transitions(ep, t, goals, env)  # compute r^_t (and done^_t) using g_new
+            buffer.add(new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
+            explore.decay("episode")  # decay exploration factor
+            row = log.record(episode, E, ep, new, agent, explore.eps)  # metrics, evaluation, Q snapshots
+            if callback is not None:
+                callback(episode, row)
+    except Diverged as err:
+        log.diverged = f"non-finite loss at episode {episode}, step {len(E.actions)} ({err})"
+    return log.history(agent)
+
+
+# ============================================================================
+# Tooling: everything below measures, saves, plots or parses; none of it is the algorithm.
+# ============================================================================
+METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
+           "actor_loss", "eval_success", "eval_return", "relabel_success", "relabel_time",
+           "relabel_distance", "relabel_spread", "wall_time")
+
+
+class Recorder:
+    """Per-episode metrics by name (METRICS), evaluation and Q-landscape snapshots for train()."""
+
+    def __init__(self, cfg, env, eval_envs, eval_rng):
+        self.cfg, self.env, self.eval_envs, self.eval_rng = cfg, env, eval_envs, eval_rng
+        self.rows = {m: [] for m in METRICS}
+        self.snapshots = {"episode": [], "q": [], "axes": None}
+        self.diverged = None
+        self.start = time.perf_counter()
+
+    def record(self, episode, E, ep, relabelled, agent, eps):
+        """Record episode ``episode`` (1-based); returns its row of metrics."""
+        row = {"train_return": E.ret, "train_success": E.success, "train_length": ep.T, "epsilon": eps}
+        row["critic_loss"], row["actor_loss"] = np.mean(E.losses, axis=0) if E.losses else (np.nan, np.nan)
+        row["eval_success"] = row["eval_return"] = np.nan
+        if self.eval_envs:
+            ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)))
+            row["eval_success"], row["eval_return"] = ev["success"].mean(), ev["return"].mean()
+        (row["relabel_success"], row["relabel_time"], row["relabel_distance"],
+         row["relabel_spread"]) = relabel_stats(ep, relabelled.g, relabelled.done)
+        row["wall_time"] = time.perf_counter() - self.start
+        for m in METRICS:
+            self.rows[m].append(row[m])
+        every = self.cfg.snapshot_every
+        if every and (episode % every == 0 or episode in (1, self.cfg.episodes)):
+            land = q_landscape(agent.critic, self.env)
+            if land is not None:
+                self.snapshots["episode"].append(episode)
+                self.snapshots["q"].append(land[0])
+                self.snapshots["axes"] = land[1:]
+        return row
+
+    def history(self, agent):
+        """The history dict of the run: every metric as an array, plus summaries and the agent."""
+        out = {"config": dataclasses.asdict(self.cfg), "diverged": self.diverged}
+        for m in METRICS:
+            out[m] = np.array(self.rows[m], dtype=np.float64)
+        out["episode"] = np.arange(1, len(out["train_return"]) + 1)
+        out["train_success_last10"] = trailing_mean(out["train_success"])
+        out["train_return_last10"] = trailing_mean(out["train_return"])
+        out["episodes_to_90_eval"] = first_reach(out["eval_success"])
+        out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
+        out["q_snapshots"] = {"episode": np.array(self.snapshots["episode"]),
+                              "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"]}
+        out["agent"] = agent
+        return out
+
+
+def first_reach(curve, level=0.9):
+    """1-based index of the first episode where ``curve`` >= level, or None."""
+    hits = np.flatnonzero(np.asarray(curve) >= level)
+    return int(hits[0]) + 1 if len(hits) else None
+
+
+def trailing_mean(x, window=10):
+    """Mean of the last ``window`` entries at every episode; NaN until the window is full."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.full(len(x), np.nan)
+    if len(x) >= window:
+        c = np.cumsum(np.concatenate([[0.0], x]))
+        out[window - 1:] = (c[window:] - c[:-window]) / window
+    return out
+
+
+def relabel_stats(ep, goals, done):
+    """What the relabelling added: (fraction of successful transitions, mean time of the
+    goal in the episode as j / T for goal = ag[j] (NaN if from elsewhere), mean
+    distance of the goal to the episode's true goal, spread of the goals = RMS distance
+    from their mean).  NaNs when nothing was added."""
+    if len(goals) == 0:
+        return np.nan, np.nan, np.nan, np.nan
+    match = np.all(goals[:, None, :] == ep.ag[None, 1:, :], axis=2)  # (M, T): goal == ag[j]
+    j = np.where(match.any(axis=1), match.argmax(axis=1) + 1.0, np.nan)
+    when = float(np.nanmean(j)) / ep.T if np.isfinite(j).any() else np.nan
+    distance = np.sqrt(np.sum((goals - ep.goal) ** 2, axis=1))
+    spread = np.sqrt(np.mean(np.sum((goals - goals.mean(axis=0)) ** 2, axis=1)))
+    return float(np.mean(done)), when, float(np.mean(distance)), float(spread)
 
 
 # ----------------------------------------------------------------------------
@@ -513,168 +744,6 @@ def q_landscape(critic, env, n=41):
     q, _ = q_value(critic, o, a, g)
     return q.reshape(n, n), xs, ys
 
-
-# ----------------------------------------------------------------------------
-# Training: the episode loop of Algorithm 1
-# ----------------------------------------------------------------------------
-class Diverged(RuntimeError):
-    """A loss became non-finite; the message says where."""
-
-
-def make_env(cfg):
-    """The paper's task for this config."""
-    return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
-
-
-def first_reach(curve, level=0.9):
-    """1-based index of the first episode where ``curve`` >= level, or None."""
-    hits = np.flatnonzero(np.asarray(curve) >= level)
-    return int(hits[0]) + 1 if len(hits) else None
-
-
-def trailing_mean(x, window=10):
-    """Mean of the last ``window`` entries at every episode; NaN until the window is full."""
-    x = np.asarray(x, dtype=np.float64)
-    out = np.full(len(x), np.nan)
-    if len(x) >= window:
-        c = np.cumsum(np.concatenate([[0.0], x]))
-        out[window - 1:] = (c[window:] - c[:-window]) / window
-    return out
-
-
-METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
-           "actor_loss", "eval_success", "eval_return", "relabel_success", "relabel_time",
-           "relabel_distance", "relabel_spread", "wall_time")
-
-
-def relabel_stats(ep, t, goals, done):
-    """What the relabelling added: (fraction of successful transitions, mean time of the
-    goal in the episode as j / T for goal = ag[j] (NaN if from elsewhere), mean
-    distance of the goal to the episode's true goal, spread of the goals = RMS distance
-    from their mean).  NaNs when nothing was added."""
-    if len(t) == 0:
-        return np.nan, np.nan, np.nan, np.nan
-    match = np.all(goals[:, None, :] == ep.ag[None, 1:, :], axis=2)  # (M, T): goal == ag[j]
-    j = np.where(match.any(axis=1), match.argmax(axis=1) + 1.0, np.nan)
-    when = float(np.nanmean(j)) / ep.T if np.isfinite(j).any() else np.nan
-    distance = np.sqrt(np.sum((goals - ep.goal) ** 2, axis=1))
-    spread = np.sqrt(np.mean(np.sum((goals - goals.mean(axis=0)) ** 2, axis=1)))
-    return float(np.mean(done)), when, float(np.mean(distance)), float(spread)
-
-
-def train(cfg, env_factory=None, callback=None):
-    """Train one agent; returns the history (a dict of arrays, see README).
-
-    ``env_factory()`` builds an environment following the goal-env conventions of
-    envs.py (default: the paper's task for ``cfg``).  ``callback(episode, row)``
-    is called after every episode with that episode's metrics (a dict).
-    """
-    cfg = cfg.resolved()
-    factory = env_factory or (lambda: make_env(cfg))
-    seeds = np.random.SeedSequence(cfg.seed).spawn(6)
-    init_rng, env_rng, explore_rng, replay_rng, relabel_rng, eval_rng = (
-        np.random.default_rng(s) for s in seeds)
-    env = factory()
-    eval_envs = [factory() for _ in range(cfg.n_eval)]
-    obs_dim = env.observation_space["observation"].shape[0]
-    goal_dim = env.observation_space["desired_goal"].shape[0]
-    act_dim = env.action_space.shape[0]
-    agent = Agent(obs_dim, act_dim, goal_dim, cfg, init_rng)
-    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size)
-    bounds = target_bounds(cfg, getattr(env, "reward_range", None))
-    relabel = STRATEGIES[cfg.strategy]
-    archive = GoalArchive(goal_dim, cfg.buffer_size)
-    rows = {m: [] for m in METRICS}
-    snapshots = {"episode": [], "q": []}
-    hist = {"config": dataclasses.asdict(cfg), "diverged": None}
-    eps = cfg.eps_start
-    start = time.perf_counter()
-    first_obs, _ = env.reset(seed=int(env_rng.integers(2 ** 63)))
-
-    for episode in range(cfg.episodes):
-        obs = first_obs if episode == 0 else env.reset()[0]
-        o, g = obs["observation"], obs["desired_goal"]
-        ep_obs, ep_ag, ep_act = [o], [obs["achieved_goal"]], []
-        ret, success, losses = 0.0, False, []
-        done = False
-        while not done:
-            # Sec. IV-B: with probability eps a uniform random action, else mu(s, g).
-            if explore_rng.random() < eps:
-                a = env.action_space.sample(explore_rng)
-            else:
-                a = agent.act(o, g)
-            obs, r, terminated, truncated, info = env.step(a)
-            o2 = obs["observation"]
-            # Alg. 1: store (s_t, a_t, r_t, s_{t+1}, g) in R, and (s_t, a_t, s_{t+1}) in E.
-            buffer.add(o[None], a[None], np.array([r]), o2[None], g[None], np.array([float(terminated)]))
-            ep_obs.append(o2)
-            ep_ag.append(obs["achieved_goal"])
-            ep_act.append(a)
-            ret += r
-            success |= bool(info.get("is_success", terminated))
-            if buffer.n >= cfg.batch_size:  # one optimisation step per env step (Alg. 1)
-                with np.errstate(over="ignore", invalid="ignore"):  # checked just below
-                    loss_q, loss_pi = update(agent, buffer.sample(cfg.batch_size, replay_rng), cfg, bounds)
-                if not (np.isfinite(loss_q) and np.isfinite(loss_pi)):
-                    hist["diverged"] = (f"non-finite loss at episode {episode + 1}, "
-                                        f"step {len(ep_act)} (critic {loss_q}, actor {loss_pi})")
-                    break
-                losses.append((loss_q, loss_pi))
-            if cfg.eps_schedule == "step":
-                eps = max(cfg.eps_min, eps * cfg.eps_decay)
-            o = o2
-            done = terminated or truncated
-        if hist["diverged"]:
-            break
-        if cfg.eps_schedule == "episode":  # Alg. 1: "Decay exploration factor" (README, erratum 4)
-            eps = max(cfg.eps_min, eps * cfg.eps_decay)
-
-        # Alg. 1, after the episode: the strategy picks new goals; r^ and done^ are recomputed
-        # for them and the relabelled transitions are stored in R.
-        ep = Episode(np.array(ep_obs), np.array(ep_ag), np.array(ep_act), g)
-        archive.add(ep.ag[1:])
-        ctx = RelabelContext(relabel_rng, cfg.k, agent, env, cfg.gamma, bounds, archive.seen(), cfg.alpha)
-        t, goals = relabel(ep, ctx)
-        new = relabelled_transitions(ep, t, goals, env)
-        if len(t):
-            buffer.add(*new)
-
-        if cfg.n_eval:
-            ev = evaluate(agent.actor, eval_envs, eval_rng.integers(2 ** 63, size=cfg.n_eval))
-            eval_success, eval_return = ev["success"].mean(), ev["return"].mean()
-        else:
-            eval_success = eval_return = np.nan
-        loss = np.mean(losses, axis=0) if losses else (np.nan, np.nan)
-        row = dict(zip(METRICS, (ret, success, ep.T, eps, loss[0], loss[1], eval_success, eval_return,
-                                 *relabel_stats(ep, t, goals, new[5]), time.perf_counter() - start)))
-        for m, v in row.items():
-            rows[m].append(v)
-        if cfg.snapshot_every and ((episode + 1) % cfg.snapshot_every == 0 or episode in (0, cfg.episodes - 1)):
-            land = q_landscape(agent.critic, env)
-            if land is not None:
-                snapshots["episode"].append(episode + 1)
-                snapshots["q"].append(land[0])
-                snapshots["axes"] = land[1:]
-        if callback is not None:
-            callback(episode + 1, row)
-
-    return _finish(hist, rows, snapshots, agent)
-
-
-def _finish(hist, rows, snapshots, agent):
-    """Assemble the history dict from the per-episode rows."""
-    out = dict(hist)
-    for m in METRICS:
-        out[m] = np.array(rows[m], dtype=np.float64)
-    out["episode"] = np.arange(1, len(out["train_return"]) + 1)
-    out["train_success_last10"] = trailing_mean(out["train_success"])
-    out["train_return_last10"] = trailing_mean(out["train_return"])
-    out["episodes_to_90_eval"] = first_reach(out["eval_success"])
-    out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
-    out["q_snapshots"] = {"episode": np.array(snapshots["episode"]),
-                          "q": np.array(snapshots["q"]), "axes": snapshots.get("axes")}
-    out["agent"] = agent
-    return out
 
 
 # ----------------------------------------------------------------------------

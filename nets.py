@@ -15,10 +15,11 @@ handful of whole-vector operations instead of a Python loop over layers.
 
 import functools
 import math
-import os
-import tempfile
+import zipfile
 
 import numpy as np
+
+from tooling import atomic_write
 
 
 @functools.lru_cache(maxsize=None)
@@ -38,11 +39,12 @@ class Params(dict):
     Entries come in (weight, bias) pairs, one per layer; ``layers`` lists the pairs.
     """
 
-    def __init__(self, shapes):
+    def __init__(self, shapes, flat=None):
+        """``shapes``: ((name, shape), ...) in layer order; ``flat``: the vector to view (default zeros)."""
         super().__init__()
-        self.shapes = tuple((name, tuple(shape)) for name, shape in shapes)  # in layer order
+        self.shapes = tuple((name, tuple(shape)) for name, shape in shapes)
         spans, size = _layout(self.shapes)
-        self.flat = np.zeros(size)
+        self.flat = np.zeros(size) if flat is None else flat
         for (name, shape), (start, stop) in zip(self.shapes, spans):
             super().__setitem__(name, self.flat[start:stop].reshape(shape))
         views = list(self.values())
@@ -56,19 +58,13 @@ class Params(dict):
     def __reduce__(self):
         # Pickle (e.g. to a worker process) as (shapes, flat), so that the
         # entries are rebuilt as views of the flat vector, not as copies.
-        return Params._from_flat, (self.shapes, self.flat)
-
-    @staticmethod
-    def _from_flat(shapes, flat):
-        out = Params(shapes)
-        out.flat[:] = flat
-        return out
+        return Params, (self.shapes, self.flat)
 
     def zeros_like(self):
         return Params(self.shapes)
 
     def copy(self):
-        return Params._from_flat(self.shapes, self.flat)
+        return Params(self.shapes, self.flat.copy())
 
 
 class MLP:
@@ -104,15 +100,14 @@ class MLP:
         """x: (B, n_in) -> y: (B, n_out), cache for backward."""
         h = x
         cache = [x]  # the input of every layer, then the output
-        last = self.n_layers - 1
-        for i, (W, b) in enumerate(self.params.layers):
-            z = h @ W  # (B, n_i)
-            z += b
-            if i < last:
-                np.maximum(z, 0.0, out=z)  # ReLU
+        for i, (W, b) in enumerate(self.params.layers, start=1):
+            z = h @ W + b  # affine map, (B, n_i)
+            if i < self.n_layers:
+                h = np.maximum(z, 0.0)  # ReLU
             elif self.out_activation == "tanh":
-                np.tanh(z, out=z)
-            h = z
+                h = np.tanh(z)
+            else:
+                h = z
             cache.append(h)
         return h, cache
 
@@ -120,20 +115,21 @@ class MLP:
         """dy = dL/dy, (B, n_out) -> (grads like params, dx = dL/dx (B, n_in)).
 
         ``param_grads=False`` skips dL/dtheta and returns (None, dx): the actor
-        update only needs the critic's input gradient.  ``out``: a Params (from
-        ``params.zeros_like()``) to write the gradients into instead of a new one.
+        update only needs the critic's input gradient.  ``out``, as in NumPy: a
+        Params (from ``params.zeros_like()``) to write the gradients into and
+        return, instead of a new one.
         """
         grads = None
         if param_grads:
-            grads = out if out is not None else self.params.zeros_like()
+            grads = self.params.zeros_like() if out is None else out
         dz = dy * (1.0 - cache[-1] ** 2) if self.out_activation == "tanh" else dy  # backprop through tanh
         for i in range(self.n_layers, 0, -1):
             h_in = cache[i - 1]
             W = self.params.layers[i - 1][0]
             if param_grads:
                 gW, gb = grads.layers[i - 1]
-                np.dot(h_in.T, dz, out=gW)  # dL/dW = h_in^T dz
-                np.add.reduce(dz, axis=0, out=gb)  # dL/db = sum of dz over the batch
+                gW[...] = h_in.T @ dz  # dL/dW = h_in^T dz
+                gb[...] = dz.sum(axis=0)  # dL/db = sum of dz over the batch
             dh = dz @ W.T  # backprop through the affine map
             if i > 1:
                 dz = dh * (h_in > 0.0)  # backprop through ReLU (h_in = relu(z))
@@ -160,8 +156,10 @@ class MLP:
                 stored = {name: data[name] for name in data.files}
         except FileNotFoundError:
             raise FileNotFoundError(f"no parameter file at {path}") from None
-        except (OSError, ValueError) as err:
-            raise ValueError(f"{path} is not a readable .npz parameter file ({err})") from None
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+            # a truncated or corrupt file: BadZipFile, EOFError or a ValueError from NumPy
+            raise ValueError(f"{path} is not a readable .npz parameter file "
+                             f"({type(err).__name__}: {err})") from None
         expected = {name: shape for name, shape in self.params.shapes}
         got = {name: value.shape for name, value in stored.items()}
         if got != expected:
@@ -191,44 +189,13 @@ class Adam:
     def step(self, grads):
         g = grads.flat  # one vector holding every layer's gradient
         self.t += 1
-        self.m *= self.b1
-        self.m += (1.0 - self.b1) * g
-        self.v *= self.b2
-        self.v += (1.0 - self.b2) * g * g
-        # lr m^ / (sqrt(v^) + eps) with m^ = m / c1, v^ = v / c2, rearranged so that
-        # the bias corrections c1, c2 touch scalars only (the same number, fewer array ops):
-        c1, c2 = 1.0 - self.b1 ** self.t, 1.0 - self.b2 ** self.t
-        denom = np.sqrt(self.v)
-        denom += self.eps * np.sqrt(c2)
-        self.params.flat -= (self.lr * np.sqrt(c2) / c1) * self.m / denom
+        self.m = self.b1 * self.m + (1.0 - self.b1) * g  # m <- b1 m + (1 - b1) g
+        self.v = self.b2 * self.v + (1.0 - self.b2) * g ** 2  # v <- b2 v + (1 - b2) g^2
+        m_hat = self.m / (1.0 - self.b1 ** self.t)  # m^ = m / (1 - b1^t)
+        v_hat = self.v / (1.0 - self.b2 ** self.t)  # v^ = v / (1 - b2^t)
+        self.params.flat -= self.lr * m_hat / (np.sqrt(v_hat) + self.eps)  # theta <- theta - lr m^/(sqrt(v^)+eps)
 
 
 def soft_update(target, source, tau):
     """Eq. (7): theta' <- tau theta + (1 - tau) theta', for every parameter."""
-    target.params.flat *= 1.0 - tau
-    target.params.flat += tau * source.params.flat
-
-
-def atomic_write(path, write):
-    """Call ``write(file)`` on a temporary file beside ``path``, then rename it.
-
-    A reader (or a crash) never sees a half-written ``path``.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode of a new file
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path, text):
-    """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`atomic_write`."""
-    atomic_write(path, lambda f: f.write(text.encode()))
+    target.params.flat[:] = tau * source.params.flat + (1.0 - tau) * target.params.flat

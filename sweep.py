@@ -24,13 +24,15 @@ import json
 import math
 import os
 
+import tooling
+
 if __name__ == "__main__":
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as in maxher.py: tiny matrices, one process per core
+    tooling.one_blas_thread()  # before NumPy is imported
 
 import numpy as np
 
 from maxher import Config, run_many
-from nets import atomic_write_text
+from tooling import atomic_write_text
 
 VARIANTS = ("future", "max", "max-soft", "max-future", "future+max")
 

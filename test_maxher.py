@@ -4,15 +4,28 @@ centred finite differences, values worked out by hand, or a plain re-derivation.
 Run:  python -m pytest -q
 """
 
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from envs import PointGoalEnv
+import maxher
+import sweep
+from envs import Box, PointGoalEnv
+from maxher import (STRATEGIES, Agent, Batch, Config, Episode, RelabelContext, bellman_target,
+                    compute_loss_pi, compute_loss_q, first_reach, max_her_scores, policy, q_value,
+                    relabel_stats, relabelled_transitions, run_many, trailing_mean, train)
 from nets import MLP, Adam, soft_update
+
+HERE = Path(__file__).resolve().parent
 
 
 # ----------------------------------------------------------------------------
-# Finite differences
+# Finite differences (the independent reference for every gradient)
 # ----------------------------------------------------------------------------
 def numerical_grad(f, x, h=1e-6):
     """Centred finite differences of the scalar f() with respect to array x (in place)."""
@@ -40,6 +53,7 @@ def rel_error(a, b):
 @pytest.mark.parametrize("sizes", [[3, 5, 2], [4, 7, 6, 1], [2, 3, 3, 3, 4]])
 @pytest.mark.parametrize("out_activation", [None, "tanh"])
 def test_mlp_backward_matches_finite_differences(sizes, out_activation):
+    """Catches a wrong backward pass (a missing ReLU mask or tanh', a transposed weight gradient) in any layer."""
     rng = np.random.default_rng(len(sizes) + (out_activation is None))
     net = MLP(sizes, out_activation=out_activation, rng=rng)
     x = rng.normal(size=(6, sizes[0]))
@@ -73,6 +87,7 @@ def test_forward_keeps_nothing_on_the_network():
 
 
 def test_mlp_forward_by_hand():
+    """Catches a forward pass that skips a bias, the ReLU or the tanh, or params that are not views of .flat."""
     net = MLP([2, 2, 1], out_activation="tanh", rng=np.random.default_rng(0))
     net.params["W1"] = [[1.0, -1.0], [2.0, 0.5]]
     net.params["b1"] = [0.0, -1.0]
@@ -85,6 +100,7 @@ def test_mlp_forward_by_hand():
 
 
 def test_mlp_init_is_pytorch_default_and_seeded():
+    """Catches an initialisation that ignores its Generator or uses another range than PyTorch's U(+-1/sqrt(fan_in))."""
     a = MLP([9, 20, 1], rng=np.random.default_rng(3))
     b = MLP([9, 20, 1], rng=np.random.default_rng(3))
     assert np.array_equal(a.params.flat, b.params.flat)
@@ -93,53 +109,15 @@ def test_mlp_init_is_pytorch_default_and_seeded():
 
 
 def test_mlp_rejects_bad_arguments():
+    """Catches an MLP built silently from an unknown activation or a single layer width."""
     with pytest.raises(ValueError, match="out_activation"):
         MLP([2, 3, 1], out_activation="sigmoid")
     with pytest.raises(ValueError, match="sizes"):
         MLP([2])
 
 
-def test_actor_chain_gradient_matches_finite_differences():
-    """d/dtheta^mu of mean(Q(s, mu(s, g), g)), built as in compute_loss_pi (Eq. 6)."""
-    from maxher import Agent, Config, compute_loss_pi, q_value, policy
-
-    rng = np.random.default_rng(1)
-    agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
-    o, g = rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
-
-    def minus_j():
-        a, _ = policy(agent.actor, o, g)
-        return -np.mean(q_value(agent.critic, o, a, g)[0])
-
-    loss, grads = compute_loss_pi(agent, o, g)
-    assert loss == pytest.approx(minus_j(), abs=1e-12)
-    critic_before = agent.critic.params.flat.copy()
-    for name in agent.actor.params:
-        assert rel_error(grads[name], numerical_grad(minus_j, agent.actor.params[name])) < 1e-6, name
-    assert np.array_equal(agent.critic.params.flat, critic_before)
-
-
-def test_critic_loss_gradient_matches_finite_differences():
-    """dL/dtheta^Q of Eq. (4) from compute_loss_q; the target y is held fixed (target networks)."""
-    from maxher import Agent, Config, compute_loss_q
-
-    rng = np.random.default_rng(3)
-    agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
-    batch = (rng.normal(size=(8, 2)), rng.uniform(-1, 1, (8, 2)), np.where(rng.random(8) < 0.3, 100.0, -1.0),
-             rng.normal(size=(8, 2)), rng.normal(size=(8, 2)), (rng.random(8) < 0.3).astype(float))
-    loss, grads = compute_loss_q(agent, batch, 0.98, (-50.0, 100.0))
-    analytic = {name: grads[name].copy() for name in grads}  # the agent reuses its gradient buffer
-
-    def loss_only():
-        return compute_loss_q(agent, batch, 0.98, (-50.0, 100.0))[0]
-
-    # h = 1e-3: the loss is in the thousands, so a tiny h loses small entries to rounding;
-    # centred differences are exact for this piecewise-quadratic loss unless h crosses a ReLU kink.
-    for name in analytic:
-        assert rel_error(analytic[name], numerical_grad(loss_only, agent.critic.params[name], h=1e-3)) < 1e-6, name
-
-
 def test_adam_first_two_steps_by_hand():
+    """Catches Adam without bias correction, with eps in the wrong place, or with the moments updated wrongly."""
     p = MLP([1, 1], rng=np.random.default_rng(0))  # W1 (1, 1), b1 (1,)
     p.params["W1"] = [[1.0]]
     p.params["b1"] = [-2.0]
@@ -164,6 +142,7 @@ def test_adam_first_two_steps_by_hand():
 
 
 def test_soft_update_by_hand():
+    """Catches erratum 1 (the target becoming the online network) or tau applied to the wrong side of Eq. (7)."""
     src = MLP([1, 2], rng=np.random.default_rng(0))
     tgt = src.copy()
     src.params["W1"] = [[4.0, -2.0]]
@@ -177,6 +156,7 @@ def test_soft_update_by_hand():
 
 
 def test_copy_is_independent():
+    """Catches target networks that share memory with the online ones (Alg. 1, line 2)."""
     a = MLP([2, 3, 1], rng=np.random.default_rng(0))
     b = a.copy()
     assert np.array_equal(a.params.flat, b.params.flat)
@@ -198,6 +178,7 @@ def test_pickled_network_keeps_its_parameters_as_views():
 
 
 def test_save_load_roundtrip_and_shape_mismatch(tmp_path):
+    """Catches a save that loses parameters, a load that accepts the wrong shapes or junk, and temp files left behind."""
     a = MLP([2, 3, 1], rng=np.random.default_rng(0))
     a.save(tmp_path / "a.npz")
     b = MLP([2, 3, 1], rng=np.random.default_rng(1)).load(tmp_path / "a.npz")
@@ -222,6 +203,7 @@ def put(env, pos, goal):
 
 
 def test_env_dynamics_1d_and_2d():
+    """Catches dynamics other than s' = s + a dt, or an observation that is not the achieved goal."""
     env = PointGoalEnv(dim=1, dt=0.1)
     put(env, [1.0], [4.0])
     obs, r, term, trunc, info = env.step(np.array([0.5]))
@@ -236,6 +218,7 @@ def test_env_dynamics_1d_and_2d():
 
 
 def test_env_clips_actions_and_walls():
+    """Catches actions that are not clipped to [-1, 1] and a robot that leaves the box."""
     env = PointGoalEnv(dim=1, dt=0.1)
     put(env, [0.0], [4.0])
     obs, *_ = env.step(np.array([7.0]))  # clipped to 1
@@ -250,6 +233,7 @@ def test_env_clips_actions_and_walls():
 
 
 def test_env_reward_and_termination_at_the_tolerance():
+    """Catches an off-by-the-boundary tolerance (< instead of <=) and stepping after the episode ended."""
     env = PointGoalEnv(dim=1, dt=1.0, tolerance=0.25)  # binary fractions: exact arithmetic
     put(env, [0.0], [1.25])
     obs, r, term, trunc, info = env.step(np.array([1.0]))  # distance exactly 0.25: reached
@@ -265,6 +249,7 @@ def test_env_reward_and_termination_at_the_tolerance():
 
 
 def test_env_truncates_at_the_step_limit_without_terminating():
+    """Catches a time limit reported as termination, or an episode that never ends."""
     env = PointGoalEnv(dim=1, max_steps=3)
     put(env, [-4.0], [4.0])
     flags = [env.step(np.array([0.0]))[2:4] for _ in range(3)]
@@ -272,6 +257,7 @@ def test_env_truncates_at_the_step_limit_without_terminating():
 
 
 def test_env_compute_reward_is_vectorised():
+    """Catches a compute_reward that only works on one goal at a time or disagrees with compute_terminated."""
     env = PointGoalEnv(dim=2)
     rng = np.random.default_rng(0)
     ag = rng.uniform(-0.1, 0.1, size=(50, 2))
@@ -286,7 +272,20 @@ def test_env_compute_reward_is_vectorised():
     assert env1.compute_reward(np.array([[0.0], [1.0]]), np.array([[0.01], [0.0]]), {}).tolist() == [100.0, -1.0]
 
 
+def test_step_pays_the_reward_that_compute_reward_defines():
+    """One definition of the reward: a subclass overriding compute_reward changes step's reward too."""
+    class Dense(PointGoalEnv):
+        def compute_reward(self, achieved_goal, desired_goal, info):
+            return -np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
+
+    env = Dense(dim=1, dt=1.0)
+    put(env, [0.0], [3.0])
+    _, r, *_ = env.step(np.array([1.0]))
+    assert r == -2.0
+
+
 def test_env_seeding():
+    """Catches an env whose reset(seed) does not reproduce, or whose unseeded reset restarts the stream."""
     def start(seed, dim=2):
         obs, _ = PointGoalEnv(dim=dim).reset(seed=seed)
         return np.concatenate([obs["observation"], obs["desired_goal"]])
@@ -304,6 +303,7 @@ def test_env_seeding():
 
 
 def test_env_starts_and_goals_cover_the_box_and_never_start_solved():
+    """Catches starts and goals drawn from part of the box, or episodes won at t = 0."""
     for dim, half in ((1, 5.0), (2, 1.5)):
         env = PointGoalEnv(dim=dim)
         env.reset(seed=0)
@@ -323,6 +323,7 @@ def test_env_starts_and_goals_cover_the_box_and_never_start_solved():
     (np.array([np.inf]), "finite"),
 ])
 def test_env_rejects_bad_actions(action, message):
+    """Catches actions of the wrong shape or non-finite actions silently accepted."""
     env = PointGoalEnv(dim=1)
     env.reset(seed=0)
     with pytest.raises(ValueError, match=message):
@@ -330,19 +331,64 @@ def test_env_rejects_bad_actions(action, message):
 
 
 def test_env_rejects_bad_dim():
+    """Catches an env built for a task the paper does not have."""
     with pytest.raises(ValueError, match="dim"):
         PointGoalEnv(dim=3)
 
 
 # ----------------------------------------------------------------------------
-# maxher.py: goal strategies on a hand-made episode
+# maxher.py: the DDPG losses, Eq. (4)-(6)
 # ----------------------------------------------------------------------------
-from envs import Box  # noqa: E402
-from maxher import (STRATEGIES, Agent, Config, Episode, RelabelContext, bellman_target,  # noqa: E402
-                    first_reach, max_her_scores, q_value, policy, relabelled_transitions,
-                    run_many, trailing_mean, train)
+def test_actor_chain_gradient_matches_finite_differences():
+    """d/dtheta^mu of mean(Q(s, mu(s, g), g)), built as in compute_loss_pi (Eq. 6)."""
+    rng = np.random.default_rng(1)
+    agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
+    o, g = rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
+
+    def minus_j():
+        a, _ = policy(agent.actor, o, g)
+        return -np.mean(q_value(agent.critic, o, a, g)[0])
+
+    loss, grads = compute_loss_pi(agent, o, g)
+    assert loss == pytest.approx(minus_j(), abs=1e-12)
+    critic_before = agent.critic.params.flat.copy()
+    for name in agent.actor.params:
+        assert rel_error(grads[name], numerical_grad(minus_j, agent.actor.params[name])) < 1e-6, name
+    assert np.array_equal(agent.critic.params.flat, critic_before)
 
 
+def test_critic_loss_gradient_matches_finite_differences():
+    """dL/dtheta^Q of Eq. (4) from compute_loss_q; the target y is held fixed (target networks)."""
+    rng = np.random.default_rng(3)
+    agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
+    batch = Batch(rng.normal(size=(8, 2)), rng.uniform(-1, 1, (8, 2)), np.where(rng.random(8) < 0.3, 100.0, -1.0),
+                  rng.normal(size=(8, 2)), rng.normal(size=(8, 2)), (rng.random(8) < 0.3).astype(float))
+    loss, analytic = compute_loss_q(agent, batch, 0.98, (-50.0, 100.0))  # fresh arrays: no out= given
+
+    def loss_only():
+        return compute_loss_q(agent, batch, 0.98, (-50.0, 100.0))[0]
+
+    # h = 1e-3: the loss is in the thousands, so a tiny h loses small entries to rounding;
+    # centred differences are exact for this piecewise-quadratic loss unless h crosses a ReLU kink.
+    for name in analytic:
+        assert rel_error(analytic[name], numerical_grad(loss_only, agent.critic.params[name], h=1e-3)) < 1e-6, name
+
+
+def test_bellman_target_terminal_does_not_bootstrap():
+    """Catches erratum 5 (bootstrapping past the goal) and a clip that is not applied."""
+    agent = constant_critic_agent(7.0)
+    r = np.array([100.0, -1.0, -1.0])
+    done = np.array([1.0, 0.0, 0.0])
+    o2, g = np.zeros((3, 1)), np.zeros((3, 1))
+    y = bellman_target(agent, r, o2, g, done, 0.5, (-np.inf, np.inf))
+    assert y.tolist() == [100.0, -1.0 + 0.5 * 7.0, -1.0 + 0.5 * 7.0]
+    y = bellman_target(agent, r, o2, g, done, 0.5, (-2.0, 50.0))
+    assert y.tolist() == [50.0, 2.5, 2.5]  # clipped to the attainable range
+
+
+# ----------------------------------------------------------------------------
+# maxher.py: goal strategies on hand-made episodes
+# ----------------------------------------------------------------------------
 def hand_episode(positions=(0.0, 1.0, 2.0, 3.0), goal=10.0):
     """A 1D episode visiting ``positions`` (T = len - 1 transitions, each +1 step)."""
     p = np.array(positions)[:, None]
@@ -354,22 +400,26 @@ def hand_env():
 
 
 def relabel(strategy, ep, rng=0, k=4, seen=None, agent=None, bounds=(-np.inf, np.inf), gamma=0.98, alpha=1.0):
-    ctx = RelabelContext(np.random.default_rng(rng), k, agent, hand_env(), gamma, bounds, seen, alpha)
+    ctx = RelabelContext(rng=np.random.default_rng(rng), k=k, agent=agent, env=hand_env(), gamma=gamma,
+                         bounds=bounds, seen=seen, alpha=alpha)
     t, goals = STRATEGIES[strategy](ep, ctx)
     return t, goals, relabelled_transitions(ep, t, goals, hand_env())
 
 
 def test_registry_lists_every_strategy_of_the_paper_then_the_variants():
+    """Catches a strategy missing from the one registry that the CLI reads its choices from."""
     assert list(STRATEGIES) == ["none", "final", "future", "episode", "random", "max",
                                 "max-soft", "max-future", "future+max"]
 
 
 def test_none_adds_nothing():
+    """Catches no-HER adding relabelled transitions."""
     t, goals, (o, a, r, o2, g, done) = relabel("none", hand_episode())
     assert len(t) == 0 and len(r) == 0 and goals.shape == (0, 1)
 
 
 def test_final_uses_the_last_achieved_state():
+    """Catches `final` using the desired goal or s_T-1, and a reward or done flag not recomputed."""
     t, goals, (o, a, r, o2, g, done) = relabel("final", hand_episode())
     assert t.tolist() == [0, 1, 2]
     assert goals[:, 0].tolist() == [3.0, 3.0, 3.0]
@@ -380,6 +430,7 @@ def test_final_uses_the_last_achieved_state():
 
 
 def test_future_never_looks_backwards_and_covers_every_later_state():
+    """Catches `future` drawing a state from before the transition, or never drawing some later ones."""
     ep = hand_episode()
     seen_pairs = set()
     for seed in range(30):
@@ -392,32 +443,15 @@ def test_future_never_looks_backwards_and_covers_every_later_state():
     assert seen_pairs == {(0, 1.0), (0, 2.0), (0, 3.0), (1, 2.0), (1, 3.0), (2, 3.0)}
 
 
-def check_episode_strategy(fn):
-    """Exercise check (notebook): ``fn(ep, ctx) -> (t, goals)`` behaves as the `episode` strategy."""
-    ep = hand_episode()
-    pairs = set()
-    for seed in range(30):
-        ctx = RelabelContext(np.random.default_rng(seed), 4, env=hand_env())
-        t, goals = fn(ep, ctx)
-        t, goals = np.asarray(t), np.asarray(goals)
-        assert t.shape == (12,) and goals.shape == (12, 1), "k = 4 goals for each of the 3 transitions"
-        assert np.bincount(t, minlength=3).tolist() == [4, 4, 4], "k goals for every transition"
-        assert set(goals[:, 0]) <= {1.0, 2.0, 3.0}, "goals must be states achieved in this episode"
-        _, _, r, _, _, done = relabelled_transitions(ep, t, goals, hand_env())
-        assert np.array_equal(done == 1.0, goals[:, 0] == ep.ag[t + 1, 0])
-        assert np.array_equal(r, np.where(done == 1.0, 100.0, -1.0))
-        pairs |= {(int(ti), float(gi)) for ti, gi in zip(t, goals[:, 0])}
-    assert (2, 1.0) in pairs, "unlike future, episode may pick a state reached before the transition"
-    assert len(pairs) == 9, "every (transition, achieved state) pair should be possible"
-
-
 def test_episode_draws_from_the_whole_episode():
+    """Catches `episode` restricted to future states; and the exercise check failing to tell the two apart."""
     check_episode_strategy(STRATEGIES["episode"])
-    with pytest.raises(AssertionError):
+    with pytest.raises(AssertionError, match="may pick a state reached before the transition"):
         check_episode_strategy(STRATEGIES["future"])  # the check tells them apart
 
 
 def test_random_only_uses_states_already_seen():
+    """Catches `random` inventing goals nobody achieved, or rewards not recomputed for them."""
     seen = np.array([[7.0], [2.0]])
     t, goals, (_, _, r, _, _, done) = relabel("random", hand_episode(), seen=seen, k=3)
     assert set(goals[:, 0]) <= {7.0, 2.0} and len(t) == 9
@@ -444,6 +478,7 @@ def constant_critic_agent(c, gamma=0.5):
     (200.0, [2 * 100.0 ** 2 + 101.0 ** 2] * 2 + [100.0 ** 2 + 2 * 101.0 ** 2], 3.0),
 ])
 def test_max_her_on_a_critic_with_a_known_landscape(c, expected_delta, expected_goal):
+    """Catches Max HER scoring with the wrong sign, summing the wrong axis, or not recomputing r^ and done^."""
     ep = hand_episode((0.0, 1.0, 1.0, 3.0))
     agent = constant_critic_agent(c)
     g_new, delta = max_her_scores(ep, agent, hand_env(), 0.5, (-np.inf, np.inf))
@@ -467,6 +502,7 @@ def goal_frequencies(strategy, ep, agent, alpha, k=3000, seed=0):
     (200.0, {1.0: 1.0}),  # alpha large: every draw is Max HER's goal
 ])
 def test_max_soft_samples_goals_by_delta_to_the_alpha(alpha, expected):
+    """Catches max-soft's probabilities not being delta^alpha normalised (alpha = 0, 1 and large)."""
     ep = hand_episode((0.0, 1.0, 1.0, 3.0))
     agent = constant_critic_agent(0.0)
     freq, t = goal_frequencies("max-soft", ep, agent, alpha)
@@ -485,6 +521,7 @@ def test_max_soft_samples_goals_by_delta_to_the_alpha(alpha, expected):
     (200.0, [3.0, 3.0, 3.0]),
 ])
 def test_max_future_keeps_the_largest_error_among_future_candidates(c, expected_goals):
+    """Catches max-future keeping the smallest error, or a candidate from the past."""
     ep = hand_episode()  # 0, 1, 2, 3
     t, goals, (_, _, r, _, _, done) = relabel("max-future", ep, rng=0, k=8, agent=constant_critic_agent(c),
                                               gamma=0.5)
@@ -494,6 +531,7 @@ def test_max_future_keeps_the_largest_error_among_future_candidates(c, expected_
 
 
 def test_future_plus_max_is_future_then_the_max_goal():
+    """Catches future+max dropping either of its two parts."""
     ep = hand_episode((0.0, 1.0, 1.0, 3.0))
     agent = constant_critic_agent(0.0)
     t, goals, _ = relabel("future+max", ep, rng=3, k=4, agent=agent, gamma=0.5)
@@ -503,6 +541,7 @@ def test_future_plus_max_is_future_then_the_max_goal():
 
 
 def test_max_her_batched_scores_equal_a_plain_double_loop():
+    """Catches a batched Eq. (9)-(10) that pairs candidates with the wrong transitions (the independent double loop)."""
     rng = np.random.default_rng(4)
     env = PointGoalEnv(dim=2)
     agent = Agent(2, 2, 2, Config(dim=2).resolved(), rng)
@@ -531,19 +570,8 @@ def test_max_her_batched_scores_equal_a_plain_double_loop():
     assert np.ptp(delta) > 0  # a landscape, not a constant
 
 
-def test_bellman_target_terminal_does_not_bootstrap():
-    agent = constant_critic_agent(7.0)
-    r = np.array([100.0, -1.0, -1.0])
-    done = np.array([1.0, 0.0, 0.0])
-    o2, g = np.zeros((3, 1)), np.zeros((3, 1))
-    y = bellman_target(agent, r, o2, g, done, 0.5, (-np.inf, np.inf))
-    assert y.tolist() == [100.0, -1.0 + 0.5 * 7.0, -1.0 + 0.5 * 7.0]
-    y = bellman_target(agent, r, o2, g, done, 0.5, (-2.0, 50.0))
-    assert y.tolist() == [50.0, 2.5, 2.5]  # clipped to the attainable range
-
-
 # ----------------------------------------------------------------------------
-# maxher.py: training loop
+# maxher.py: Algorithm 1, the training loop, and what it records
 # ----------------------------------------------------------------------------
 class TinyGoalEnv:
     """A goal env unlike PointGoalEnv: the observation (position, time left) is not the goal.
@@ -593,28 +621,33 @@ TINY = dict(hidden=5, episodes=6, batch_size=8, n_eval=2, snapshot_every=2)
 
 @pytest.mark.parametrize("strategy", list(STRATEGIES))
 def test_train_runs_every_strategy_on_a_duck_typed_env(strategy):
+    """Catches a strategy or a training loop that assumes the observation is the goal."""
     hist = train(Config(strategy=strategy, **TINY), env_factory=TinyGoalEnv)
     assert hist["diverged"] is None
     assert len(hist["episode"]) == 6
     for key in ("train_return", "eval_success", "critic_loss", "epsilon", "wall_time"):
         assert hist[key].shape == (6,)
     assert np.all(np.isfinite(hist["critic_loss"][2:]))
-    assert np.all((hist["eval_success"] >= 0) & (hist["eval_success"] <= 1))
     assert hist["q_snapshots"]["episode"].tolist() == [1, 2, 4, 6]
+    # The last evaluation, redone outside train(): the final actor on the last episode's seeds.
+    eval_rng = maxher.RunGenerators.from_seed(0).eval
+    for _ in range(6):
+        seeds = eval_rng.integers(2 ** 63, size=2)
+    again = maxher.evaluate(hist["agent"].actor, [TinyGoalEnv(), TinyGoalEnv()], seeds)
+    assert hist["eval_success"][-1] == again["success"].mean()
+    assert hist["eval_return"][-1] == again["return"].mean()
     assert (strategy == "none") == bool(np.all(np.isnan(hist["relabel_success"])))
 
 
 def test_time_limit_is_not_terminal_but_reaching_the_goal_is(monkeypatch):
     """Spy on what train stores: the done flag of every real transition."""
-    import maxher
-
     stored = []
     original = maxher.ReplayBuffer.add
 
-    def spy(self, o, a, r, o2, g, done):
-        if len(r) == 1:  # a real transition (relabelled ones come as a batch)
-            stored.append((float(r[0]), float(done[0])))
-        return original(self, o, a, r, o2, g, done)
+    def spy(self, batch):
+        if len(batch.r) == 1:  # a real transition (relabelled ones come as a batch)
+            stored.append((float(batch.r[0]), float(batch.done[0])))
+        return original(self, batch)
 
     monkeypatch.setattr(maxher.ReplayBuffer, "add", spy)
     hist = train(Config(strategy="none", **{**TINY, "episodes": 40}), env_factory=TinyGoalEnv)
@@ -628,6 +661,7 @@ def test_time_limit_is_not_terminal_but_reaching_the_goal_is(monkeypatch):
 
 
 def test_epsilon_decays_per_step_or_per_episode():
+    """Catches an epsilon schedule other than the configured one (erratum 4)."""
     per_step = train(Config(strategy="none", eps_schedule="step", **TINY), env_factory=TinyGoalEnv)
     steps = np.cumsum(per_step["train_length"])
     assert per_step["epsilon"] == pytest.approx(np.maximum(0.05, 0.999 ** steps), rel=1e-12)
@@ -637,6 +671,7 @@ def test_epsilon_decays_per_step_or_per_episode():
 
 
 def test_same_seed_same_numbers_bit_for_bit():
+    """Catches hidden global randomness: the same seed must give the same numbers, another seed others."""
     def numbers(seed, strategy="max"):
         h = train(Config(strategy=strategy, seed=seed, **TINY), env_factory=TinyGoalEnv)
         keys = [k for k, v in h.items() if isinstance(v, np.ndarray) and k != "wall_time"]
@@ -650,6 +685,7 @@ def test_same_seed_same_numbers_bit_for_bit():
 
 
 def test_paper_task_is_reproducible_and_parallel_runs_match_sequential():
+    """Catches results that depend on the number of worker processes."""
     cfgs = [Config(dim=d, strategy=s, episodes=3, seed=1) for d in (1, 2) for s in ("future", "max")]
     seq = run_many(cfgs, jobs=1)
     par = run_many(cfgs, jobs=2)
@@ -661,6 +697,7 @@ def test_paper_task_is_reproducible_and_parallel_runs_match_sequential():
 
 
 def test_non_finite_loss_stops_with_where_it_happened():
+    """Catches a diverged run that goes on training on NaNs or loses the episodes before it."""
     hist = train(Config(strategy="future", **{**TINY, "batch_size": 1, "episodes": 50}),
                  env_factory=lambda: TinyGoalEnv(nan_reward_at=(3, 2)))
     assert hist["diverged"].startswith("non-finite loss at episode ")
@@ -671,37 +708,47 @@ def test_non_finite_loss_stops_with_where_it_happened():
 
 
 def test_first_reach_and_trailing_mean_by_hand():
+    """Catches off-by-one episode counts in 'episodes to 90%' and the last-10 average."""
     assert first_reach([0.1, 0.95, 0.3, 1.0]) == 2
     assert first_reach([0.1, 0.2]) is None
     m = trailing_mean([1, 0, 1, 1], window=2)
     assert np.isnan(m[0]) and m[1:].tolist() == [0.5, 0.5, 1.0]
 
 
+def test_relabel_stats_by_hand():
+    """Catches wrong relabelling statistics (success share, time in episode, distance, spread)."""
+    ep = hand_episode()  # ag = 0, 1, 2, 3; true goal 10
+    t = np.array([0, 1, 2])
+    goals = np.array([[3.0], [2.0], [7.0]])  # ag[3], ag[2], and one from elsewhere
+    done = np.array([0.0, 1.0, 0.0])
+    success, when, distance, spread = relabel_stats(ep, goals, done)
+    assert success == pytest.approx(1 / 3)
+    assert when == pytest.approx((3 / 3 + 2 / 3) / 2)  # the goal from elsewhere is left out
+    assert distance == pytest.approx((7 + 8 + 3) / 3)
+    assert spread == pytest.approx(np.sqrt(((3 - 4) ** 2 + (2 - 4) ** 2 + (7 - 4) ** 2) / 3))  # mean goal 4
+    assert relabel_stats(ep, np.full((3, 1), 3.0), done)[3] == 0.0  # one goal for the whole episode
+    assert np.all(np.isnan(relabel_stats(ep, goals[:0], done[:0])))
+
+
 def test_config_rejects_invalid_values():
-    for bad in (dict(dim=3), dict(strategy="maxx"), dict(episodes=0), dict(gamma=1.0),
-                dict(eps_schedule="hour"), dict(batch_size=10, buffer_size=5)):
-        with pytest.raises(ValueError):
+    """Catches a Config that accepts a value training cannot use."""
+    for bad, message in ((dict(dim=3), "dim must be 1 or 2"), (dict(strategy="maxx"), "strategy must be one of"),
+                         (dict(episodes=0), "episodes must be positive"), (dict(gamma=1.0), "gamma must lie in"),
+                         (dict(eps_schedule="hour"), "eps_schedule must be"),
+                         (dict(batch_size=10, buffer_size=5), "buffer_size must be at least batch_size")):
+        with pytest.raises(ValueError, match=message):
             Config(**bad)
     assert Config(dim=2).resolved().hidden == 20 and Config(dim=1).resolved().hidden == 4
 
 
 # ----------------------------------------------------------------------------
-# The command line
+# maxher.py: the command line
 # ----------------------------------------------------------------------------
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import maxher  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-
-
 @pytest.mark.parametrize("args", [["--strategy", "maxx"], ["--dim", "3"], ["--episodes", "0"],
                                   ["--seeds", "0"], ["--episodes", "ten"], ["--gamma", "1.5"],
                                   ["--eval", "/nonexistent/run"], ["--bogus"]])
 def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(args, tmp_path):
+    """Catches a CLI mistake that prints a traceback, exits with another status or starts a run folder."""
     proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), *args, "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
@@ -711,13 +758,16 @@ def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(args, tmp_path):
 
 
 def test_cli_help_lists_the_registry():
+    """Catches --strategy choices that are not exactly the registry's (plus 'all')."""
     proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), "--help"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0
-    assert all(s in proc.stdout for s in STRATEGIES) and "--eval" in proc.stdout
+    assert "--strategy {" + ",".join([*STRATEGIES, "all"]) + "}" in proc.stdout.replace("\n", "")
+    assert "--eval RUN_DIR" in proc.stdout
 
 
 def test_cli_run_folder_and_eval(tmp_path, capsys):
+    """Catches a run folder missing a file, half-written files, and --eval failing on a real run."""
     assert maxher.main(["--dim", "2", "--strategy", "future", "--episodes", "3", "--out", str(tmp_path),
                         "--quiet"]) == 0
     (run,) = tmp_path.iterdir()
@@ -737,13 +787,13 @@ def test_cli_run_folder_and_eval(tmp_path, capsys):
     assert (leaf / "eval_trajectories.png").is_file()
     # a critic of the wrong shape is a clear error, exit status 2
     MLP([3, 7, 1]).save(leaf / "critic.npz")
-    with pytest.raises(SystemExit) as exit_info:
+    with pytest.raises(SystemExit, match="^2$"):
         maxher.main(["--eval", str(leaf)])
-    assert exit_info.value.code == 2
     assert "needs" in capsys.readouterr().err
 
 
 def test_cli_several_strategies_and_seeds(tmp_path, capsys):
+    """Catches --strategy all / --seeds losing runs or writing them to the wrong folders."""
     assert maxher.main(["--strategy", "all", "--seeds", "2", "--episodes", "2", "--jobs", "2",
                         "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
     (run,) = tmp_path.iterdir()
@@ -756,6 +806,7 @@ def test_cli_several_strategies_and_seeds(tmp_path, capsys):
 
 
 def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
+    """Catches a diverged run that exits 0, hides where it diverged, or writes nothing."""
     code = maxher.main(["--episodes", "3", "--lr-critic", "1e200", "--no-clip-target",
                         "--out", str(tmp_path), "--quiet", "--no-plot"])
     assert code == 1
@@ -766,25 +817,88 @@ def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
     assert json.loads((run / "max" / "seed0" / "summary.json").read_text())["diverged"]
 
 
-def test_relabel_stats_by_hand():
-    from maxher import relabel_stats
+# ----------------------------------------------------------------------------
+# sweep.py: the statistics, against values worked out by hand
+# ----------------------------------------------------------------------------
+def test_mann_whitney_without_ties_by_hand():
+    # x all below y: U_x = 0, mean n1 n2 / 2 = 4.5, variance n1 n2 (n + 1) / 12 = 5.25,
+    # z = (4.5 - 0.5) / sqrt(5.25), two-sided p = erfc(z / sqrt 2) = 0.0808556
+    """Catches a Mann-Whitney U or p-value that differs from the hand computation."""
+    u, p = sweep.mann_whitney_u([1, 2, 3], [4, 5, 6])
+    assert u == 0.0
+    assert p == pytest.approx(math.erfc(4 / math.sqrt(5.25) / math.sqrt(2)), rel=1e-12)
+    assert p == pytest.approx(0.0808556, abs=1e-7)
+    assert sweep.mann_whitney_u([4, 5, 6], [1, 2, 3])[0] == 9.0
 
-    ep = hand_episode()  # ag = 0, 1, 2, 3; true goal 10
-    t = np.array([0, 1, 2])
-    goals = np.array([[3.0], [2.0], [7.0]])  # ag[3], ag[2], and one from elsewhere
-    done = np.array([0.0, 1.0, 0.0])
-    success, when, distance, spread = relabel_stats(ep, t, goals, done)
-    assert success == pytest.approx(1 / 3)
-    assert when == pytest.approx((3 / 3 + 2 / 3) / 2)  # the goal from elsewhere is left out
-    assert distance == pytest.approx((7 + 8 + 3) / 3)
-    assert spread == pytest.approx(np.sqrt(((3 - 4) ** 2 + (2 - 4) ** 2 + (7 - 4) ** 2) / 3))  # mean goal 4
-    assert relabel_stats(ep, t, np.full((3, 1), 3.0), done)[3] == 0.0  # one goal for the whole episode
-    assert np.all(np.isnan(relabel_stats(ep, t[:0], goals[:0], done[:0])))
+
+def test_mann_whitney_with_ties_by_hand():
+    # pooled 1,1,1 -> rank 2; 2,2,2 -> 5; 3,3 -> 7.5; 5 -> 9.  R_x = 2+2+5+9 = 18, U_x = 18 - 10 = 8.
+    # tie term sum(t^3 - t) = 24 + 24 + 6 = 54; var = 20/12 * (10 - 54/72) = 15.41667
+    """Catches a tie correction that is missing or wrong."""
+    u, p = sweep.mann_whitney_u([1, 1, 2, 5], [1, 2, 2, 3, 3])
+    assert u == 8.0
+    assert p == pytest.approx(math.erfc((2 - 0.5) / math.sqrt(20 / 12 * 9.25) / math.sqrt(2)), rel=1e-12)
+    assert sweep.mann_whitney_u([3, 3], [3, 3, 3]) == (3.0, 1.0)  # all tied: no evidence
+    assert sweep.average_ranks([3, 1, 3, 2]).tolist() == [3.5, 1.0, 3.5, 2.0]
+
+
+def test_bootstrap_intervals():
+    """Catches bootstrap intervals that do not approach the normal-theory interval."""
+    rng = np.random.default_rng(0)
+    assert sweep.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
+    x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
+    lo, hi = sweep.bootstrap_ci(x, np.mean, rng)
+    half = 1.96 * x.std() / math.sqrt(len(x))  # the normal-theory interval it should approach
+    assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
+    lo, hi = sweep.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
+    assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)
+
+
+def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
+    """Catches a sweep whose tables cannot be regenerated from the saved numbers."""
+    out = tmp_path / "s"
+    sweep.main(["--seeds", "2", "--tasks", "1D", "--strategies", "future", "max", "--episodes", "3",
+                "--jobs", "1", "--out", str(out)])
+    saved = json.loads((tmp_path / "s.json").read_text())
+    assert [r["strategy"] for r in saved["runs"]["1D"]] == ["future", "future", "max", "max"]
+    assert set(saved["table"]["1D"]) == {"future", "max"} and "p_vs_future" in saved["table"]["1D"]["max"]
+    text = (tmp_path / "s.md").read_text()
+    assert "| max |" in text and "Mann-Whitney" in text
+    sweep.main(["--from", str(tmp_path / "s.json")])
+    assert (tmp_path / "s.md").read_text() == text  # the same tables from the saved numbers
+
+
+def test_spearman_by_hand():
+    """Catches a rank correlation that differs from the hand computation."""
+    assert sweep.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert sweep.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks (1, 2, 3) against (1, 3, 2): 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 24 = 0.5
+    assert sweep.spearman([1, 2, 3], [5, 9, 7]) == pytest.approx(0.5)
+    assert np.isnan(sweep.spearman([1, 1, 1], [1, 2, 3]))
 
 
 # ----------------------------------------------------------------------------
 # Exercise checks used by the notebook's self-check cells (each tested here)
 # ----------------------------------------------------------------------------
+def check_episode_strategy(fn):
+    """Exercise check (notebook): ``fn(ep, ctx) -> (t, goals)`` behaves as the `episode` strategy."""
+    ep = hand_episode()
+    pairs = set()
+    for seed in range(30):
+        ctx = RelabelContext(rng=np.random.default_rng(seed), k=4, env=hand_env())
+        t, goals = fn(ep, ctx)
+        t, goals = np.asarray(t), np.asarray(goals)
+        assert t.shape == (12,) and goals.shape == (12, 1), "k = 4 goals for each of the 3 transitions"
+        assert np.bincount(t, minlength=3).tolist() == [4, 4, 4], "k goals for every transition"
+        assert set(goals[:, 0]) <= {1.0, 2.0, 3.0}, "goals must be states achieved in this episode"
+        _, _, r, _, _, done = relabelled_transitions(ep, t, goals, hand_env())
+        assert np.array_equal(done == 1.0, goals[:, 0] == ep.ag[t + 1, 0])
+        assert np.array_equal(r, np.where(done == 1.0, 100.0, -1.0))
+        pairs |= {(int(ti), float(gi)) for ti, gi in zip(t, goals[:, 0])}
+    assert (2, 1.0) in pairs, "unlike future, episode may pick a state reached before the transition"
+    assert len(pairs) == 9, "every (transition, achieved state) pair should be possible"
+
+
 def check_layer_backward(backward):
     """``backward(dy, x, W, b) -> (dx, dW, db)`` for y = tanh(x @ W + b), against finite differences."""
     rng = np.random.default_rng(0)
@@ -801,12 +915,13 @@ def check_layer_backward(backward):
 
 
 def test_check_layer_backward_accepts_the_right_answer_only():
+    """Catches an exercise check that accepts a backward pass without tanh'."""
     def right(dy, x, W, b):
         dz = dy * (1 - np.tanh(x @ W + b) ** 2)
         return dz @ W.T, x.T @ dz, dz.sum(axis=0)
 
     check_layer_backward(right)
-    with pytest.raises(AssertionError):
+    with pytest.raises(AssertionError, match="dx is wrong"):
         check_layer_backward(lambda dy, x, W, b: (dy @ W.T, x.T @ dy, dy.sum(axis=0)))  # forgot tanh'
 
 
@@ -824,12 +939,13 @@ def check_dense_reward_env(env):
 
 
 def test_check_dense_reward_env():
+    """Catches an exercise check that accepts the sparse reward."""
     class Dense(PointGoalEnv):
         def compute_reward(self, achieved_goal, desired_goal, info):
             return -np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
 
     check_dense_reward_env(Dense(dim=2))
-    with pytest.raises(AssertionError):
+    with pytest.raises(AssertionError, match="reward must be minus the distance"):
         check_dense_reward_env(PointGoalEnv(dim=2))
 
 
@@ -854,6 +970,7 @@ def check_online_max_her(fn):
 
 
 def test_check_online_max_her():
+    """Catches an exercise check that accepts scoring with the target networks."""
     import copy
 
     def online(ep, agent, env, gamma, bounds):
@@ -862,27 +979,36 @@ def test_check_online_max_her():
         return max_her_scores(ep, view, env, gamma, bounds)
 
     check_online_max_her(online)
-    with pytest.raises(AssertionError):
+    with pytest.raises(AssertionError, match="the target networks were used"):
         check_online_max_her(max_her_scores)
 
 
 # ----------------------------------------------------------------------------
-# The notebook: executed headless from a clean kernel; every cell must succeed
+# experiments.ipynb, the README and CI
 # ----------------------------------------------------------------------------
-def test_notebook_executes_cleanly():
+def printed(cell):
+    """The text a code cell printed (its stdout streams)."""
+    return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.get("output_type") == "stream"
+                   and o.get("name") == "stdout")
+
+
+def test_notebook_executes_cleanly_and_its_saved_outputs_are_current():
+    """Catches a notebook cell that fails on the current code, and saved outputs that the code no longer prints."""
     import nbclient
     import nbformat
 
+    saved = nbformat.read(HERE / "experiments.ipynb", as_version=4)
     nb = nbformat.read(HERE / "experiments.ipynb", as_version=4)
     client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
                                      resources={"metadata": {"path": str(HERE)}})
-    client.execute()  # raises CellExecutionError on the first failing cell
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-              if o.get("output_type") == "error"]
-    assert not errors
+    client.execute()  # raises CellExecutionError on the first failing cell (the notebook's own asserts)
+    for i, (old, new) in enumerate(zip(saved.cells, nb.cells)):
+        if new.cell_type == "code":
+            assert printed(new) == printed(old), f"cell {i} prints something else now: re-run the notebook"
 
 
 def test_committed_notebook_carries_its_outputs_and_is_small():
+    """Catches a notebook committed without its outputs, or one too large to review."""
     import nbformat
 
     path = HERE / "experiments.ipynb"
@@ -894,82 +1020,11 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
     assert path.stat().st_size < 5 * 2 ** 20
 
 
-# ----------------------------------------------------------------------------
-# sweep.py: the statistics, against values worked out by hand
-# ----------------------------------------------------------------------------
-import math  # noqa: E402
-
-import sweep  # noqa: E402
-
-
-def test_mann_whitney_without_ties_by_hand():
-    # x all below y: U_x = 0, mean n1 n2 / 2 = 4.5, variance n1 n2 (n + 1) / 12 = 5.25,
-    # z = (4.5 - 0.5) / sqrt(5.25), two-sided p = erfc(z / sqrt 2) = 0.0808556
-    u, p = sweep.mann_whitney_u([1, 2, 3], [4, 5, 6])
-    assert u == 0.0
-    assert p == pytest.approx(math.erfc(4 / math.sqrt(5.25) / math.sqrt(2)), rel=1e-12)
-    assert p == pytest.approx(0.0808556, abs=1e-7)
-    assert sweep.mann_whitney_u([4, 5, 6], [1, 2, 3])[0] == 9.0
-
-
-def test_mann_whitney_with_ties_by_hand():
-    # pooled 1,1,1 -> rank 2; 2,2,2 -> 5; 3,3 -> 7.5; 5 -> 9.  R_x = 2+2+5+9 = 18, U_x = 18 - 10 = 8.
-    # tie term sum(t^3 - t) = 24 + 24 + 6 = 54; var = 20/12 * (10 - 54/72) = 15.41667
-    u, p = sweep.mann_whitney_u([1, 1, 2, 5], [1, 2, 2, 3, 3])
-    assert u == 8.0
-    assert p == pytest.approx(math.erfc((2 - 0.5) / math.sqrt(20 / 12 * 9.25) / math.sqrt(2)), rel=1e-12)
-    assert sweep.mann_whitney_u([3, 3], [3, 3, 3]) == (3.0, 1.0)  # all tied: no evidence
-    assert sweep.average_ranks([3, 1, 3, 2]).tolist() == [3.5, 1.0, 3.5, 2.0]
-
-
-def test_bootstrap_intervals():
-    rng = np.random.default_rng(0)
-    assert sweep.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
-    x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
-    lo, hi = sweep.bootstrap_ci(x, np.mean, rng)
-    half = 1.96 * x.std() / math.sqrt(len(x))  # the normal-theory interval it should approach
-    assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
-    lo, hi = sweep.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
-    assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)
-
-
-def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
-    out = tmp_path / "s"
-    sweep.main(["--seeds", "2", "--tasks", "1D", "--strategies", "future", "max", "--episodes", "3",
-                "--jobs", "1", "--out", str(out)])
-    saved = json.loads((tmp_path / "s.json").read_text())
-    assert [r["strategy"] for r in saved["runs"]["1D"]] == ["future", "future", "max", "max"]
-    assert set(saved["table"]["1D"]) == {"future", "max"} and "p_vs_future" in saved["table"]["1D"]["max"]
-    text = (tmp_path / "s.md").read_text()
-    assert "| max |" in text and "Mann-Whitney" in text
-    sweep.main(["--from", str(tmp_path / "s.json")])
-    assert (tmp_path / "s.md").read_text() == text  # the same tables from the saved numbers
-
-
-def test_spearman_by_hand():
-    assert sweep.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert sweep.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
-    # ranks (1, 2, 3) against (1, 3, 2): 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 24 = 0.5
-    assert sweep.spearman([1, 2, 3], [5, 9, 7]) == pytest.approx(0.5)
-    assert np.isnan(sweep.spearman([1, 1, 1], [1, 2, 3]))
-
-
 def test_ci_runs_the_readme_test_command():
+    """Catches CI running a different test command from the README's."""
     readme = (HERE / "README.md").read_text()
     ci = (HERE / ".ci" / "run").read_text()
     command = "python -m pytest -q"
     assert f"pip install -r requirements.txt && {command}" in readme.split("## ")[0]  # the first screen
     assert ci.strip().splitlines()[-1] == command
     assert "pip install" in ci and "-r requirements.txt" in ci
-
-
-def test_step_pays_the_reward_that_compute_reward_defines():
-    """One definition of the reward: a subclass overriding compute_reward changes step's reward too."""
-    class Dense(PointGoalEnv):
-        def compute_reward(self, achieved_goal, desired_goal, info):
-            return -np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
-
-    env = Dense(dim=1, dt=1.0)
-    put(env, [0.0], [3.0])
-    _, r, *_ = env.step(np.array([1.0]))
-    assert r == -2.0

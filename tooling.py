@@ -1,0 +1,50 @@
+"""Plumbing shared by the command line, the benchmark and the sweep: nothing here is the algorithm.
+
+    one_blas_thread()            call before NumPy is imported, in a script's __main__
+    atomic_write(path, write)    write a file so that no reader ever sees it half-written
+    atomic_write_text(path, s)
+
+This module imports no NumPy, so that a script can call ``one_blas_thread`` first.
+"""
+
+import os
+import tempfile
+
+
+def one_blas_thread():
+    """One BLAS thread per process, unless the user chose otherwise.
+
+    The matrices here are tiny (threads only add overhead) and seed sweeps run
+    one process per core; with two workers on two cores, OpenBLAS's spinning
+    threads made runs several times slower.  Takes effect only if called before
+    NumPy is first imported.
+    """
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
+
+
+def atomic_write(path, write):
+    """Call ``write(file)`` on a temporary file beside ``path``, then rename it over ``path``.
+
+    A reader, a crash or an interrupt never leaves a half-written ``path``: it
+    holds the old contents or the new ones.  The temporary file is removed if
+    ``write`` fails.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode of a new file
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path, text):
+    """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`atomic_write`."""
+    atomic_write(path, lambda f: f.write(text.encode()))
