@@ -11,7 +11,18 @@ start/goal distribution and wall behaviour open; each is a constructor argument
 whose default is explained in the README's "choices the paper leaves open".
 """
 
+import math
+import numbers
+
 import numpy as np
+
+MIN_TOLERANCE = 1e-6  # a smaller goal window is below what the float64 dynamics can be relied on to hit
+MAX_REDRAWS = 10_000  # start positions drawn before reset() gives up (only a tolerance near the box can need more)
+
+
+def _real(x):
+    """A finite real number that is not a bool."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
 
 
 class Box:
@@ -51,17 +62,24 @@ class PointGoalEnv:
 
     def __init__(self, dim=1, dt=0.1, max_steps=100, tolerance=0.05,
                  goal_reward=100.0, step_reward=-1.0):
-        if dim not in (1, 2):
+        if isinstance(dim, bool) or dim not in (1, 2):
             raise ValueError(f"dim must be 1 or 2, got {dim!r}")
-        if not (dt > 0 and tolerance > 0 and int(max_steps) >= 1):
-            raise ValueError("dt and tolerance must be positive and max_steps at least 1")
+        half = 5.0 if dim == 1 else 1.5
+        if not (isinstance(max_steps, numbers.Integral) and not isinstance(max_steps, bool) and max_steps >= 1):
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        if not (_real(dt) and 0 < dt <= 2 * half):
+            raise ValueError(f"dt must be a finite number in (0, {2 * half:g}] (a step no longer than the box), got {dt!r}")
+        if not (_real(tolerance) and MIN_TOLERANCE <= tolerance < half):
+            raise ValueError(f"tolerance must lie in [{MIN_TOLERANCE:g}, {half:g}): at {half:g} or more most episodes "
+                             f"would start solved (the box is [{-half:g}, {half:g}]), got {tolerance!r}")
+        if not (_real(goal_reward) and _real(step_reward)):
+            raise ValueError("goal_reward and step_reward must be finite numbers")
         self.dim = dim
         self.dt = float(dt)
         self.max_steps = int(max_steps)
         self.tolerance = float(tolerance)
         self.goal_reward = float(goal_reward)
         self.step_reward = float(step_reward)
-        half = 5.0 if dim == 1 else 1.5
         box = Box(-half * np.ones(dim), half * np.ones(dim))
         self.observation_space = {"observation": box, "achieved_goal": box, "desired_goal": box}
         self.action_space = Box(-np.ones(dim), np.ones(dim))
@@ -74,18 +92,40 @@ class PointGoalEnv:
         self._done = True
 
     # -- the Gymnasium goal-env interface ------------------------------------
-    def reset(self, seed=None):
-        """Start a new episode.  ``seed`` reseeds the env's Generator (as in Gymnasium)."""
+    def reset(self, seed=None, options=None):
+        """Start a new episode.  ``seed`` reseeds the env's Generator (as in Gymnasium).
+
+        ``options`` (as in Gymnasium) may hold "start" and/or "goal", each a
+        position in the box, to begin a chosen episode instead of a random one.
+        """
+        options = {} if options is None else options
+        if not isinstance(options, dict) or set(options) - {"start", "goal"}:
+            raise ValueError(f"options must be None or a dict with keys 'start' and/or 'goal', got {options!r}")
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(seed)
         box = self.observation_space["observation"]
-        self._goal = box.sample(self._rng)
-        self._pos = box.sample(self._rng)
-        while np.linalg.norm(self._pos - self._goal) <= self.tolerance:
-            self._pos = box.sample(self._rng)
+        self._goal = self._position(options["goal"], "goal") if "goal" in options else box.sample(self._rng)
+        if "start" in options:
+            self._pos = self._position(options["start"], "start")
+        else:
+            for _ in range(MAX_REDRAWS):
+                self._pos = box.sample(self._rng)
+                if np.linalg.norm(self._pos - self._goal) > self.tolerance:  # never start solved
+                    break
+            else:
+                raise RuntimeError(f"no start farther than the tolerance {self.tolerance} from the goal "
+                                   f"in {MAX_REDRAWS} draws")
         self._t = 0
         self._done = False
         return self._obs(), {"is_success": False}
+
+    def _position(self, value, name):
+        """A position given in reset's options, checked to lie in the box."""
+        box = self.observation_space["observation"]
+        p = np.array(value, dtype=np.float64)
+        if p.shape != box.shape or not np.all((box.low <= p) & (p <= box.high)):
+            raise ValueError(f"options[{name!r}] must be a position of shape {box.shape} inside {box}, got {value!r}")
+        return p
 
     def step(self, action):
         """Move by ``clip(action, -1, 1) * dt``; returns (obs, reward, terminated, truncated, info)."""
@@ -115,8 +155,16 @@ class PointGoalEnv:
         return np.where(reached, self.goal_reward, self.step_reward)
 
     def compute_terminated(self, achieved_goal, desired_goal, info):
-        """True where the achieved goal is within tolerance of the desired one (vectorised)."""
-        gap = np.asarray(achieved_goal, dtype=np.float64) - np.asarray(desired_goal, dtype=np.float64)
+        """True where the achieved goal is within tolerance of the desired one (vectorised).
+
+        Both arguments have the same shape (..., dim); anything else is a ValueError
+        (NumPy would broadcast (N, 2) against (N, 1) silently)."""
+        achieved_goal = np.asarray(achieved_goal, dtype=np.float64)
+        desired_goal = np.asarray(desired_goal, dtype=np.float64)
+        if achieved_goal.shape != desired_goal.shape or achieved_goal.shape[-1:] != (self.dim,):
+            raise ValueError(f"achieved_goal and desired_goal must both have shape (..., {self.dim}), "
+                             f"got {achieved_goal.shape} and {desired_goal.shape}")
+        gap = achieved_goal - desired_goal
         return np.sqrt((gap * gap).sum(axis=-1)) <= self.tolerance  # Euclidean distance
 
     def _obs(self):

@@ -22,6 +22,7 @@ README's "Errata" and "Choices the paper leaves open".
 """
 
 import argparse
+import concurrent.futures
 import contextlib
 import csv
 import dataclasses
@@ -29,7 +30,9 @@ import functools
 import io
 import json
 import math
+import numbers
 import os
+import signal
 import sys
 import time
 import warnings
@@ -54,6 +57,16 @@ from tooling import atomic_write, atomic_write_text
 # ----------------------------------------------------------------------------
 def _field(default, help):
     return field(default=default, metadata={"help": help})
+
+
+def is_integer(x):
+    """An integer (Python's or NumPy's), and not a bool."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def is_finite_number(x):
+    """A finite real number (an integer or a float), and not a bool."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
 
 
 EPS_SCHEDULES = ("step", "episode")
@@ -88,15 +101,24 @@ class Config:
     snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also after the first and last; 0: none")
 
     def __post_init__(self):
+        for f in dataclasses.fields(self):  # types first: booleans are booleans, counts are integers
+            value = getattr(self, f.name)
+            if value is None and f.name in ("episodes", "hidden"):
+                continue
+            kind = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string"}[f.type]
+            if not {bool: lambda v: isinstance(v, bool), int: is_integer, float: is_finite_number,
+                    str: lambda v: isinstance(v, str)}[f.type](value):
+                raise ValueError(f"{f.name} must be {kind}, got {value!r}")
+            if isinstance(value, np.generic):  # a NumPy scalar: keep the Python number (JSON, repr)
+                object.__setattr__(self, f.name, value.item())
         checks = [
             (self.dim in (1, 2), f"dim must be 1 or 2, got {self.dim!r}"),
             (self.strategy in STRATEGIES,
              f"strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}"),
             (self.episodes is None or self.episodes >= 1, "episodes must be positive"),
+            (self.seed >= 0, f"seed must be non-negative, got {self.seed}"),
             (self.hidden is None or self.hidden >= 1, "hidden must be positive"),
-            (self.dt > 0, "dt must be positive"),
             (self.max_steps >= 1, "max_steps must be positive"),
-            (self.tolerance > 0, "tolerance must be positive"),
             (0 < self.gamma < 1, "gamma must lie in (0, 1)"),
             (0 < self.tau <= 1, "tau must lie in (0, 1]"),
             (self.lr_actor > 0 and self.lr_critic > 0, "learning rates must be positive"),
@@ -113,6 +135,7 @@ class Config:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        PointGoalEnv(self.dim, dt=self.dt, max_steps=self.max_steps, tolerance=self.tolerance)  # dt, tolerance
 
     def resolved(self):
         """The same config with every ``None`` replaced by this dim's default."""
@@ -533,7 +556,8 @@ class EpisodeRecorder:
         self.over = terminated or truncated
 
     def episode(self):
-        return Episode(np.array(self.obs), np.array(self.ag), np.array(self.actions), self.goal)
+        """E as arrays (float64, whatever the env's dtype)."""
+        return Episode(*(np.array(x, dtype=np.float64) for x in (self.obs, self.ag, self.actions, self.goal)))
 
 
 def make_env(cfg):
@@ -541,24 +565,78 @@ def make_env(cfg):
     return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
 
 
-def env_dims(env):
-    """(obs_dim, act_dim, goal_dim) of a goal env."""
-    space = env.observation_space
-    return space["observation"].shape[0], env.action_space.shape[0], space["desired_goal"].shape[0]
+class Interrupted(Exception):
+    """Training was asked to stop (Ctrl-C or SIGTERM): the unfinished episode is dropped."""
 
 
-def train(cfg, env_factory=None, callback=None):
+def check_env(env):
+    """Probe a goal env once, before training: returns (obs_dim, act_dim, goal_dim).
+
+    Checks what train() relies on -- Gymnasium's goal-env API: a dict observation
+    space with 1-D "observation", "achieved_goal" and "desired_goal" boxes, an
+    action box of [-1, 1] (the actor's tanh), and compute_reward /
+    compute_terminated vectorised over a batch -- and raises ValueError naming
+    the method or space and the shapes it got against those expected.
+    """
+    try:
+        spaces = {key: env.observation_space[key] for key in ("observation", "achieved_goal", "desired_goal")}
+    except (KeyError, TypeError, AttributeError) as err:
+        raise ValueError("observation_space must map 'observation', 'achieved_goal' and 'desired_goal' "
+                         f"to boxes (a goal env), got {getattr(env, 'observation_space', None)!r} ({err!r})") from None
+    for key, space in spaces.items():
+        if len(getattr(space, "shape", ())) != 1:
+            raise ValueError(f"observation_space[{key!r}] must have a 1-D shape, got {getattr(space, 'shape', None)}")
+    if spaces["achieved_goal"].shape != spaces["desired_goal"].shape:
+        raise ValueError(f"achieved_goal and desired_goal must have the same shape, got "
+                         f"{spaces['achieved_goal'].shape} and {spaces['desired_goal'].shape}")
+    act = env.action_space
+    low, high = np.asarray(act.low, dtype=np.float64), np.asarray(act.high, dtype=np.float64)
+    if low.ndim != 1 or not (np.all(low == -1.0) and np.all(high == 1.0)):
+        raise ValueError(f"action_space must be a 1-D box [-1, 1] (the actor's tanh output), got low {low.tolist()} "
+                         f"and high {high.tolist()}: rescale the env's actions")
+    goal_dim = spaces["desired_goal"].shape[0]
+    batch = 3
+    achieved = np.linspace(0.0, 0.5, batch * goal_dim).reshape(batch, goal_dim)  # (3, goal_dim)
+    desired = np.zeros((batch, goal_dim))
+    for method in ("compute_reward", "compute_terminated"):
+        try:
+            out = np.asarray(getattr(env, method)(achieved, desired, {}))
+        except AttributeError:
+            raise ValueError(f"the env has no {method}(achieved_goal, desired_goal, info)") from None
+        except Exception as err:  # a method that cannot take a batch at all
+            raise ValueError(f"{method} failed on a batch of {batch} goals of shape ({batch}, {goal_dim}): "
+                             f"{type(err).__name__}: {err}") from None
+        if out.shape != (batch,):
+            raise ValueError(f"{method}(achieved_goal, desired_goal, info) on ({batch}, {goal_dim}) goals must "
+                             f"return shape ({batch},), got {out.shape}: it must be vectorised")
+    return spaces["observation"].shape[0], act.shape[0], goal_dim
+
+
+def episode_limit(env, cfg):
+    """The most steps an episode of ``env`` can last: its ``max_steps``, Gymnasium's TimeLimit, or the config's."""
+    spec_limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    return int(getattr(env, "max_steps", None) or spec_limit or cfg.max_steps)
+
+
+def never():
+    return False
+
+
+def train(cfg, env_factory=None, callback=None, should_stop=never):
     """Train one agent by Algorithm 1; returns the history (a dict of arrays, see README).
 
-    ``env_factory()`` builds an environment following the goal-env conventions of
-    envs.py (default: the paper's task for ``cfg``).  ``callback(episode, row)``
-    is called after every episode with that episode's metrics (a dict).
+    ``env_factory()`` builds a goal environment: the paper's task for ``cfg`` by
+    default, or any env with Gymnasium's goal-env API (see check_env).
+    ``callback(episode, row)`` is called after every episode with its metrics.
+    ``should_stop()`` is polled every step: once it is true, training stops, the
+    unfinished episode is dropped and the history is marked "interrupted".
     """
     cfg = cfg.resolved()
     rng = RunGenerators.from_seed(cfg.seed)
     make = env_factory or functools.partial(make_env, cfg)
     env = make()
-    obs_dim, act_dim, goal_dim = env_dims(env)
+    obs_dim, act_dim, goal_dim = check_env(env)
+    check_memory(memory_estimate(cfg, (obs_dim, act_dim, goal_dim), episode_limit(env, cfg)))
     relabel = STRATEGIES[cfg.strategy]
     bounds = target_bounds(cfg, getattr(env, "reward_range", None))
     agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
@@ -580,6 +658,8 @@ def train(cfg, env_factory=None, callback=None):
                     E.losses.append(optimise(agent, buffer.sample(cfg.batch_size, rng.replay), cfg, bounds))
                 explore.decay("step")
                 o = obs["observation"]
+                if should_stop():  # not Alg. 1: Ctrl-C or SIGTERM
+                    raise Interrupted
             ep = E.episode()
             archive.add(ep.ag[1:])
             ctx = RelabelContext(rng=rng.relabel, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma,
@@ -593,6 +673,8 @@ def train(cfg, env_factory=None, callback=None):
                 callback(episode, row)
     except Diverged as err:
         log.diverged = f"non-finite loss at episode {episode}, step {len(E.actions)} ({err})"
+    except Interrupted:
+        log.interrupted = True
     return log.history(agent)
 
 
@@ -612,6 +694,7 @@ class Recorder:
         self.rows = {m: [] for m in METRICS}
         self.snapshots = {"episode": [], "q": [], "axes": None}
         self.diverged = None
+        self.interrupted = False
         self.start = time.perf_counter()
 
     def record(self, episode, E, ep, relabelled, agent, eps):
@@ -638,7 +721,7 @@ class Recorder:
 
     def history(self, agent):
         """The history dict of the run: every metric as an array, plus summaries and the agent."""
-        out = {"config": dataclasses.asdict(self.cfg), "diverged": self.diverged}
+        out = {"config": dataclasses.asdict(self.cfg), "diverged": self.diverged, "interrupted": self.interrupted}
         for m in METRICS:
             out[m] = np.array(self.rows[m], dtype=np.float64)
         out["episode"] = np.arange(1, len(out["train_return"]) + 1)
@@ -747,41 +830,174 @@ def q_landscape(critic, env, n=41):
 
 
 # ----------------------------------------------------------------------------
-# Many runs, run folders, plots
+# Memory: estimated before anything large is allocated
 # ----------------------------------------------------------------------------
-def run_many(configs, jobs=1, on_done=None):
-    """Train every config, in ``jobs`` worker processes; histories in input order.
+def memory_estimate(cfg, dims, max_steps):
+    """Bytes one run allocates, by part ({part: bytes}): an estimate that errs on the high side."""
+    cfg = cfg.resolved()
+    obs, act, goal = dims
+    f, h = 8, cfg.hidden  # float64
+    row = 2 * obs + act + goal + 2  # one transition (s, a, r, s', g, done)
+    params = (obs + goal + 1) * h + (h + 1) * act + (obs + act + goal + 1) * h + (h + 1)
+    per_transition = {"none": 0, "final": 1, "max": 1, "future+max": cfg.k + 1}.get(cfg.strategy, cfg.k)
+    parts = {
+        "replay buffer": cfg.buffer_size * (row + goal) * f,  # R and the archive of achieved goals
+        "networks": 8 * params * f,  # online and target, Adam's m and v, gradients, temporaries
+        "minibatch": 12 * cfg.batch_size * (row + 2 * h) * f,
+        "relabelled transitions": 4 * max_steps * per_transition * (row + goal + 2) * f,
+        "evaluation envs": cfg.n_eval * 4096 + 8 * cfg.n_eval * (obs + goal) * f,
+        "history": history_bytes(cfg),
+    }
+    if cfg.strategy in ("max", "max-soft", "future+max"):
+        parts["Max HER's T x T batch"] = 6 * max_steps ** 2 * (row + goal + 2 * h) * f
+    return parts
 
-    Each run seeds its own generators from its config, so the result does not
-    depend on ``jobs`` or on the order in which workers finish.
+
+def history_bytes(cfg):
+    """Memory of one run's history (per-episode metrics and Q snapshots), as kept until it is saved."""
+    cfg = cfg.resolved()
+    snapshots = cfg.episodes // cfg.snapshot_every + 2 if cfg.snapshot_every else 0
+    return 40 * cfg.episodes * (len(METRICS) + 4) + snapshots * 41 * 41 * 8 + 64 * 1024
+
+
+def available_memory():
+    """Bytes of memory available to a new allocation (MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            fields = dict(line.split(":", 1) for line in f)
+        return int(fields["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def gib(n):
+    """Bytes as a short human number: 512 kB, 41.2 MB, 2.5 GB, 23.2 TB, ..."""
+    for unit, size in (("PB", 2 ** 50), ("TB", 2 ** 40), ("GB", 2 ** 30), ("MB", 2 ** 20)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 2 ** 10:.3g} kB"
+
+
+def check_memory(parts, copies=1, extra=0):
+    """ValueError (with the estimate) unless ``copies`` runs of ``parts`` plus ``extra`` bytes fit in memory."""
+    need = copies * sum(parts.values()) + extra
+    have = available_memory()
+    if have is not None and need > have:
+        largest = sorted(parts.items(), key=lambda kv: -kv[1])[:2]
+        detail = ", ".join(f"{name} {gib(n)}" for name, n in largest)
+        runs = f" for {copies} runs at once" if copies > 1 else ""
+        raise ValueError(f"this needs about {gib(need)} of memory{runs} ({detail} per run"
+                         + (f", histories {gib(extra)}" if extra else "") + f"), but {gib(have)} are available")
+
+
+# ----------------------------------------------------------------------------
+# Many runs, stopping on a signal
+# ----------------------------------------------------------------------------
+class StopFlag:
+    """Set by a signal handler; polled by train() (``should_stop=flag.is_set``)."""
+
+    def __init__(self):
+        self.signum = None
+
+    def set(self, signum, frame=None):
+        self.signum = signum
+
+    def is_set(self):
+        return self.signum is not None
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """Within the block, SIGINT and SIGTERM set the yielded StopFlag instead of killing the process."""
+    flag = StopFlag()
+    previous = {s: signal.signal(s, flag.set) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _worker_start():
+    """Each worker process: die with its parent (Linux), and never be killed by Ctrl-C while idle."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: no orphans if the parent is killed
+    except (OSError, AttributeError):
+        pass
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, StopFlag().set)  # a run's own flag replaces this while it trains
+
+
+def _worker_train(cfg):
+    """train(cfg) in a worker: SIGINT/SIGTERM (from the terminal or the parent) stop it gracefully."""
+    flag = StopFlag()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, flag.set)
+    return train(cfg, should_stop=flag.is_set)
+
+
+def run_many(configs, jobs=1, on_done=None, should_stop=never):
+    """Train every config, in up to ``jobs`` worker processes; histories in input order.
+
+    Never more workers than runs.  Each run seeds its own generators from its
+    config, so the result does not depend on ``jobs`` or on the order in which
+    workers finish.  ``on_done(n, hist)`` is called as each run ends.  Once
+    ``should_stop()`` is true, no new run starts, the running ones stop at their
+    last finished episode (marked "interrupted"), and what ran is returned.
     """
-    parallel = jobs > 1 and len(configs) > 1
-    with ProcessPoolExecutor(max_workers=jobs) if parallel else contextlib.nullcontext() as pool:
-        if parallel:
-            futures = [pool.submit(train, cfg) for cfg in configs]
-            results = (fut.result() for fut in futures)
-        else:
-            results = map(train, configs)
-        out = []
-        for hist in results:
-            out.append(hist)
-            if on_done:
-                on_done(len(out), hist)
-        return out
+    workers = max(1, min(jobs, len(configs)))
+    out = {}
+
+    def finished(i, hist):
+        out[i] = hist
+        if on_done:
+            on_done(len(out), hist)
+
+    if workers == 1:
+        for i, cfg in enumerate(configs):
+            if should_stop():
+                break
+            finished(i, train(cfg, should_stop=should_stop))
+        return [out[i] for i in sorted(out)]
+    with ProcessPoolExecutor(max_workers=workers, initializer=_worker_start) as pool:
+        pending = {pool.submit(_worker_train, cfg): i for i, cfg in enumerate(configs)}
+        stopping = False
+        while pending:
+            done, _ = concurrent.futures.wait(pending, timeout=0.1, return_when=concurrent.futures.FIRST_COMPLETED)
+            for fut in done:
+                i = pending.pop(fut)
+                if not fut.cancelled():
+                    finished(i, fut.result())
+            if should_stop() and not stopping:
+                stopping = True
+                for fut in list(pending):
+                    if fut.cancel():  # not started yet: never will be
+                        pending.pop(fut)
+                for process in list(pool._processes.values()):  # the running ones: stop at their last episode
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(process.pid, signal.SIGTERM)
+    return [out[i] for i in sorted(out)]
 
 
+# ----------------------------------------------------------------------------
+# Run folders
+# ----------------------------------------------------------------------------
 def summarize(hist):
     """A few numbers that describe one run (what summary.json holds)."""
     tail = slice(-10, None)
+    ran = len(hist["episode"]) > 0
     return {
         "strategy": hist["config"]["strategy"], "seed": hist["config"]["seed"],
         "episodes": int(len(hist["episode"])),
         "episodes_to_90_eval": hist["episodes_to_90_eval"],
         "episodes_to_90_train": hist["episodes_to_90_train"],
-        "final_eval_success": float(np.mean(hist["eval_success"][tail])) if len(hist["episode"]) else None,
-        "final_train_success": float(np.mean(hist["train_success"][tail])) if len(hist["episode"]) else None,
-        "wall_time": float(hist["wall_time"][-1]) if len(hist["episode"]) else 0.0,
+        "final_eval_success": float(np.mean(hist["eval_success"][tail])) if ran else None,
+        "final_train_success": float(np.mean(hist["train_success"][tail])) if ran else None,
+        "wall_time": float(hist["wall_time"][-1]) if ran else 0.0,
         "diverged": hist["diverged"],
+        "interrupted": hist["interrupted"],
     }
 
 
@@ -789,8 +1005,17 @@ def _json_text(obj):
     return json.dumps(obj, indent=2) + "\n"
 
 
+def run_folder(root, cfg):
+    """Where one run of a sweep is saved: ROOT/<strategy>/seed<seed>."""
+    return os.path.join(root, cfg["strategy"] if isinstance(cfg, dict) else cfg.strategy,
+                        f"seed{cfg['seed'] if isinstance(cfg, dict) else cfg.seed}")
+
+
 def save_run(hist, folder):
-    """Write one run's config, metrics, snapshots, networks and summary into ``folder``."""
+    """Write one run's config, metrics, snapshots, networks and summary into ``folder``.
+
+    summary.json is written last: a folder that has it holds a whole run.
+    """
     os.makedirs(folder, exist_ok=True)
     atomic_write_text(os.path.join(folder, "config.json"), _json_text(hist["config"]))
     columns = ["episode", *METRICS, "train_success_last10", "train_return_last10"]
@@ -821,10 +1046,26 @@ def load_history(folder):
     hist["q_snapshots"] = {"episode": hist.pop("q_episode"), "q": hist.pop("q_grid"),
                            "axes": (hist.pop("q_x"), hist.pop("q_y")) if "q_x" in hist else None}
     with open(os.path.join(folder, "summary.json")) as f:
-        hist.update({k: v for k, v in json.load(f).items() if k.startswith("episodes_to") or k == "diverged"})
+        summary = json.load(f)
+    hist.update({k: v for k, v in summary.items() if k.startswith("episodes_to")})
+    hist["diverged"], hist["interrupted"] = summary.get("diverged"), summary.get("interrupted", False)
     return hist
 
 
+def finished_run(folder):
+    """The saved history in ``folder`` if it holds a whole run that was not interrupted, else None."""
+    try:
+        with open(os.path.join(folder, "summary.json")) as f:
+            if json.load(f).get("interrupted"):
+                return None
+        return load_history(folder)
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+# ----------------------------------------------------------------------------
+# Tables and figures
+# ----------------------------------------------------------------------------
 def by_strategy(histories):
     """Group histories into {strategy: [history, ...]} in registry order."""
     groups = {}
@@ -839,29 +1080,50 @@ PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes (Fig
           ("train_return_last10", "average return, last 10 training episodes (Fig. 4)"))
 
 
+def run_notes(hists):
+    """'' or '1 diverged, 2 interrupted' for a group of runs."""
+    counts = (("diverged", sum(bool(h["diverged"]) for h in hists)),
+              ("interrupted", sum(bool(h["interrupted"]) for h in hists)))
+    return ", ".join(f"{n} {what}" for what, n in counts if n)
+
+
 def plot_curves(groups, title=""):
-    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std (clipped to the data's range)."""
+    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std (clipped to the data's range).
+
+    Runs of different lengths (one that diverged or was interrupted) are padded
+    with NaN, so the mean at each episode is over the runs that got there; an x
+    marks where a diverged run stopped.
+    """
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     for ax, (key, label) in zip(axes.ravel(), PANELS):
         for strategy, hists in groups.items():
-            n = min(len(h[key]) for h in hists)
-            ys = np.array([h[key][:n] for h in hists])
+            n = max(len(h[key]) for h in hists)
+            if n == 0:
+                continue
+            ys = np.full((len(hists), n), np.nan)
+            for row, h in zip(ys, hists):
+                row[:len(h[key])] = h[key]
             x = np.arange(1, n + 1)
             with warnings.catch_warnings():  # all-NaN columns (before a full window) are fine
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
                 lo, hi = np.nanmin(ys), np.nanmax(ys)  # keep the band within the values the seeds took
-            line, = ax.plot(x, mean, label=f"{strategy} ({len(hists)} seeds)")
+            notes = run_notes(hists)
+            line, = ax.plot(x, mean, label=f"{strategy} ({len(hists)} seeds{', ' + notes if notes else ''})")
             ax.fill_between(x, np.clip(mean - std, lo, hi), np.clip(mean + std, lo, hi),
                             color=line.get_color(), alpha=0.2, lw=0)
+            for h in hists:
+                if h["diverged"] and len(h[key]):
+                    ax.plot(len(h[key]), h[key][-1], "x", color=line.get_color(), ms=8)
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("training episode")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle(title + "  (line: mean over seeds; band: +-1 std)", fontsize=10)
+    if axes[0, 0].lines:
+        axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title + "  (line: mean over seeds; band: +-1 std; x: a run that diverged)", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -899,6 +1161,16 @@ def plot_trajectories(result, dim):
 # ----------------------------------------------------------------------------
 # Command line
 # ----------------------------------------------------------------------------
+class UsageError(Exception):
+    """A mistake on the command line, or a file that cannot be read or written: one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        """One line, exit status 2: ``maxher.py: error: ...`` (no usage block, no traceback)."""
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def _positive_int(text):
     try:
         value = int(text)
@@ -911,12 +1183,11 @@ def _positive_int(text):
 
 def build_parser():
     """Flags: one per Config field (generated from it), plus how to run and report."""
-    p = argparse.ArgumentParser(
-        prog="maxher.py", description="DDPG + HER with Max HER goal selection on the paper's "
-        "1D and 2D point-robot tasks.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(prog="maxher.py", description="DDPG + HER with Max HER goal selection on the paper's "
+               "1D and 2D point-robot tasks.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Config):
         flag = "--" + f.name.replace("_", "-")
-        kind = {"episodes": _positive_int, "hidden": _positive_int}.get(f.name, type(f.default))
+        kind = _positive_int if f.name in ("episodes", "hidden") else f.type
         if f.name == "eps_schedule":
             p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
         elif f.name == "strategy":
@@ -931,32 +1202,116 @@ def build_parser():
             p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"])
     p.add_argument("--seeds", type=_positive_int, default=1, help="repeat over seeds seed, seed+1, ...")
     p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
-                   help="worker processes for several runs")
+                   help="worker processes for several runs (never more than the runs or the cores)")
     p.add_argument("--out", default="runs", help="folder in which the run folder is made")
     p.add_argument("--no-plot", action="store_true", help="write no PNG")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--eval", metavar="RUN_DIR", help="evaluate a trained run instead of training")
     p.add_argument("--eval-episodes", type=_positive_int, default=20, help="episodes for --eval")
+    p.add_argument("--resume", metavar="RUN_DIR", help="finish an interrupted sweep, skipping its finished runs")
     return p
+
+
+UNSET = object()  # the value of a flag that was not given, while parsing
+
+
+def parse_flags(parser, argv):
+    """(args, the set of flags given explicitly): argparse fills defaults only where a name is missing."""
+    blank = argparse.Namespace(**{a.dest: UNSET for a in parser._actions if a.dest != "help"})
+    args = parser.parse_args(argv, namespace=blank)
+    given = {dest for dest, value in vars(args).items() if value is not UNSET}
+    for a in parser._actions:
+        if getattr(args, a.dest, None) is UNSET:
+            setattr(args, a.dest, a.default)
+    return args, given
+
+
+def flag(dest):
+    return "--" + dest.replace("_", "-")
+
+
+USES_K = ("future", "episode", "random", "max-soft", "max-future", "future+max")
+
+
+def check_modes(args, given):
+    """UsageError for a flag that does nothing in the chosen mode (train, --eval or --resume)."""
+    if args.eval and args.resume:
+        raise UsageError("--eval and --resume are two different modes: give one")
+    if args.eval:
+        idle = sorted(given - {"eval", "eval_episodes", "seed", "no_plot", "quiet"})
+        if idle:
+            raise UsageError(f"{flag(idle[0])} does nothing with --eval, which uses the saved run's own config")
+    elif args.resume:
+        idle = sorted(given - {"resume", "jobs", "no_plot", "quiet"})
+        if idle:
+            raise UsageError(f"{flag(idle[0])} does nothing with --resume, which uses the sweep's saved plan")
+    else:
+        strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
+        if "eval_episodes" in given:
+            raise UsageError("--eval-episodes does nothing without --eval")
+        if "k" in given and not set(strategies) & set(USES_K):
+            raise UsageError(f"--k does nothing with --strategy {args.strategy} (only {', '.join(USES_K)} use it)")
+        if "alpha" in given and "max-soft" not in strategies:
+            raise UsageError(f"--alpha does nothing with --strategy {args.strategy} (only max-soft uses it)")
 
 
 def new_run_folder(out, name):
     """``out/name``, or ``out/name-2``, ... if that exists."""
-    os.makedirs(out, exist_ok=True)
-    path, i = os.path.join(out, name), 1
-    while True:
-        try:
-            os.mkdir(path)
-            return path
-        except FileExistsError:
-            i += 1
-            path = os.path.join(out, f"{name}-{i}")
+    try:
+        os.makedirs(out, exist_ok=True)
+        path, i = os.path.join(out, name), 1
+        while True:
+            try:
+                os.mkdir(path)
+                return path
+            except FileExistsError:
+                i += 1
+                path = os.path.join(out, f"{name}-{i}")
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot make a run folder there ({err.strerror or err})") from None
+
+
+def workers_for(jobs, n_runs):
+    """Worker processes for n_runs runs: never more than asked, than runs, or than cores."""
+    return max(1, min(jobs, n_runs, os.cpu_count() or 1))
+
+
+def plan_sweep(args):
+    """The configs a training command asks for, checked (values, then memory) before any is built."""
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
+    try:
+        firsts = [Config(**{**fields, "strategy": s}) for s in strategies]
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    n_runs = len(strategies) * args.seeds
+    largest = max((memory_estimate(c, (args.dim,) * 3, c.max_steps) for c in firsts), key=lambda p: sum(p.values()))
+    try:
+        check_memory(largest, copies=workers_for(args.jobs, n_runs), extra=n_runs * history_bytes(firsts[0]))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return [dataclasses.replace(c, seed=args.seed + i) for c in firsts for i in range(args.seeds)]
+
+
+def load_plan(folder):
+    """--resume: the configs that a sweep's plan.json lists."""
+    path = os.path.join(folder, "plan.json")
+    try:
+        with open(path) as f:
+            plan = json.load(f)
+        return plan, [Config(**c) for c in plan["configs"]]
+    except FileNotFoundError:
+        raise UsageError(f"--resume {folder}: no plan.json there (not a run folder of maxher.py)") from None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise UsageError(f"--resume {folder}: {path} is not a readable plan ({err})") from None
 
 
 def summary_table(groups):
     """Per strategy: median and range of episodes to 90% (both protocols), final success."""
     width = max(len("strategy"), *map(len, groups))
-    lines = [f"{'strategy':{width}s} {'runs':>4s}  {'to 90% (eval) median [min-max]':>31s}  "
+    runs = {s: f"{len(h)} ({run_notes(h)})" if run_notes(h) else f"{len(h)}" for s, h in groups.items()}
+    rw = max(4, *map(len, runs.values()))
+    lines = [f"{'strategy':{width}s} {'runs':>{rw}s}  {'to 90% (eval) median [min-max]':>31s}  "
              f"{'to 90% (last 10 train)':>23s}  {'final eval':>10s}  {'final train':>11s}"]
     for strategy, hists in groups.items():
         cells = []
@@ -968,7 +1323,8 @@ def summary_table(groups):
         done = [h for h in hists if len(h["episode"])]
         fe = np.mean([np.mean(h["eval_success"][-10:]) for h in done]) if done else np.nan
         ft = np.mean([np.mean(h["train_success"][-10:]) for h in done]) if done else np.nan
-        lines.append(f"{strategy:{width}s} {len(hists):4d}  {cells[0]:>31s}  {cells[1]:>23s}  {fe:10.2f}  {ft:11.2f}")
+        lines.append(f"{strategy:{width}s} {runs[strategy]:>{rw}s}  {cells[0]:>31s}  {cells[1]:>23s}  "
+                     f"{fe:10.2f}  {ft:11.2f}")
     return "\n".join(lines)
 
 
@@ -989,10 +1345,10 @@ def evaluate_run(folder, episodes, seed):
     """--eval: load a run's actor and critic, run noise-free episodes, plot them."""
     folder = find_trained_run(folder)
     with open(os.path.join(folder, "config.json")) as f:
-        cfg = Config(**json.load(f))
+        cfg = Config(**json.load(f)).resolved()
+    check_memory({"evaluation envs": episodes * 4096 + 8 * cfg.max_steps * episodes * 2 * cfg.dim})
     env = make_env(cfg)
-    agent = Agent(env.observation_space["observation"].shape[0], env.action_space.shape[0],
-                  env.observation_space["desired_goal"].shape[0], cfg, np.random.default_rng(0))
+    agent = Agent(*check_env(env), cfg, np.random.default_rng(0))
     for name, net in (("actor.npz", agent.actor), ("critic.npz", agent.critic)):
         net.load(os.path.join(folder, name))
     seeds = np.random.default_rng(seed).integers(2 ** 63, size=episodes)
@@ -1000,71 +1356,113 @@ def evaluate_run(folder, episodes, seed):
     return folder, cfg, result
 
 
-def main(argv=None):
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    if args.eval:
-        try:
-            folder, cfg, result = evaluate_run(args.eval, args.eval_episodes, args.seed)
-        except (FileNotFoundError, ValueError, TypeError, json.JSONDecodeError) as err:
-            parser.error(f"--eval {args.eval}: {err}")
-        print(f"{folder}: success rate {result['success'].mean():.2f} over {len(result['success'])} "
-              f"noise-free episodes, average return {result['return'].mean():.1f}")
-        if not args.no_plot:
-            path = os.path.join(folder, "eval_trajectories.png")
-            save_figure(plot_trajectories(result, cfg.dim), path)
-            print(f"trajectories: {path}")
-        return 0
-
-    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
-    strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
+def eval_main(args):
+    """--eval RUN_DIR: a trained agent's success rate and return over noise-free episodes."""
     try:
-        configs = [Config(**{**fields, "strategy": s, "seed": args.seed + i})
-                   for s in strategies for i in range(args.seeds)]
-    except ValueError as err:
-        parser.error(str(err))
-    tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}d_{args.strategy}_seed{args.seed}"
-    folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
+        folder, cfg, result = evaluate_run(args.eval, args.eval_episodes, args.seed)
+    except (OSError, ValueError, TypeError) as err:  # a missing, corrupt or mismatched file
+        raise UsageError(f"--eval {args.eval}: {err}") from None
+    print(f"{folder}: success rate {result['success'].mean():.2f} over {len(result['success'])} "
+          f"noise-free episodes, average return {result['return'].mean():.1f}")
+    if not args.no_plot:
+        path = os.path.join(folder, "eval_trajectories.png")
+        save_figure(plot_trajectories(result, cfg.dim), path)
+        print(f"trajectories: {path}")
+    return 0
+
+
+def train_main(args):
+    """Train what the flags ask for (or what --resume's plan lists), save as it goes, report."""
+    if args.resume:
+        folder = args.resume
+        plan, configs = load_plan(folder)
+    else:
+        configs = plan_sweep(args)
+        tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}d_{args.strategy}_seed{args.seed}"
+        folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
+        plan = {"dim": args.dim, "strategy": args.strategy, "configs": [dataclasses.asdict(c) for c in configs]}
+        atomic_write_text(os.path.join(folder, "plan.json"), _json_text(plan))
+    kept = {i: h for i, cfg in enumerate(configs) if (h := finished_run(run_folder(folder, cfg))) is not None}
+    todo = [cfg for i, cfg in enumerate(configs) if i not in kept]
     show = not args.quiet
     in_place = sys.stderr.isatty()  # a terminal: one line updated in place; a log: every 10%
     start, end = ("\r", "") if in_place else ("", "\n")
-    total = configs[0].resolved().episodes
+    write_error = []
 
     def progress(episode, row):
+        total = todo[0].resolved().episodes
         if show and (in_place or episode % max(1, total // 10) == 0):
-            print(f"{start}{args.dim}D {configs[0].strategy} seed {configs[0].seed}:"
+            print(f"{start}{todo[0].dim}D {todo[0].strategy} seed {todo[0].seed}:"
                   f" episode {episode}/{total}  eval success {row['eval_success']:.2f}"
                   f"  return {row['train_return']:7.1f}  eps {row['epsilon']:.3f}",
                   end=end, file=sys.stderr, flush=True)
 
     def run_done(n, hist):
-        save_run(hist, os.path.join(folder, hist["config"]["strategy"], f"seed{hist['config']['seed']}"))
-        if show and len(configs) > 1:
-            print(f"{start}runs done: {n}/{len(configs)}", end=end, file=sys.stderr, flush=True)
+        try:
+            save_run(hist, run_folder(folder, hist["config"]))
+        except OSError as err:
+            write_error.append(err)
+        if show and len(todo) > 1:
+            print(f"{start}runs saved: {len(kept) + n}/{len(configs)}", end=end, file=sys.stderr, flush=True)
 
-    if len(configs) == 1:
-        hist = train(configs[0], callback=progress)
-        run_done(1, hist)
-        histories = [hist]
-    else:
-        histories = run_many(configs, args.jobs, on_done=run_done)
-    if show and in_place:
-        print(file=sys.stderr)
-    groups = by_strategy(histories)
-    table = summary_table(groups)
-    atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
-    atomic_write_text(os.path.join(folder, "summary.json"), _json_text([summarize(h) for h in histories]))
-    if not args.no_plot:
-        save_figure(plot_curves(groups, f"{args.dim}D task"), os.path.join(folder, "curves.png"))
-    print(table)
-    print(f"results: {folder}")
-    diverged = [h["diverged"] for h in histories if h["diverged"]]
-    for message in diverged:
-        print(f"maxher.py: training stopped: {message}; results so far are in {folder}", file=sys.stderr)
-    return 1 if diverged else 0
+    with stop_on_signals() as stop:
+        def should_stop():
+            return stop.is_set() or bool(write_error)
+
+        if len(todo) == 1:
+            run_done(1, train(todo[0], callback=progress, should_stop=should_stop))
+        elif todo:
+            run_many(todo, workers_for(args.jobs, len(todo)), on_done=run_done, should_stop=should_stop)
+        if show and in_place:
+            print(file=sys.stderr)
+        if write_error:
+            raise write_error[0]
+        histories = [h for cfg in configs if (h := load_saved(run_folder(folder, cfg))) is not None]
+        groups = by_strategy(histories)
+        table = summary_table(groups) if groups else "no run finished an episode"
+        atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
+        atomic_write_text(os.path.join(folder, "summary.json"), _json_text([summarize(h) for h in histories]))
+        if not args.no_plot and groups and not stop.is_set():  # a stop must be quick: --resume draws it
+            save_figure(plot_curves(groups, f"{plan['dim']}D task"), os.path.join(folder, "curves.png"))
+        print(table)
+        print(f"results: {folder}")
+        for h in histories:
+            if h["diverged"]:
+                print(f"maxher.py: {h['config']['strategy']} seed {h['config']['seed']} stopped: {h['diverged']}; "
+                      f"its results so far are in {run_folder(folder, h['config'])}", file=sys.stderr)
+        if stop.is_set():
+            partial = sum(bool(h["interrupted"]) for h in histories)
+            print(f"maxher.py: stopped by {signal.Signals(stop.signum).name}: {len(histories) - partial} of "
+                  f"{len(configs)} runs finished and {partial} saved up to the last finished episode, in {folder}; "
+                  f"to finish: python maxher.py --resume {folder}", file=sys.stderr)
+            return 128 + stop.signum
+        return 1 if any(h["diverged"] for h in histories) else 0
+
+
+def load_saved(folder):
+    """The history saved in ``folder`` (whole or interrupted), or None if nothing was saved there."""
+    try:
+        return load_history(folder)
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def main(argv=None):
+    parser = build_parser()
+    args, given = parse_flags(parser, argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    try:
+        check_modes(args, given)
+        return eval_main(args) if args.eval else train_main(args)
+    except UsageError as err:
+        parser.error(str(err))
+    except OSError as err:  # a file that could not be written (reads are UsageErrors): a full disk, say
+        parser.error(f"cannot write {err.filename}: {err.strerror or err}")
+    except KeyboardInterrupt:  # before training started: nothing to keep
+        print("maxher.py: interrupted before any run started", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

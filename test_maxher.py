@@ -4,16 +4,22 @@ centred finite differences, values worked out by hand, or a plain re-derivation.
 Run:  python -m pytest -q
 """
 
+import dataclasses
 import json
 import math
+import os
+import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import maxher
+import nets
 import sweep
 from envs import Box, PointGoalEnv
 from maxher import (STRATEGIES, Agent, Batch, Config, Episode, RelabelContext, bellman_target,
@@ -334,6 +340,62 @@ def test_env_rejects_bad_dim():
     """Catches an env built for a task the paper does not have."""
     with pytest.raises(ValueError, match="dim"):
         PointGoalEnv(dim=3)
+
+
+def test_env_compute_reward_rejects_mismatched_shapes():
+    """Catches compute_reward silently broadcasting (N, 2) goals against (N, 1) ones."""
+    env = PointGoalEnv(dim=2)
+    with pytest.raises(ValueError, match=re.escape("must both have shape (..., 2), got (4, 2) and (4, 1)")):
+        env.compute_reward(np.zeros((4, 2)), np.zeros((4, 1)), {})
+    with pytest.raises(ValueError, match=re.escape("got (4, 1) and (4, 1)")):
+        env.compute_terminated(np.zeros((4, 1)), np.zeros((4, 1)), {})
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(tolerance=float("inf")), "tolerance must lie in"), (dict(tolerance=5.0), "would start solved"),
+    (dict(dim=2, tolerance=1.5), re.escape("[1e-06, 1.5)")), (dict(dt=float("inf")), "dt must be a finite number"),
+    (dict(dt=0.0), "dt must be a finite number"), (dict(max_steps=2.5), "max_steps must be a positive integer"),
+])
+def test_env_rejects_a_task_that_is_trivially_solved_or_nonsense(kwargs, message):
+    """Catches --tolerance inf hanging in reset's redraw loop and --dt inf training on NaN positions."""
+    with pytest.raises(ValueError, match=message):
+        PointGoalEnv(**kwargs)
+
+
+def test_env_reset_takes_gymnasium_options():
+    """Catches a reset() without Gymnasium's options argument, or one that ignores a chosen start and goal."""
+    env = PointGoalEnv(dim=2)
+    obs, info = env.reset(seed=3, options={"start": [0.5, -0.5], "goal": [1.0, 1.0]})
+    assert obs["observation"].tolist() == [0.5, -0.5] and obs["desired_goal"].tolist() == [1.0, 1.0]
+    assert env.reset(options=None)[0]["observation"].tolist() != [0.5, -0.5]
+    with pytest.raises(ValueError, match="inside Box"):
+        env.reset(options={"goal": [3.0, 0.0]})
+    with pytest.raises(ValueError, match="keys 'start' and/or 'goal'"):
+        env.reset(options={"speed": 2})
+
+
+# ----------------------------------------------------------------------------
+# tooling.py
+# ----------------------------------------------------------------------------
+def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure(tmp_path):
+    """Catches a failed write (a full disk) that leaves a half-written file, a temp file, or an error naming neither."""
+    import errno
+    import tooling
+
+    path = tmp_path / "out.txt"
+    tooling.atomic_write_text(path, "old")
+
+    def fails(f):
+        f.write(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError, match="No space left on device") as info:
+        tooling.atomic_write(path, fails)
+    assert info.value.filename == str(path) and info.value.errno == errno.ENOSPC
+    assert path.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # the usual mode of a new file, not mkstemp's 0600
 
 
 # ----------------------------------------------------------------------------
@@ -741,20 +803,309 @@ def test_config_rejects_invalid_values():
     assert Config(dim=2).resolved().hidden == 20 and Config(dim=1).resolved().hidden == 4
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("clip_target", "no", "clip_target must be True or False"), ("clip_target", 1, "clip_target must be True or False"),
+    ("seed", 1.5, "seed must be an integer"), ("seed", -1, "seed must be non-negative"),
+    ("episodes", 2.0, "episodes must be an integer"), ("k", True, "k must be an integer"),
+    ("gamma", True, "gamma must be a finite number"), ("lr_actor", float("nan"), "lr_actor must be a finite number"),
+    ("dt", float("inf"), "dt must be a finite number"), ("tolerance", 5.0, "most episodes would start solved"),
+    ("strategy", 3, "strategy must be a string"), ("dim", 2.0, "dim must be an integer"),
+])
+def test_config_checks_types_as_well_as_ranges(field, value, message):
+    """Catches Config(clip_target='no') clipping anyway, and float or negative counts failing later inside NumPy."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        Config(**{field: value})
+
+
+def test_config_keeps_numpy_scalars_as_python_numbers():
+    """Catches a seed given as np.int64 that later breaks writing config.json."""
+    cfg = Config(seed=np.int64(3), gamma=np.float64(0.5))
+    assert type(cfg.seed) is int and type(cfg.gamma) is float
+    json.dumps(dataclasses.asdict(cfg))
+
+
+# -- the env contract, checked before training ---------------------------------
+class BrokenRewardEnv(TinyGoalEnv):
+    """compute_reward is not vectorised: one number for the whole batch."""
+
+    def compute_reward(self, ag, g, info):
+        return float(np.sum(super().compute_reward(ag, g, info)))
+
+
+class WideActionEnv(TinyGoalEnv):
+    def __init__(self):
+        super().__init__()
+        self.action_space = Box([-2.0], [2.0])
+
+
+def test_train_checks_the_env_contract_up_front():
+    """Catches a custom env's wrong shapes failing deep inside NumPy (after building Max HER's 10^8-row batch)."""
+    with pytest.raises(ValueError, match=re.escape("compute_reward(achieved_goal, desired_goal, info) on (3, 1) "
+                                                   "goals must return shape (3,), got ()")):
+        train(Config(strategy="max", **TINY), env_factory=BrokenRewardEnv)
+    with pytest.raises(ValueError, match=re.escape("action_space must be a 1-D box [-1, 1]")):
+        train(Config(**TINY), env_factory=WideActionEnv)
+    env = TinyGoalEnv()
+    env.observation_space = {"observation": env.observation_space["observation"]}
+    with pytest.raises(ValueError, match="observation_space must map 'observation', 'achieved_goal'"):
+        maxher.check_env(env)
+    assert maxher.check_env(TinyGoalEnv()) == (2, 1, 1)
+
+
+def test_memory_is_estimated_before_anything_is_allocated():
+    """Catches a run that cannot fit (Max HER's T x T batch, the buffer) starting anyway and dying of MemoryError."""
+    parts = maxher.memory_estimate(Config(dim=2, strategy="max", max_steps=10 ** 5), (2, 2, 2), 10 ** 5)
+    assert parts["Max HER's T x T batch"] > 10 ** 13
+    with pytest.raises(ValueError, match=r"needs about 2\d\.\d TB of memory \(Max HER's T x T batch 2\d\.\d TB"):
+        maxher.check_memory(parts)
+    small = maxher.memory_estimate(Config(dim=1, strategy="future"), (1, 1, 1), 100)
+    assert "Max HER's T x T batch" not in small and 10 ** 6 < sum(small.values()) < 10 ** 9
+    maxher.check_memory(small)  # a default run fits
+
+
+def test_workers_never_outnumber_runs_or_cores(monkeypatch):
+    """Catches --jobs 100000 --seeds 2 forking thousands of processes."""
+    assert maxher.workers_for(100_000, 2) == min(2, os.cpu_count())
+    assert maxher.workers_for(6, 100) == min(6, os.cpu_count()) and maxher.workers_for(3, 1) == 1
+    seen = []
+
+    class Pool(maxher.ProcessPoolExecutor):
+        def __init__(self, max_workers, **kwargs):
+            seen.append(max_workers)
+            super().__init__(max_workers=max_workers, **kwargs)
+
+    monkeypatch.setattr(maxher, "ProcessPoolExecutor", Pool)
+    run_many([Config(episodes=1, n_eval=0, seed=s) for s in range(2)], jobs=6)
+    assert seen == [2]
+
+
+def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
+    """Catches a run diverged in episode 1 crashing plot_curves, and one short seed cutting every curve to its length."""
+    def fake(n, diverged=None):
+        h = {k: np.linspace(0, 1, n) for k, _ in maxher.PANELS}
+        h.update(episode=np.arange(1, n + 1), eval_success=np.full(n, 1.0), train_success=np.full(n, 1.0),
+                 config={"strategy": "future"}, diverged=diverged, interrupted=False,
+                 episodes_to_90_eval=1 if n else None, episodes_to_90_train=None)
+        return h
+
+    groups = {"future": [fake(20), fake(5, "non-finite loss"), fake(0, "non-finite loss")]}
+    fig = maxher.plot_curves(groups)
+    (line,) = [ln for ln in fig.axes[0].lines if ln.get_label().startswith("future")]
+    assert len(line.get_xdata()) == 20  # the longest run, not the shortest
+    assert "2 diverged" in line.get_label()
+    assert "3 (2 diverged)" in maxher.summary_table(groups)
+
+
+# -- Gymnasium's goal-env API, without Gymnasium -------------------------------
+class GymLikeBox:
+    """A faithful copy of what train() may touch on gymnasium.spaces.Box: float32 bounds, and a
+    sample(mask=None, probability=None) that uses the space's own RNG and rejects a Generator."""
+
+    def __init__(self, low, high, shape):
+        self.shape, self.dtype = shape, np.dtype(np.float32)
+        self.low, self.high = np.full(shape, low, np.float32), np.full(shape, high, np.float32)
+        self.np_random = np.random.default_rng()
+        self.samples = 0
+
+    def sample(self, mask=None, probability=None):
+        if mask is not None:
+            raise RuntimeError(f"Box.sample cannot be provided a mask, actual value: {mask}")
+        self.samples += 1
+        return self.np_random.uniform(self.low, self.high).astype(np.float32)
+
+
+class GymLikeMaze:
+    """A PointMaze-like goal env with Gymnasium's API: observation (position, velocity) is not the goal,
+    float32 spaces, reward 1.0 on success else 0.0, success does *not* terminate (continuing_task),
+    info["is_success"] as a float, reset(*, seed=None, options=None), compute_truncated, and the
+    time limit in spec.max_episode_steps (Gymnasium's TimeLimit).  No reward_range (Gymnasium 1.x)."""
+
+    spec = type("Spec", (), {"max_episode_steps": 12})()
+
+    def __init__(self):
+        box = GymLikeBox(-1.0, 1.0, (2,))
+        self.observation_space = {"observation": GymLikeBox(-np.inf, np.inf, (4,)), "achieved_goal": box,
+                                  "desired_goal": box}
+        self.action_space = GymLikeBox(-1.0, 1.0, (2,))
+        self.np_random = np.random.default_rng()
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.np_random = np.random.default_rng(seed)
+        self.pos, self.vel = self.np_random.uniform(-1, 1, 2), np.zeros(2)
+        self.goal, self.t = self.np_random.uniform(-1, 1, 2), 0
+        return self._obs(), {"is_success": 0.0}
+
+    def _obs(self):
+        return {"observation": np.concatenate([self.pos, self.vel]).astype(np.float32),
+                "achieved_goal": self.pos.astype(np.float32), "desired_goal": self.goal.astype(np.float32)}
+
+    def step(self, action):
+        assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
+        self.vel = 0.8 * self.vel + 0.2 * np.asarray(action)
+        self.pos = np.clip(self.pos + 0.5 * self.vel, -1, 1)
+        self.t += 1
+        obs = self._obs()
+        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
+        terminated = bool(self.compute_terminated(obs["achieved_goal"], obs["desired_goal"], {}))
+        return obs, reward, terminated, self.t >= self.spec.max_episode_steps, {"is_success": float(reward)}
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return (np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1) <= 0.3).astype(np.float64)
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)  # continuing task: never terminal
+
+    def compute_truncated(self, achieved_goal, desired_goal, info):
+        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
+
+
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_gymnasium_style_goal_env_trains_as_it_is(strategy):
+    """Catches train() calling action_space.sample(rng) (Gymnasium's takes a mask), needing reset() without
+    options, or assuming float64 spaces, a terminal success, or a reward_range."""
+    envs = []
+
+    def make():
+        envs.append(GymLikeMaze())
+        return envs[-1]
+
+    hist = train(Config(strategy=strategy, hidden=8, episodes=4, batch_size=8, n_eval=1, snapshot_every=0),
+                 env_factory=make)
+    assert hist["diverged"] is None and len(hist["episode"]) == 4
+    assert hist["train_length"].tolist() == [12] * 4  # success never ends a continuing task
+    assert all(e.action_space.samples == 0 for e in envs)  # exploration drew from the run's own Generator
+    assert hist["agent"].critic.sizes == [4 + 2 + 2, 8, 1]
+    again = train(Config(strategy=strategy, hidden=8, episodes=4, batch_size=8, n_eval=1, snapshot_every=0),
+                  env_factory=GymLikeMaze)
+    assert np.array_equal(hist["critic_loss"], again["critic_loss"], equal_nan=True)
+
+
+def test_a_real_gymnasium_goal_env_trains_when_gymnasium_is_installed():
+    """The same as above on a real gymnasium.Env with real gymnasium.spaces (skipped without Gymnasium,
+    which is not a dependency: the stand-in above copies the parts of its API that train() touches)."""
+    gym = pytest.importorskip("gymnasium", reason="gymnasium is not installed (optional)")
+
+    class RealMaze(GymLikeMaze, gym.Env):
+        def __init__(self):
+            box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+            self.observation_space = gym.spaces.Dict({"observation": gym.spaces.Box(-np.inf, np.inf, (4,)),
+                                                      "achieved_goal": box, "desired_goal": box})
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            gym.Env.reset(self, seed=seed)
+            return GymLikeMaze.reset(self, seed=None)
+
+    hist = train(Config(strategy="max", hidden=8, episodes=3, batch_size=8, n_eval=1), env_factory=RealMaze)
+    assert hist["train_length"].tolist() == [12] * 3 and hist["diverged"] is None
+
+
 # ----------------------------------------------------------------------------
 # maxher.py: the command line
 # ----------------------------------------------------------------------------
-@pytest.mark.parametrize("args", [["--strategy", "maxx"], ["--dim", "3"], ["--episodes", "0"],
-                                  ["--seeds", "0"], ["--episodes", "ten"], ["--gamma", "1.5"],
-                                  ["--eval", "/nonexistent/run"], ["--bogus"]])
-def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(args, tmp_path):
-    """Catches a CLI mistake that prints a traceback, exits with another status or starts a run folder."""
-    proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), *args, "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
+def run_cli(*args, timeout=120, **kwargs):
+    return subprocess.run([sys.executable, str(HERE / "maxher.py"), *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, **kwargs)
+
+
+def assert_one_line_error(proc, fragment):
+    """Exit status 2, no traceback, and one line that says what is wrong."""
+    assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
-    assert proc.stderr.strip().splitlines()[-1].startswith("maxher.py: error: ")
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("maxher.py: error: "), proc.stderr
+    assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A run folder of one tiny 1D run, made once for the tests that read one."""
+    out = tmp_path_factory.mktemp("trained")
+    assert maxher.main(["--episodes", "2", "--out", str(out), "--quiet", "--no-plot"]) == 0
+    (run,) = out.iterdir()
+    return run / "max" / "seed0"
+
+
+BAD_FLAGS = [  # (flags, what the one line must say)
+    (["--strategy", "maxx"], "invalid choice: 'maxx'"), (["--dim", "3"], "invalid choice: 3"),
+    (["--episodes", "0"], "expected a positive integer"), (["--seeds", "0"], "expected a positive integer"),
+    (["--episodes", "ten"], "expected a positive integer, got 'ten'"), (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
+    (["--bogus"], "unrecognized arguments: --bogus"), (["--seed", "-1"], "seed must be non-negative"),
+    (["--seed", "1.5"], "invalid int value: '1.5'"), (["--gamma", "nan"], "gamma must be a finite number"),
+    (["--dt", "inf"], "dt must be a finite number"), (["--dt", "50"], "dt must be a finite number in (0, 10]"),
+    (["--tolerance", "inf"], "tolerance must be a finite number"),
+    (["--tolerance", "5"], "most episodes would start solved"),
+    (["--dim", "2", "--tolerance", "3"], "tolerance must lie in [1e-06, 1.5)"),
+    (["--tolerance", "1e-9"], "tolerance must lie in [1e-06, 5)"),
+    (["--lr-critic", "-1"], "learning rates must be positive"),
+    (["--eval-episodes", "3"], "--eval-episodes does nothing without --eval"),
+    (["--strategy", "max", "--k", "3"], "--k does nothing with --strategy max"),
+    (["--strategy", "future", "--alpha", "2"], "--alpha does nothing with --strategy future"),
+    (["--buffer-size", str(10 ** 12)], "needs about"), (["--hidden", str(10 ** 9)], "needs about"),
+    (["--n-eval", str(10 ** 9)], "needs about"), (["--seeds", str(10 ** 9)], "needs about"),
+    (["--strategy", "future", "--k", str(10 ** 6)], "needs about"),
+    (["--max-steps", str(10 ** 5)], "Max HER's T x T batch"),
+    (["--eval", "/nonexistent/run"], "holds no trained run"), (["--resume", "/nonexistent/run"], "no plan.json"),
+    (["--eval", "RUN", "--strategy", "max"], "--strategy does nothing with --eval"),
+    (["--eval", "RUN", "--resume", "RUN"], "two different modes"),
+    (["--resume", "RUN", "--episodes", "5"], "--episodes does nothing with --resume"),
+]
+
+
+@pytest.mark.parametrize("flags, fragment", BAD_FLAGS, ids=[" ".join(f)[:40] for f, _ in BAD_FLAGS])
+def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(flags, fragment, tmp_path, trained_run):
+    """Catches a CLI mistake that prints a traceback, exits with another status, hangs, or starts a run folder."""
+    flags = [str(trained_run) if f == "RUN" else f for f in flags]
+    out = [] if "--eval" in flags or "--resume" in flags else ["--out", tmp_path]
+    start = time.perf_counter()
+    assert_one_line_error(run_cli(*flags, *out, timeout=60), fragment)
+    assert time.perf_counter() - start < 30  # refused up front, not after allocating or training
     assert not any(tmp_path.iterdir())  # nothing was started
+
+
+@pytest.mark.parametrize("where, fragment", [("file", "cannot make a run folder there (File exists)"),
+                                              ("/dev/null", "cannot make a run folder there"),
+                                              ("/dev/null/sub", "Not a directory"),
+                                              ("/proc/maxher-runs", "cannot make a run folder there")])
+def test_cli_unusable_out_folder_is_one_line(where, fragment, tmp_path):
+    """Catches a traceback when --out names a file, /dev/null or a place nobody can write."""
+    if where == "file":
+        where = tmp_path / "a-file"
+        where.write_text("not a folder")
+    assert_one_line_error(run_cli("--episodes", "1", "--out", where), fragment)
+
+
+def test_cli_corrupt_or_mismatched_parameter_file_is_one_line(trained_run, tmp_path):
+    """Catches BadZipFile/EOFError tracebacks from a truncated actor.npz, and a mismatched one accepted."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    whole = (run / "actor.npz").read_bytes()
+    (run / "actor.npz").write_bytes(whole[:len(whole) // 2])
+    assert_one_line_error(run_cli("--eval", run), "actor.npz is not a readable .npz parameter file")
+    MLP([3, 7, 1]).save(run / "actor.npz")
+    assert_one_line_error(run_cli("--eval", run), "needs {'W1': (2, 4)")
+
+
+def test_cli_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
+    """Catches a full disk turning into chained tracebacks instead of one line naming the file."""
+    import errno
+    import tooling
+
+    def full(path, write):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(tooling, "atomic_write", full)
+    monkeypatch.setattr(maxher, "atomic_write", full)
+    monkeypatch.setattr(maxher, "atomic_write_text", lambda path, text: full(path, None))
+    monkeypatch.setattr(nets, "atomic_write", full)
+    with pytest.raises(SystemExit, match="^2$"):
+        maxher.main(["--episodes", "1", "--out", str(tmp_path), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("maxher.py: error: cannot write ")
+    assert err[0].endswith("plan.json: No space left on device (see --help)")
 
 
 def test_cli_help_lists_the_registry():
@@ -808,13 +1159,109 @@ def test_cli_several_strategies_and_seeds(tmp_path, capsys):
 def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
     """Catches a diverged run that exits 0, hides where it diverged, or writes nothing."""
     code = maxher.main(["--episodes", "3", "--lr-critic", "1e200", "--no-clip-target",
-                        "--out", str(tmp_path), "--quiet", "--no-plot"])
+                        "--out", str(tmp_path), "--quiet"])
     assert code == 1
     err = capsys.readouterr().err
-    assert "training stopped: non-finite loss at episode" in err and "step" in err
+    assert "max seed 0 stopped: non-finite loss at episode 1, step" in err  # diverges in its first episode
     (run,) = tmp_path.iterdir()
-    assert (run / "max" / "seed0" / "summary.json").is_file()
     assert json.loads((run / "max" / "seed0" / "summary.json").read_text())["diverged"]
+    assert "1 (1 diverged)" in (run / "summary.txt").read_text()
+    assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"  # a run with no finished episode still plots
+
+
+# -- Ctrl-C, SIGTERM and --resume ---------------------------------------------------
+def session_processes(sid):
+    """Pids of the live processes in session ``sid`` (a CLI started with start_new_session=True and its workers)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == sid and fields[0] != "Z":  # field 6 of stat: the session id
+                pids.append(int(entry))
+    return pids
+
+
+def interrupted_cli(tmp_path, flags, sig, to_group, after_saved):
+    """Start the CLI in its own session, wait until ``after_saved`` runs are saved, send ``sig`` (to the
+    whole process group, as a terminal's Ctrl-C does, or to the main process only); return what it did."""
+    proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while len(list(tmp_path.glob("*/*/seed*/summary.json"))) < after_saved or not list(tmp_path.glob("*/plan.json")):
+        assert proc.poll() is None and time.time() < deadline, "the run ended before it could be interrupted"
+        time.sleep(0.05)
+    time.sleep(1.0)  # well inside a run
+    sent = time.time()
+    (os.killpg if to_group else os.kill)(proc.pid, sig)
+    out, err = proc.communicate(timeout=60)
+    took = time.time() - sent
+    time.sleep(0.2)
+    return proc.returncode, out, err, took, session_processes(proc.pid)
+
+
+def metrics(run_dir):
+    """{run: its saved arrays, wall time aside} for every run of a run folder."""
+    out = {}
+    for npz in sorted(run_dir.glob("*/seed*/history.npz")):
+        with np.load(npz) as data:
+            out[str(npz.parent.relative_to(run_dir))] = {k: data[k] for k in data.files if k != "wall_time"}
+    return out
+
+
+def test_ctrl_c_on_a_single_run_keeps_every_finished_episode(tmp_path):
+    """Catches Ctrl-C losing every finished episode, leaving an empty folder, a traceback or a half-written file."""
+    code, out, err, took, left = interrupted_cli(tmp_path, ["--dim", "2", "--episodes", "300", "--quiet"],
+                                                 signal.SIGINT, to_group=True, after_saved=0)
+    assert code == 130 and took < 5 and not left
+    assert "Traceback" not in err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("maxher.py: stopped by SIGINT: 0 of 1 runs finished and 1 saved up to the last finished episode")
+    (run,) = tmp_path.iterdir()
+    summary = json.loads((run / "max" / "seed0" / "summary.json").read_text())
+    assert summary["interrupted"] is True and 0 < summary["episodes"] < 300
+    assert len((run / "max" / "seed0" / "metrics.csv").read_text().splitlines()) == summary["episodes"] + 1
+    assert not list(tmp_path.rglob(".tmp-*"))
+
+
+@pytest.mark.parametrize("sig, to_group", [(signal.SIGINT, True), (signal.SIGTERM, False)])
+def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_bit(tmp_path, sig, to_group):
+    """Catches a sweep that runs its queue after Ctrl-C, discards finished runs, leaves orphan workers on
+    SIGTERM, or resumes into numbers that differ from an uninterrupted sweep."""
+    flags = ["--dim", "2", "--strategy", "future", "--seeds", "4", "--episodes", "100", "--jobs", "2", "--quiet"]
+    code, out, err, took, left = interrupted_cli(tmp_path / "cut", flags, sig, to_group, after_saved=1)
+    assert code == 128 + sig and took < 5 and not left, (code, took, left)
+    (run,) = (tmp_path / "cut").iterdir()
+    assert f"maxher.py: stopped by {signal.Signals(sig).name}: " in err and f"--resume {run}" in err
+    saved = [json.loads(p.read_text()) for p in run.glob("future/seed*/summary.json")]
+    assert 1 <= sum(not s["interrupted"] for s in saved) < 4  # the finished runs, not the queue
+    assert all(0 < s["episodes"] < 100 for s in saved if s["interrupted"])
+    assert "interrupted" in (run / "summary.txt").read_text()
+    resumed = run_cli("--resume", run, "--quiet")
+    assert resumed.returncode == 0, resumed.stderr
+    whole = run_cli(*flags, "--out", tmp_path / "whole")
+    assert whole.returncode == 0, whole.stderr
+    (reference,) = (tmp_path / "whole").iterdir()
+    a, b = metrics(run), metrics(reference)
+    assert sorted(a) == [f"future/seed{s}" for s in range(4)] and sorted(a) == sorted(b)
+    for name in a:
+        assert sorted(a[name]) == sorted(b[name])
+        for key in a[name]:
+            assert np.array_equal(a[name][key], b[name][key], equal_nan=True), (name, key)
+    assert (run / "summary.txt").read_text() == (reference / "summary.txt").read_text()
+    assert (run / "curves.png").is_file()
+
+
+def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
+    """Catches --resume retraining runs that were already complete."""
+    assert maxher.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    (run,) = tmp_path.iterdir()
+    before = {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")}
+    assert maxher.main(["--resume", str(run), "--quiet", "--no-plot"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")} == before
 
 
 # ----------------------------------------------------------------------------

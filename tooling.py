@@ -40,6 +40,9 @@ def atomic_write(path, write):
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode of a new file
         os.replace(tmp, path)
+    except OSError as err:  # a full disk, say: name the file being written, not the temporary one
+        os.unlink(tmp)
+        raise OSError(err.errno, err.strerror, path) from None
     except BaseException:
         os.unlink(tmp)
         raise
