@@ -68,7 +68,8 @@ class PointGoalEnv:
         if not (isinstance(max_steps, numbers.Integral) and not isinstance(max_steps, bool) and max_steps >= 1):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
         if not (_real(dt) and 0 < dt <= 2 * half):
-            raise ValueError(f"dt must be a finite number in (0, {2 * half:g}] (a step no longer than the box), got {dt!r}")
+            raise ValueError(f"dt must be a finite number in (0, {2 * half:g}] (a step no longer than the box), "
+                             f"got {dt!r}")
         if not (_real(tolerance) and MIN_TOLERANCE <= tolerance < half):
             raise ValueError(f"tolerance must lie in [{MIN_TOLERANCE:g}, {half:g}): at {half:g} or more most episodes "
                              f"would start solved (the box is [{-half:g}, {half:g}]), got {tolerance!r}")

@@ -652,7 +652,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never):
             while not E.over:  # for t = 1, T
                 a = explore.action(agent, o, g)  # select a_t by the exploration factor and the actor
                 obs, r, terminated, truncated, info = env.step(a)  # execute a_t, observe r_t and s_{t+1}
-                buffer.add(Batch.one(o, a, r, obs["observation"], g, terminated))  # store (s_t, a_t, r_t, s_t+1, g) in R
+                buffer.add(Batch.one(o, a, r, obs["observation"], g, terminated))  # store (s_t,a_t,r_t,s_t+1,g) in R
                 E.add(a, obs, r, terminated, truncated, info)  # add (s_t, a_t, s_{t+1}) to E
                 if buffer.n >= cfg.batch_size:  # perform one step of optimisation, Eq. (4)-(7)
                     E.losses.append(optimise(agent, buffer.sample(cfg.batch_size, rng.replay), cfg, bounds))
@@ -1005,10 +1005,9 @@ def _json_text(obj):
     return json.dumps(obj, indent=2) + "\n"
 
 
-def run_folder(root, cfg):
+def run_folder(root, strategy, seed):
     """Where one run of a sweep is saved: ROOT/<strategy>/seed<seed>."""
-    return os.path.join(root, cfg["strategy"] if isinstance(cfg, dict) else cfg.strategy,
-                        f"seed{cfg['seed'] if isinstance(cfg, dict) else cfg.seed}")
+    return os.path.join(root, strategy, f"seed{seed}")
 
 
 def save_run(hist, folder):
@@ -1382,7 +1381,8 @@ def train_main(args):
         folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
         plan = {"dim": args.dim, "strategy": args.strategy, "configs": [dataclasses.asdict(c) for c in configs]}
         atomic_write_text(os.path.join(folder, "plan.json"), _json_text(plan))
-    kept = {i: h for i, cfg in enumerate(configs) if (h := finished_run(run_folder(folder, cfg))) is not None}
+    kept = {i: h for i, cfg in enumerate(configs)
+            if (h := finished_run(run_folder(folder, cfg.strategy, cfg.seed))) is not None}
     todo = [cfg for i, cfg in enumerate(configs) if i not in kept]
     show = not args.quiet
     in_place = sys.stderr.isatty()  # a terminal: one line updated in place; a log: every 10%
@@ -1399,7 +1399,7 @@ def train_main(args):
 
     def run_done(n, hist):
         try:
-            save_run(hist, run_folder(folder, hist["config"]))
+            save_run(hist, run_folder(folder, hist["config"]["strategy"], hist["config"]["seed"]))
         except OSError as err:
             write_error.append(err)
         if show and len(todo) > 1:
@@ -1417,7 +1417,8 @@ def train_main(args):
             print(file=sys.stderr)
         if write_error:
             raise write_error[0]
-        histories = [h for cfg in configs if (h := load_saved(run_folder(folder, cfg))) is not None]
+        histories = [h for cfg in configs
+                     if (h := load_saved(run_folder(folder, cfg.strategy, cfg.seed))) is not None]
         groups = by_strategy(histories)
         table = summary_table(groups) if groups else "no run finished an episode"
         atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
@@ -1428,8 +1429,9 @@ def train_main(args):
         print(f"results: {folder}")
         for h in histories:
             if h["diverged"]:
+                where = run_folder(folder, h["config"]["strategy"], h["config"]["seed"])
                 print(f"maxher.py: {h['config']['strategy']} seed {h['config']['seed']} stopped: {h['diverged']}; "
-                      f"its results so far are in {run_folder(folder, h['config'])}", file=sys.stderr)
+                      f"its results so far are in {where}", file=sys.stderr)
         if stop.is_set():
             partial = sum(bool(h["interrupted"]) for h in histories)
             print(f"maxher.py: stopped by {signal.Signals(stop.signum).name}: {len(histories) - partial} of "

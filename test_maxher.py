@@ -21,6 +21,7 @@ import pytest
 import maxher
 import nets
 import sweep
+from classroom import constant_critic_agent
 from envs import Box, PointGoalEnv
 from maxher import (STRATEGIES, Agent, Batch, Config, Episode, RelabelContext, bellman_target,
                     compute_loss_pi, compute_loss_q, first_reach, max_her_scores, policy, q_value,
@@ -184,7 +185,7 @@ def test_pickled_network_keeps_its_parameters_as_views():
 
 
 def test_save_load_roundtrip_and_shape_mismatch(tmp_path):
-    """Catches a save that loses parameters, a load that accepts the wrong shapes or junk, and temp files left behind."""
+    """Catches a save that loses parameters, a load that accepts wrong shapes or junk, and temp files left behind."""
     a = MLP([2, 3, 1], rng=np.random.default_rng(0))
     a.save(tmp_path / "a.npz")
     b = MLP([2, 3, 1], rng=np.random.default_rng(1)).load(tmp_path / "a.npz")
@@ -506,10 +507,16 @@ def test_future_never_looks_backwards_and_covers_every_later_state():
 
 
 def test_episode_draws_from_the_whole_episode():
-    """Catches `episode` restricted to future states; and the exercise check failing to tell the two apart."""
-    check_episode_strategy(STRATEGIES["episode"])
-    with pytest.raises(AssertionError, match="may pick a state reached before the transition"):
-        check_episode_strategy(STRATEGIES["future"])  # the check tells them apart
+    """Catches `episode` restricted to future states, or unable to draw some achieved state."""
+    ep = hand_episode()  # ag = 0, 1, 2, 3
+    pairs = set()
+    for seed in range(30):
+        t, goals, (_, _, r, _, _, done) = relabel("episode", ep, rng=seed, k=4)
+        assert np.bincount(t).tolist() == [4, 4, 4] and set(goals[:, 0]) <= {1.0, 2.0, 3.0}
+        assert np.array_equal(done == 1.0, goals[:, 0] == ep.ag[t + 1, 0])
+        pairs |= {(int(ti), float(gi)) for ti, gi in zip(t, goals[:, 0])}
+    assert (2, 1.0) in pairs  # unlike future, a state reached before the transition
+    assert len(pairs) == 9  # every (transition, achieved state) pair
 
 
 def test_random_only_uses_states_already_seen():
@@ -520,15 +527,6 @@ def test_random_only_uses_states_already_seen():
     # goal 2 is reached by transition 1 only
     for ti, gi, ri, di in zip(t, goals[:, 0], r, done):
         assert (ri, di) == ((100.0, 1.0) if (ti, gi) == (1, 2.0) else (-1.0, 0.0))
-
-
-def constant_critic_agent(c, gamma=0.5):
-    """An agent whose critic (and target critic) output the constant c everywhere."""
-    agent = Agent(1, 1, 1, Config(hidden=3, gamma=gamma).resolved(), np.random.default_rng(0))
-    for net in (agent.critic, agent.critic_targ):
-        net.params.flat[:] = 0.0
-        net.params["b2"] = [c]
-    return agent
 
 
 @pytest.mark.parametrize("c, expected_delta, expected_goal", [
@@ -880,7 +878,7 @@ def test_workers_never_outnumber_runs_or_cores(monkeypatch):
 
 
 def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
-    """Catches a run diverged in episode 1 crashing plot_curves, and one short seed cutting every curve to its length."""
+    """Catches a run diverged in episode 1 crashing plot_curves, and one short seed cutting every curve short."""
     def fake(n, diverged=None):
         h = {k: np.linspace(0, 1, n) for k, _ in maxher.PANELS}
         h.update(episode=np.arange(1, n + 1), eval_success=np.full(n, 1.0), train_success=np.full(n, 1.0),
@@ -1219,7 +1217,8 @@ def test_ctrl_c_on_a_single_run_keeps_every_finished_episode(tmp_path):
     assert code == 130 and took < 5 and not left
     assert "Traceback" not in err
     line = err.strip().splitlines()[-1]
-    assert line.startswith("maxher.py: stopped by SIGINT: 0 of 1 runs finished and 1 saved up to the last finished episode")
+    assert line.startswith("maxher.py: stopped by SIGINT: 0 of 1 runs finished and 1 saved up to the last "
+                           "finished episode")
     (run,) = tmp_path.iterdir()
     summary = json.loads((run / "max" / "seed0" / "summary.json").read_text())
     assert summary["interrupted"] is True and 0 < summary["episodes"] < 300
@@ -1268,9 +1267,9 @@ def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
 # sweep.py: the statistics, against values worked out by hand
 # ----------------------------------------------------------------------------
 def test_mann_whitney_without_ties_by_hand():
+    """Catches a Mann-Whitney U or p-value that differs from the hand computation."""
     # x all below y: U_x = 0, mean n1 n2 / 2 = 4.5, variance n1 n2 (n + 1) / 12 = 5.25,
     # z = (4.5 - 0.5) / sqrt(5.25), two-sided p = erfc(z / sqrt 2) = 0.0808556
-    """Catches a Mann-Whitney U or p-value that differs from the hand computation."""
     u, p = sweep.mann_whitney_u([1, 2, 3], [4, 5, 6])
     assert u == 0.0
     assert p == pytest.approx(math.erfc(4 / math.sqrt(5.25) / math.sqrt(2)), rel=1e-12)
@@ -1279,9 +1278,9 @@ def test_mann_whitney_without_ties_by_hand():
 
 
 def test_mann_whitney_with_ties_by_hand():
+    """Catches a tie correction that is missing or wrong."""
     # pooled 1,1,1 -> rank 2; 2,2,2 -> 5; 3,3 -> 7.5; 5 -> 9.  R_x = 2+2+5+9 = 18, U_x = 18 - 10 = 8.
     # tie term sum(t^3 - t) = 24 + 24 + 6 = 54; var = 20/12 * (10 - 54/72) = 15.41667
-    """Catches a tie correction that is missing or wrong."""
     u, p = sweep.mann_whitney_u([1, 1, 2, 5], [1, 2, 2, 3, 3])
     assert u == 8.0
     assert p == pytest.approx(math.erfc((2 - 0.5) / math.sqrt(20 / 12 * 9.25) / math.sqrt(2)), rel=1e-12)
@@ -1322,112 +1321,6 @@ def test_spearman_by_hand():
     # ranks (1, 2, 3) against (1, 3, 2): 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 24 = 0.5
     assert sweep.spearman([1, 2, 3], [5, 9, 7]) == pytest.approx(0.5)
     assert np.isnan(sweep.spearman([1, 1, 1], [1, 2, 3]))
-
-
-# ----------------------------------------------------------------------------
-# Exercise checks used by the notebook's self-check cells (each tested here)
-# ----------------------------------------------------------------------------
-def check_episode_strategy(fn):
-    """Exercise check (notebook): ``fn(ep, ctx) -> (t, goals)`` behaves as the `episode` strategy."""
-    ep = hand_episode()
-    pairs = set()
-    for seed in range(30):
-        ctx = RelabelContext(rng=np.random.default_rng(seed), k=4, env=hand_env())
-        t, goals = fn(ep, ctx)
-        t, goals = np.asarray(t), np.asarray(goals)
-        assert t.shape == (12,) and goals.shape == (12, 1), "k = 4 goals for each of the 3 transitions"
-        assert np.bincount(t, minlength=3).tolist() == [4, 4, 4], "k goals for every transition"
-        assert set(goals[:, 0]) <= {1.0, 2.0, 3.0}, "goals must be states achieved in this episode"
-        _, _, r, _, _, done = relabelled_transitions(ep, t, goals, hand_env())
-        assert np.array_equal(done == 1.0, goals[:, 0] == ep.ag[t + 1, 0])
-        assert np.array_equal(r, np.where(done == 1.0, 100.0, -1.0))
-        pairs |= {(int(ti), float(gi)) for ti, gi in zip(t, goals[:, 0])}
-    assert (2, 1.0) in pairs, "unlike future, episode may pick a state reached before the transition"
-    assert len(pairs) == 9, "every (transition, achieved state) pair should be possible"
-
-
-def check_layer_backward(backward):
-    """``backward(dy, x, W, b) -> (dx, dW, db)`` for y = tanh(x @ W + b), against finite differences."""
-    rng = np.random.default_rng(0)
-    x, W, b = rng.normal(size=(5, 3)), rng.normal(size=(3, 4)), rng.normal(size=4)
-    w = rng.normal(size=(5, 4))
-
-    def loss():
-        return np.sum(w * np.tanh(x @ W + b))
-
-    dx, dW, db = backward(w, x, W, b)
-    for name, got, arr in (("dx", dx, x), ("dW", dW, W), ("db", db, b)):
-        assert np.shape(got) == arr.shape, f"{name} must have shape {arr.shape}"
-        assert rel_error(np.asarray(got), numerical_grad(loss, arr)) < 1e-6, f"{name} is wrong"
-
-
-def test_check_layer_backward_accepts_the_right_answer_only():
-    """Catches an exercise check that accepts a backward pass without tanh'."""
-    def right(dy, x, W, b):
-        dz = dy * (1 - np.tanh(x @ W + b) ** 2)
-        return dz @ W.T, x.T @ dz, dz.sum(axis=0)
-
-    check_layer_backward(right)
-    with pytest.raises(AssertionError, match="dx is wrong"):
-        check_layer_backward(lambda dy, x, W, b: (dy @ W.T, x.T @ dy, dy.sum(axis=0)))  # forgot tanh'
-
-
-def check_dense_reward_env(env):
-    """``env.compute_reward`` returns -distance to the goal, vectorised, and the env still works."""
-    ag = np.array([[0.0, 0.0], [0.3, 0.4], [1.0, 1.0]])[:, :env.dim]
-    g = np.zeros_like(ag)
-    r = np.asarray(env.compute_reward(ag, g, {}))
-    assert r.shape == (3,), "compute_reward must be vectorised: (B, dim) -> (B,)"
-    assert np.allclose(r, -np.linalg.norm(ag, axis=1)), "reward must be minus the distance"
-    env.reset(seed=0)
-    obs, reward, *_ = env.step(np.zeros(env.dim))
-    assert reward == pytest.approx(-np.linalg.norm(obs["achieved_goal"] - obs["desired_goal"])), \
-        "step must pay the reward compute_reward defines"
-
-
-def test_check_dense_reward_env():
-    """Catches an exercise check that accepts the sparse reward."""
-    class Dense(PointGoalEnv):
-        def compute_reward(self, achieved_goal, desired_goal, info):
-            return -np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
-
-    check_dense_reward_env(Dense(dim=2))
-    with pytest.raises(AssertionError, match="reward must be minus the distance"):
-        check_dense_reward_env(PointGoalEnv(dim=2))
-
-
-def check_online_max_her(fn):
-    """``fn(ep, agent, env, gamma, bounds) -> (g_new, delta)``: Max HER scored with the *online*
-    networks in the target.  It must agree with max_her_scores when the targets equal the
-    online networks, and must not read the target networks at all."""
-    rng = np.random.default_rng(2)
-    env = PointGoalEnv(dim=2)
-    agent = Agent(2, 2, 2, Config(dim=2).resolved(), rng)
-    T = 15
-    pos = np.cumsum(rng.uniform(-0.1, 0.1, size=(T + 1, 2)), axis=0)
-    pos[9] = pos[4]
-    ep = Episode(pos, pos.copy(), rng.uniform(-1, 1, size=(T, 2)), np.ones(2))
-    same = max_her_scores(ep, agent, env, 0.98, (-50.0, 100.0))  # targets are still copies
-    for net in (agent.actor_targ, agent.critic_targ):
-        net.params.flat[:] = np.nan  # an online-only scorer never sees these
-    g_new, delta = fn(ep, agent, env, 0.98, (-50.0, 100.0))
-    assert np.all(np.isfinite(delta)), "the target networks were used"
-    assert np.allclose(delta, same[1], rtol=1e-10), "the scores differ from Max HER with online targets"
-    assert np.array_equal(g_new, same[0])
-
-
-def test_check_online_max_her():
-    """Catches an exercise check that accepts scoring with the target networks."""
-    import copy
-
-    def online(ep, agent, env, gamma, bounds):
-        view = copy.copy(agent)
-        view.actor_targ, view.critic_targ = agent.actor, agent.critic
-        return max_her_scores(ep, view, env, gamma, bounds)
-
-    check_online_max_her(online)
-    with pytest.raises(AssertionError, match="the target networks were used"):
-        check_online_max_her(max_her_scores)
 
 
 # ----------------------------------------------------------------------------

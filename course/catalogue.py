@@ -1,0 +1,248 @@
+"""The teacher's catalogue of answers to the exercises, used by test_classroom.py to prove every check sound.
+
+For each exercise (the grade_id of its solution cell): other *correct* answers, written
+differently from the reference solution in the teacher's notebook (each must get full
+points), and the *wrong* answers students are likely to give, each with a fragment of the
+"not yet" message its check must print.  This file is the teacher's, like the notebook's
+solutions and hidden tests: it is not handed out.
+"""
+
+RIGHT = {
+    "ex1_solution": ["""
+r_hat = np.array([-1, -1, 100])
+done_hat = np.array([False, False, True])
+y = r_hat + 0.5 * (1 - done_hat) * 200
+delta = float(((200 - y) ** 2).sum())
+"""],
+    "ex2_solution": ["""
+def my_target(r, q_next, gamma, terminated, truncated):
+    return np.where(terminated, r, r + gamma * q_next)   # truncated plays no part: it still bootstraps
+"""],
+    "ex3_solution": ["""
+def my_soft_update_test(update):
+    src, tgt = MLP([1, 2]), MLP([1, 2])
+    src.params["W1"] = [[4.0, -2.0]]
+    src.params["b1"] = [1.0, 0.0]
+    tgt.params["W1"] = [[0.0, 2.0]]
+    tgt.params["b1"] = [1.0, 10.0]
+    update(tgt, src, 0.25)                       # by hand: 0.25 * src + 0.75 * tgt
+    assert np.allclose(tgt.params["W1"], [[1.0, 1.0]]) and np.allclose(tgt.params["b1"], [1.0, 7.5])
+    assert np.allclose(src.params["W1"], [[4.0, -2.0]]) and np.allclose(src.params["b1"], [1.0, 0.0])
+"""],
+    "ex4_solution": ["""
+import math
+eps_episode_35 = 0.999 ** 35
+eps_step_35 = 0.05
+episodes_to_floor = next(n for n in range(10 ** 5) if 0.999 ** n <= 0.05)
+history = train(Config(dim=1, strategy="none", episodes=35, eps_schedule="episode", n_eval=0, snapshot_every=0))
+measured = float(history["epsilon"][34])
+"""],
+    "ex5_solution": ["""
+def my_tanh_layer_backward(dy, x, W, b):
+    y = np.tanh(np.einsum("bi,io->bo", x, W) + b)
+    dz = dy - dy * y * y
+    return np.einsum("bo,io->bi", dz, W), np.einsum("bi,bo->io", x, dz), np.add.reduce(dz, axis=0)
+"""],
+    "ex6_solution": ["""
+class MyDenseEnv(PointGoalEnv):
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        gap = np.asarray(achieved_goal, dtype=float) - desired_goal
+        return -np.sqrt(np.sum(gap * gap, axis=-1))
+"""],
+    "ex7_solution": ["""
+import types
+def my_online_max_her(ep, agent, env, gamma, bounds):
+    online = types.SimpleNamespace(actor=agent.actor, critic=agent.critic,
+                                   actor_targ=agent.actor, critic_targ=agent.critic)
+    return max_her_scores(ep, online, env, gamma, bounds)
+""", """
+def my_online_max_her(ep, agent, env, gamma, bounds):       # written out, without max_her_scores
+    T = ep.T
+    delta = np.zeros(T)
+    for i in range(T):
+        g = np.repeat(ep.ag[i + 1][None], T, axis=0)
+        new = relabelled_transitions(ep, np.arange(T), g, env)
+        a2, _ = policy(agent.actor, new.o2, g)
+        q2, _ = q_value(agent.critic, new.o2, a2, g)
+        y = np.clip(new.r + gamma * (1 - new.done) * q2, *bounds)
+        q, _ = q_value(agent.critic, new.o, new.a, g)
+        delta[i] = np.sum((q - y) ** 2)
+    return ep.ag[1 + np.argmax(delta)], delta
+"""],
+    "ex8_solution": ["""
+WINDOW = 5
+def relabel_window(ep, ctx):
+    t, j = [], []
+    for step in range(ep.T):
+        for _ in range(ctx.k):
+            t.append(step)
+            j.append(ctx.rng.integers(step + 1, min(step + WINDOW, ep.T) + 1))
+    return np.array(t), ep.ag[np.array(j)]
+"""],
+    "ex9_solution": ["""
+STRATEGIES["window"] = relabel_window
+seeds = range(100, 104)
+auc = {}
+for strategy in ("future", "window"):
+    runs = run_many([Config(dim=1, strategy=strategy, episodes=40, seed=s, snapshot_every=0) for s in seeds], jobs=2)
+    auc[strategy] = [np.mean(h["eval_success"]) for h in runs]
+diff_ci = tuple(sweep.bootstrap_diff_ci(auc["window"], auc["future"], np.mean, np.random.default_rng(0)))
+"""],
+}
+
+WRONG = {  # (answer, a fragment of the message it must get)
+    "ex1_solution": [
+        ("r_hat = [-1, -1, 100]\ndone_hat = [0, 0, 0]\ny = [99, 99, 200]\ndelta = 2 * 101 ** 2",
+         "done_hat: which transitions reach the candidate"),                             # forgot done^
+        ("r_hat = [-1, -1, -1]\ndone_hat = [0, 0, 1]\ny = [99, 99, -1]\ndelta = 2 * 101 ** 2 + 201 ** 2",
+         "r_hat: the reward must be recomputed for the candidate"),                       # kept the true goal's reward
+        ("r_hat = [-1, -1, 100]\ndone_hat = [0, 0, 1]\ny = [99, 99, 100]\ndelta = 101 + 101 + 100",
+         "delta must sum the *squared* errors"),                                          # forgot to square
+        ("r_hat = [100, 100, -1]\ndone_hat = [1, 1, 0]\ny = [100, 100, 99]\ndelta = 2 * 100 ** 2 + 101 ** 2",
+         "done_hat: which transitions reach the candidate"),                             # scored ag[2] instead
+        ("r_hat = [-1, -1, 100]\ndone_hat = [0, 0, 1]\ny = [99, 99, 200]\ndelta = 2 * 101 ** 2",
+         "y must be r_hat + gamma (1 - done_hat) Q'"),                                     # bootstrapped past the goal
+        ("raise NotImplementedError()", "name 'r_hat' is not defined (write your answer in the cell above"),
+    ],
+    "ex2_solution": [
+        ("def my_target(r, q_next, gamma, terminated, truncated):\n"
+         "    return r + gamma * (1 - (terminated | truncated)) * q_next",
+         "a time-limit cut-off (truncated) is not terminal"),                             # truncation as terminal
+        ("def my_target(r, q_next, gamma, terminated, truncated):\n    return r + gamma * q_next",
+         "a terminal transition (the goal was reached) must not bootstrap"),             # no (1 - done): erratum 5
+        ("def my_target(r, q_next, gamma, terminated, truncated):\n"
+         "    return r + gamma * q_next if not terminated else r",
+         "your code raised ValueError"),                                                 # Python `not` on an array
+        ("def my_target(r, q_next, gamma, terminated, truncated):\n"
+         "    r[terminated] -= gamma * q_next[terminated]\n    r += gamma * q_next\n    return r",
+         "my_target must not change its inputs"),                                        # mutates r
+        ("def my_target(r, q_next, gamma, terminated, truncated):\n    return float(np.mean(r + gamma * q_next))",
+         "y must have shape (4,)"),
+    ],
+    "ex3_solution": [
+        ("def my_soft_update_test(update):\n"
+         "    a, b = MLP([2, 3, 1]), MLP([2, 3, 1])\n    update(a, b, 0.1)\n"
+         "    assert a.params.flat.shape == b.params.flat.shape",
+         "your test accepts the paper's printed line"),                                  # only checks shapes
+        ("def my_soft_update_test(update):\n"
+         "    s, t = MLP([2, 3, 1], rng=np.random.default_rng(0)), MLP([2, 3, 1], rng=np.random.default_rng(1))\n"
+         "    s0, t0 = s.params.flat.copy(), t.params.flat.copy()\n    update(t, s, 0.25)\n"
+         "    assert np.allclose(t.params.flat, 0.75 * s0 + 0.25 * t0)",
+         "your test rejects the correct soft update"),                                   # tau on the wrong side
+        ("def my_soft_update_test(update):\n"
+         "    s, t = MLP([2, 3, 1], rng=np.random.default_rng(0)), MLP([2, 3, 1], rng=np.random.default_rng(1))\n"
+         "    s0, t0 = s.params.flat.copy(), t.params.flat.copy()\n    update(t, s, 0.25)\n"
+         "    assert not np.allclose(t.params.flat, s0)",
+         "your test accepts an update with tau and 1 - tau swapped"),                     # too weak
+        ("def my_soft_update_test(update):\n"
+         "    s, t = MLP([2, 3, 1], rng=np.random.default_rng(0)), MLP([2, 3, 1], rng=np.random.default_rng(1))\n"
+         "    s0, t0 = s.params.flat.copy(), t.params.flat.copy()\n    update(t, s, 0.25)\n"
+         "    assert np.allclose(t.params.flat, 0.25 * s0 + 0.75 * t0)",
+         "your test accepts an update that also changes the source network"),             # never looks at the source
+    ],
+    "ex4_solution": [
+        ("eps_episode_35 = 0.999 ** 34\neps_step_35 = 0.05\nepisodes_to_floor = 2995\nmeasured = 0.999 ** 34",
+         "eps_episode_35 is off"),                                                        # off by one
+        ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.999 ** 3500\nepisodes_to_floor = 2995\n"
+         "measured = 0.999 ** 35",
+         "epsilon never leaves [0.05, 1]"),                                               # forgot the floor
+        ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\n"
+         "episodes_to_floor = np.log(0.05) / np.log(0.999)\nmeasured = 0.999 ** 35",
+         "episodes_to_floor is off"),                                                     # not a whole number
+        ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\nepisodes_to_floor = 2995\n"
+         "measured = train(Config(dim=1, strategy='none', episodes=35, n_eval=0, snapshot_every=0))['epsilon'][-1]",
+         "measured (from train) and your per-episode prediction disagree"),               # measured the per-step default
+    ],
+    "ex5_solution": [
+        ("def my_tanh_layer_backward(dy, x, W, b):\n    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
+         "dx is wrong"),                                                                  # forgot tanh'
+        ("def my_tanh_layer_backward(dy, x, W, b):\n"
+         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=1)",
+         "db must have the shape of b"),                                                  # wrong axis
+        ("def my_tanh_layer_backward(dy, x, W, b):\n"
+         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, dz.T @ x, dz.sum(axis=0)",
+         "dW must have the shape of W"),                                                  # transposed
+        ("def my_tanh_layer_backward(dy, x, W, b):\n"
+         "    dz = dy * (1 - np.tanh(x) ** 2).sum(axis=1, keepdims=True)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=0)",
+         "is wrong"),                                                                     # tanh' of the input
+        ("def my_tanh_layer_backward(dy, x, W, b):\n"
+         "    x *= 1.0\n    x += 0.0 * x\n    x[0, 0] += 1e-3\n"
+         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=0)",
+         "your code changed x"),                                                          # writes into its input
+    ],
+    "ex6_solution": [
+        ("class MyDenseEnv(PointGoalEnv):\n    pass", "the reward must be minus the (Euclidean) distance"),  # sparse
+        ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"
+         "        return -np.linalg.norm(achieved_goal - desired_goal, axis=1)",
+         "compute_reward must also take a single goal"),                                  # axis=1
+        ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"
+         "        return -np.linalg.norm(achieved_goal - desired_goal)",
+         "compute_reward must be vectorised"),                                            # norm of the whole batch
+        ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"
+         "        return np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)",
+         "the reward must be minus the (Euclidean) distance"),                            # plus the distance
+        ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"
+         "        return -np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1, keepdims=True)",
+         "compute_reward must also take a single goal"),                                  # keeps a trailing axis
+    ],
+    "ex7_solution": [
+        ("def my_online_max_her(ep, agent, env, gamma, bounds):\n    return max_her_scores(ep, agent, env, gamma, bounds)",
+         "the target networks were used"),                                                # the target networks
+        ("def my_online_max_her(ep, agent, env, gamma, bounds):\n"
+         "    agent.actor_targ, agent.critic_targ = agent.actor, agent.critic\n"
+         "    return max_her_scores(ep, agent, env, gamma, bounds)",
+         "your code rebound agent.actor_targ"),                                           # aliases the real agent
+        ("def my_online_max_her(ep, agent, env, gamma, bounds):\n"
+         "    agent.actor_targ.params.flat[:] = agent.actor.params.flat\n"
+         "    agent.critic_targ.params.flat[:] = agent.critic.params.flat\n"
+         "    return max_her_scores(ep, agent, env, gamma, bounds)",
+         "your code changed agent.actor_targ"),                                           # overwrites the targets
+        ("def my_online_max_her(ep, agent, env, gamma, bounds):\n"
+         "    view = copy.copy(agent)\n    view.actor_targ, view.critic_targ = agent.actor, agent.critic\n"
+         "    g, delta = max_her_scores(ep, view, env, gamma, bounds)\n    return ep.ag[1 + np.argmin(delta)], delta",
+         "g_new must be the candidate with the largest score"),                           # arg min
+        ("def my_online_max_her(ep, agent, env, gamma, bounds):\n"
+         "    view = copy.copy(agent)\n    view.actor_targ, view.critic_targ = agent.actor, agent.critic\n"
+         "    view_ep = Episode(ep.obs, ep.ag, ep.actions, ep.goal)\n"
+         "    view_ep.ag = np.concatenate([ep.ag[:1], ep.ag[:-1]])\n"
+         "    return max_her_scores(view_ep, view, env, gamma, bounds)",
+         "the scores differ"),                                                            # candidates off by one
+    ],
+    "ex8_solution": [
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n"                                     # the issue's example
+         "    t = np.repeat(np.arange(ep.T), 4)\n"
+         "    j = np.where(np.random.random(len(t)) < 0.8, ep.T, np.random.randint(t + 1, ep.T + 1))\n"
+         "    return t, ep.ag[j]",
+         "goals for each of the"),
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = ctx.rng.integers(t, np.minimum(t + WINDOW, ep.T) + 1)\n    return t, ep.ag[j]",
+         "never from the past"),                                                          # looks backwards
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = ctx.rng.integers(t + 1, ep.T + 1)\n    return t, ep.ag[j]",
+         "within the next W = 5 states"),                                                 # plain future
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = ctx.rng.integers(t + 1, np.minimum(t + WINDOW, ep.T + 1))\n    return t, ep.ag[j]",
+         "every state of the window must be possible"),                                   # window off by one
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = np.random.randint(t + 1, np.minimum(t + WINDOW, ep.T) + 1)\n    return t, ep.ag[j]",
+         "use ctx.rng, not the global np.random"),                                        # global RNG
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), 4)\n"
+         "    j = ctx.rng.integers(t + 1, np.minimum(t + WINDOW, ep.T) + 1)\n    return t, ep.ag[j]",
+         "k = 3 goals for each of the 12 transitions"),                                   # k hard-coded to 4
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = ctx.rng.integers(t + 1, np.minimum(t + WINDOW, ep.T) + 1)\n"
+         "    ep.ag[0] = ep.ag[1]\n    return t, ep.ag[j]",
+         "your code changed episode.ag"),                                                 # writes into the episode
+    ],
+    "ex9_solution": [
+        ("auc = {'future': [0.6, 0.5, 0.55, 0.7], 'window': [0.62, 0.4, 0.5, 0.55]}\n"
+         "diff_ci = sweep.bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0))",
+         "is not the AUC of the run with seed 100"),                                      # typed-in numbers
+        ("auc = {'future': [0.6, 0.5], 'window': [0.62, 0.4]}\ndiff_ci = (-0.1, 0.1)",
+         "at least 4 runs per strategy"),
+        ("auc = {'future': [0.6, 0.5, 0.55, 0.7], 'window': [0.62, 0.4, 0.5, 0.55]}\n"
+         "diff_ci = (float(np.mean(auc['window']) - np.mean(auc['future'])) - 0.1, "
+         "float(np.mean(auc['window']) - np.mean(auc['future'])) + 0.1)",
+         "diff_ci must come from sweep.bootstrap_diff_ci"),                              # an interval made up
+    ],
+}
