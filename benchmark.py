@@ -36,7 +36,7 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import Agent, Config, Episode, max_her_scores, policy, q_value, run_many, train
+from maxher import Agent, Config, Episode, max_her_scores, q_value, run_many, train
 from tooling import atomic_write_text
 
 

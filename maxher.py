@@ -47,6 +47,7 @@ if __name__ == "__main__":
 
 import numpy as np
 
+import optimal
 from envs import PointGoalEnv
 from nets import MLP, Adam, soft_update
 from tooling import atomic_write, atomic_write_text
@@ -70,6 +71,9 @@ def is_finite_number(x):
 
 
 EPS_SCHEDULES = ("step", "episode")
+# The algorithm as printed, wherever the printed version runs (README, errata 1, 3, 4, 5); --preset paper.
+PAPER = dict(eps_schedule="episode", max_her_critic="online", clip_target=False, terminal_in_target=False,
+             printed_target_update=True)
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,13 @@ class Config:
     eps_min: float = _field(0.05, "floor of epsilon (Sec. IV-B)")
     eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (see README errata)")
     clip_target: bool = _field(True, "clip the Bellman target to [r_min / (1 - gamma), r_max]")
+    action_l2: float = _field(0.0, "actor penalty action_l2 * mean(a^2), as OpenAI baselines' HER (not in the paper)")
+    terminal_in_target: bool = _field(True, "no bootstrap past a reached goal, y = r + gamma (1 - done) Q' (False: "
+                                      "Alg. 1 as printed, erratum 5)")
+    max_her_critic: str = _field("target", "critic inside Max HER's target: 'target' (theta^Q') or 'online' "
+                                 "(theta^Q, as printed, erratum 3)")
+    printed_target_update: bool = _field(False, "theta^Q' <- tau theta^Q + (1 - tau) theta^Q as printed (erratum 1): "
+                                         "the target critic is the online one")
     n_eval: int = _field(10, "noise-free evaluation episodes after every training episode (Sec. VI-A)")
     snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also after the first and last; 0: none")
 
@@ -126,9 +137,11 @@ class Config:
             (self.buffer_size >= self.batch_size, "buffer_size must be at least batch_size"),
             (self.k >= 1, "k must be positive"),
             (self.alpha >= 0, "alpha must be non-negative"),
+            (self.action_l2 >= 0, "action_l2 must be non-negative"),
             (0 <= self.eps_min <= self.eps_start <= 1, "need 0 <= eps_min <= eps_start <= 1"),
             (0 < self.eps_decay <= 1, "eps_decay must lie in (0, 1]"),
             (self.eps_schedule in EPS_SCHEDULES, "eps_schedule must be 'step' or 'episode'"),
+            (self.max_her_critic in ("target", "online"), "max_her_critic must be 'target' or 'online'"),
             (self.n_eval >= 0, "n_eval must be non-negative"),
             (self.snapshot_every >= 0, "snapshot_every must be non-negative"),
         ]
@@ -262,15 +275,16 @@ def target_bounds(cfg, reward_range):
     return min(r_min / (1 - cfg.gamma), r_min), r_max
 
 
-def bellman_target(agent, r, o2, g, done, gamma, bounds):
+def bellman_target(agent, r, o2, g, done, gamma, bounds, critic=None):
     """y for a batch of transitions, computed with the target networks (Alg. 1).
 
     A transition that reached its goal (done = 1) is terminal and does not
     bootstrap (README, erratum 5).  A time-limit cut-off is not terminal: its
-    done flag is 0.
+    done flag is 0.  ``critic`` replaces the target critic Q' (the paper's
+    Max HER target, erratum 3, uses the online one).
     """
     a2, _ = policy(agent.actor_targ, o2, g)  # mu'(s', g)      (B, act_dim)
-    q2, _ = q_value(agent.critic_targ, o2, a2, g)  # Q'(s', mu', g)  (B,)
+    q2, _ = q_value(agent.critic_targ if critic is None else critic, o2, a2, g)  # Q'(s', mu', g)  (B,)
     y = r + gamma * (1.0 - done) * q2  # Eq. (5): y = r + gamma Q'(s', mu'(s', g), g)
     return np.clip(y, *bounds)  # clipped to the attainable range of Q (README, choices)
 
@@ -284,19 +298,25 @@ def compute_loss_q(agent, batch, gamma, bounds, out=None):
     return float(err @ err) / len(err), grads
 
 
-def compute_loss_pi(agent, o, g, out=None):
+def compute_loss_pi(agent, o, g, action_l2=0.0, out=None):
     """Eq. (6): ascend J = 1/N sum Q(s, mu(s, g), g).  Returns -J and d(-J)/dtheta^mu (into ``out`` if given).
 
     The chain rule: dJ/dtheta^mu = dQ/da (from the critic's *input* gradient)
     times da/dtheta^mu (the actor's backward pass).  The critic is only read.
+    ``action_l2`` > 0 adds OpenAI baselines' penalty action_l2 * mean(a^2) to -J (not in
+    the paper; README, "Beyond the paper"): it keeps the tanh output away from +-1.
     """
     a, actor_cache = policy(agent.actor, o, g)  # a = mu(s, g)     (N, act_dim)
     q, critic_cache = q_value(agent.critic, o, a, g)
     dq = np.full((len(q), 1), -1.0 / len(q))  # d(-J)/dQ
     _, dx = agent.critic.backward(dq, critic_cache, param_grads=False)  # dx = d(-J)/d[s, a, g]
     da = dx[:, agent.obs_dim:agent.obs_dim + agent.act_dim]  # keep the action columns
+    loss = -float(q.sum()) / len(q)
+    if action_l2:
+        da = da + action_l2 * 2.0 * a / a.size  # d/da of action_l2 * mean(a^2)
+        loss += action_l2 * float(np.mean(a ** 2))
     grads, _ = agent.actor.backward(da, actor_cache, out=out)  # backprop through mu
-    return -float(q.sum()) / len(q), grads
+    return loss, grads
 
 
 class Diverged(RuntimeError):
@@ -311,13 +331,16 @@ def optimise(agent, batch, cfg, bounds):
     with np.errstate(over="ignore", invalid="ignore"):  # a non-finite loss is reported below
         # The gradients go into the agent's two reused buffers (out=): the same numbers as fresh
         # arrays, about 10% of a training step faster (benchmark.py, "gradient buffers").
+        if not cfg.terminal_in_target:  # Alg. 1 as printed: every target bootstraps (README, erratum 5)
+            batch = batch._replace(done=np.zeros_like(batch.done))
         loss_q, grads_q = compute_loss_q(agent, batch, cfg.gamma, bounds, out=agent.critic_grads)  # y_t; Eq. (4)
         agent.critic_opt.step(grads_q)  # update the critic by minimising L
-        loss_pi, grads_pi = compute_loss_pi(agent, batch.o, batch.g, out=agent.actor_grads)  # Eq. (6), updated critic
+        loss_pi, grads_pi = compute_loss_pi(agent, batch.o, batch.g, cfg.action_l2, out=agent.actor_grads)  # Eq. (6)
         agent.actor_opt.step(grads_pi)  # one step of gradient ascent on J
         # Eq. (7) for both targets.  Alg. 1 prints theta^Q' <- tau theta^Q + (1 - tau) theta^Q,
         # a typo for (1 - tau) theta^Q' (README, erratum 1).
-        soft_update(agent.critic_targ, agent.critic, cfg.tau)
+        # (printed_target_update: the line as printed, theta^Q' <- theta^Q, which is a soft update with tau = 1.)
+        soft_update(agent.critic_targ, agent.critic, 1.0 if cfg.printed_target_update else cfg.tau)
         soft_update(agent.actor_targ, agent.actor, cfg.tau)
     if not (math.isfinite(loss_q) and math.isfinite(loss_pi)):
         raise Diverged(f"critic {loss_q}, actor {loss_pi}")
@@ -361,6 +384,8 @@ class RelabelContext:
     bounds: tuple = (-np.inf, np.inf)  # the clip of the Bellman target (target_bounds)
     seen: np.ndarray = None  # (M, goal_dim) goals achieved so far in training (random)
     alpha: float = None  # max-soft's exponent (Config.alpha)
+    terminal: bool = True  # Config.terminal_in_target: False scores with Alg. 1's printed target (erratum 5)
+    critic: object = None  # the critic inside the scores' target: None, the target critic (erratum 3)
 
 
 # -- Goal strategies: one registry, one signature  relabel(ep, ctx) -> (t, goals) --
@@ -396,18 +421,20 @@ def relabel_random(ep, ctx):
     return t, ctx.seen[j]
 
 
-def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds):
+def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds, terminal=True, critic=None):
     """delta_t^2 of Eq. (8) for transitions ``t`` of ``ep``, each with its own goal: (M,).
 
     r^ and done^ are recomputed for each goal, and y uses the target networks (Eq. 5).
+    ``terminal=False`` and ``critic`` give the paper's printed target (errata 5 and 3).
     """
     batch = relabelled_transitions(ep, t, goals, env)
-    y = bellman_target(agent, batch.r, batch.o2, batch.g, batch.done, gamma, bounds)
+    done = batch.done if terminal else np.zeros_like(batch.done)
+    y = bellman_target(agent, batch.r, batch.o2, batch.g, done, gamma, bounds, critic)
     q, _ = q_value(agent.critic, batch.o, batch.a, batch.g)
     return (q - y) ** 2  # Eq. (8): delta = Q(s_t, a_t, g) - y_t, squared
 
 
-def max_her_scores(ep, agent, env, gamma, bounds):
+def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic=None):
     """Max HER (Alg. 1, bottom; Eq. 9-10).  Returns (g_new, delta for every candidate).
 
     Candidates g^_i = ag[i], i = 1..T: every state the episode reached.  For each,
@@ -423,13 +450,14 @@ def max_her_scores(ep, agent, env, gamma, bounds):
     cand = ep.ag[1:]  # (T, goal_dim) candidate goals
     t = np.tile(np.arange(T), T)  # row i*T + t pairs candidate i with transition t   (T*T,)
     g = np.repeat(cand, T, axis=0)  # (T*T, goal_dim)
-    delta = squared_bellman_errors(ep, t, g, agent, env, gamma, bounds).reshape(T, T).sum(axis=1)  # Eq. (9)-(10)
+    errors = squared_bellman_errors(ep, t, g, agent, env, gamma, bounds, terminal, critic)  # (T*T,)
+    delta = errors.reshape(T, T).sum(axis=1)  # Eq. (9)-(10)
     return cand[np.argmax(delta)], delta  # g_new: the candidate of largest delta (ties: the earliest)
 
 
 def relabel_max(ep, ctx):
     """Max HER: the whole episode replayed with the candidate of largest delta."""
-    g_new, _ = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds)
+    g_new, _ = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
     return np.arange(ep.T), np.repeat(g_new[None], ep.T, axis=0)
 
 
@@ -441,9 +469,10 @@ def relabel_max_soft(ep, ctx):
     applied to goals instead of transitions: alpha = 0 is `episode`, and as
     alpha -> infinity every draw lands on Max HER's goal.  No importance weights:
     the critic is conditioned on the goal, so which goals it is trained on
-    changes where it is accurate but not the Bellman target of any (s, a, g).
+    changes where it is accurate but not the Bellman target of any (s, a, g) -- because the
+    tasks here are deterministic (README, "Beyond the paper").
     """
-    _, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds)
+    _, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
     top = delta.max()
     p = (delta / top) ** ctx.alpha if top > 0 else np.ones(ep.T)  # scaled by the max: no overflow
     t = np.repeat(np.arange(ep.T), ctx.k)
@@ -461,7 +490,7 @@ def relabel_max_future(ep, ctx):
     """
     t = np.repeat(np.arange(ep.T), ctx.k)
     j = ctx.rng.integers(t + 1, ep.T + 1)  # as in relabel_future: never looks backwards
-    err = squared_bellman_errors(ep, t, ep.ag[j], ctx.agent, ctx.env, ctx.gamma, ctx.bounds)
+    err = squared_bellman_errors(ep, t, ep.ag[j], ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
     best = j.reshape(ep.T, ctx.k)[np.arange(ep.T), err.reshape(ep.T, ctx.k).argmax(axis=1)]
     return np.arange(ep.T), ep.ag[best]
 
@@ -662,8 +691,9 @@ def train(cfg, env_factory=None, callback=None, should_stop=never):
                     raise Interrupted
             ep = E.episode()
             archive.add(ep.ag[1:])
-            ctx = RelabelContext(rng=rng.relabel, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma,
-                                 bounds=bounds, seen=archive.seen(), alpha=cfg.alpha)
+            ctx = RelabelContext(rng=rng.relabel, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma, bounds=bounds,
+                                 seen=archive.seen(), alpha=cfg.alpha, terminal=cfg.terminal_in_target,
+                                 critic=agent.critic if cfg.max_her_critic == "online" else None)
             t, goals = relabel(ep, ctx)  # Max HER: delta(g^) for each g^ in E, g_new = the arg max (Eq. 9-10)
             new = relabelled_transitions(ep, t, goals, env)  # compute r^_t (and done^_t) using g_new
             buffer.add(new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
@@ -692,7 +722,8 @@ class Recorder:
     def __init__(self, cfg, env, eval_envs, eval_rng):
         self.cfg, self.env, self.eval_envs, self.eval_rng = cfg, env, eval_envs, eval_rng
         self.rows = {m: [] for m in METRICS}
-        self.snapshots = {"episode": [], "q": [], "axes": None}
+        self.snapshots = {"episode": [], "q": [], "axes": None, "truth": []}
+        self.grid = None  # the fixed (s, a, g) points of against_q_star, made on first use
         self.diverged = None
         self.interrupted = False
         self.start = time.perf_counter()
@@ -701,23 +732,48 @@ class Recorder:
         """Record episode ``episode`` (1-based); returns its row of metrics."""
         row = {"train_return": E.ret, "train_success": E.success, "train_length": ep.T, "epsilon": eps}
         row["critic_loss"], row["actor_loss"] = np.mean(E.losses, axis=0) if E.losses else (np.nan, np.nan)
+        every = self.cfg.snapshot_every
+        snapshot = every and (episode % every == 0 or episode in (1, self.cfg.episodes))
         row["eval_success"] = row["eval_return"] = np.nan
+        ev = None
         if self.eval_envs:
-            ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)))
+            ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
+                          record=snapshot)
             row["eval_success"], row["eval_return"] = ev["success"].mean(), ev["return"].mean()
         (row["relabel_success"], row["relabel_time"], row["relabel_distance"],
          row["relabel_spread"]) = relabel_stats(ep, relabelled.g, relabelled.done)
         row["wall_time"] = time.perf_counter() - self.start
         for m in METRICS:
             self.rows[m].append(row[m])
-        every = self.cfg.snapshot_every
-        if every and (episode % every == 0 or episode in (1, self.cfg.episodes)):
+        if snapshot:
             land = q_landscape(agent.critic, self.env)
             if land is not None:
                 self.snapshots["episode"].append(episode)
                 self.snapshots["q"].append(land[0])
                 self.snapshots["axes"] = land[1:]
+                self.snapshots["truth"].append(self.against_q_star(agent, ev))
         return row
+
+    def against_q_star(self, agent, ev):
+        """(RMS of Q - Q* over a fixed (s, a, g) grid, RMS over the (s, mu(s), g) the evaluation
+        episodes visited, mean steps beyond the fewest possible in the successful ones), NaN where
+        not defined (an env other than the paper's, no evaluation, no success)."""
+        if not isinstance(self.env, PointGoalEnv):
+            return np.nan, np.nan, np.nan
+        if self.grid is None:
+            self.grid = optimal.evaluation_grid(self.env, *((21, 5, 5) if self.env.dim == 1 else (9, 3, 3)))
+        rms = lambda o, a, g: float(np.sqrt(np.mean(  # noqa: E731
+            (q_value(agent.critic, o, a, g)[0] - optimal.q_star(self.env, o, a, g, self.cfg.gamma)) ** 2)))
+        visited = gap = np.nan
+        if ev is not None:
+            o = np.concatenate([p[:-1] for p in ev["paths"]])  # the observation is the position here
+            g = np.concatenate([np.repeat(goal[None], len(p) - 1, axis=0) for p, goal in zip(ev["paths"], ev["goals"])])
+            visited = rms(o, policy(agent.actor, o, g)[0], g)
+            won = [(p, goal) for p, goal, ok in zip(ev["paths"], ev["goals"], ev["success"]) if ok]
+            if won:
+                fewest = optimal.min_steps(self.env, np.array([p[0] for p, _ in won]), np.array([gl for _, gl in won]))
+                gap = float(np.mean([len(p) - 1 for p, _ in won] - fewest))
+        return rms(*self.grid), visited, gap
 
     def history(self, agent):
         """The history dict of the run: every metric as an array, plus summaries and the agent."""
@@ -729,8 +785,12 @@ class Recorder:
         out["train_return_last10"] = trailing_mean(out["train_return"])
         out["episodes_to_90_eval"] = first_reach(out["eval_success"])
         out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
+        out["episodes_to_sustained_90_eval"] = sustained_from(out["eval_success"])
+        truth = np.array(self.snapshots["truth"], dtype=np.float64).reshape(-1, 3)
         out["q_snapshots"] = {"episode": np.array(self.snapshots["episode"]),
-                              "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"]}
+                              "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"],
+                              "critic_rms_grid": truth[:, 0], "critic_rms_visited": truth[:, 1],
+                              "optimality_gap": truth[:, 2]}
         out["agent"] = agent
         return out
 
@@ -739,6 +799,13 @@ def first_reach(curve, level=0.9):
     """1-based index of the first episode where ``curve`` >= level, or None."""
     hits = np.flatnonzero(np.asarray(curve) >= level)
     return int(hits[0]) + 1 if len(hits) else None
+
+
+def sustained_from(curve, level=0.9):
+    """1-based index of the first episode from which ``curve`` stays >= level to the end, or None."""
+    below = np.flatnonzero(~(np.asarray(curve) >= level))
+    start = below[-1] + 2 if len(below) else 1
+    return int(start) if start <= len(curve) else None
 
 
 def trailing_mean(x, window=10):
@@ -993,6 +1060,7 @@ def summarize(hist):
         "episodes": int(len(hist["episode"])),
         "episodes_to_90_eval": hist["episodes_to_90_eval"],
         "episodes_to_90_train": hist["episodes_to_90_train"],
+        "episodes_to_sustained_90_eval": hist["episodes_to_sustained_90_eval"],
         "final_eval_success": float(np.mean(hist["eval_success"][tail])) if ran else None,
         "final_train_success": float(np.mean(hist["train_success"][tail])) if ran else None,
         "wall_time": float(hist["wall_time"][-1]) if ran else 0.0,
@@ -1026,7 +1094,8 @@ def save_run(hist, folder):
     atomic_write_text(os.path.join(folder, "metrics.csv"), text.getvalue())
     snaps = hist["q_snapshots"]
     arrays = {c: hist[c] for c in columns}
-    arrays.update(q_episode=snaps["episode"], q_grid=snaps["q"])
+    arrays.update(q_episode=snaps["episode"], q_grid=snaps["q"], q_critic_rms_grid=snaps["critic_rms_grid"],
+                  q_critic_rms_visited=snaps["critic_rms_visited"], q_optimality_gap=snaps["optimality_gap"])
     if snaps["axes"] is not None:
         arrays.update(q_x=snaps["axes"][0], q_y=snaps["axes"][1])
     atomic_write(os.path.join(folder, "history.npz"), lambda f: np.savez(f, **arrays))
@@ -1044,9 +1113,12 @@ def load_history(folder):
     hist["config"] = config
     hist["q_snapshots"] = {"episode": hist.pop("q_episode"), "q": hist.pop("q_grid"),
                            "axes": (hist.pop("q_x"), hist.pop("q_y")) if "q_x" in hist else None}
+    for key in ("critic_rms_grid", "critic_rms_visited", "optimality_gap"):
+        hist["q_snapshots"][key] = hist.pop("q_" + key, np.zeros(0))
     with open(os.path.join(folder, "summary.json")) as f:
         summary = json.load(f)
     hist.update({k: v for k, v in summary.items() if k.startswith("episodes_to")})
+    hist["episodes_to_sustained_90_eval"] = sustained_from(hist["eval_success"])  # also for older folders
     hist["diverged"], hist["interrupted"] = summary.get("diverged"), summary.get("interrupted", False)
     return hist
 
@@ -1073,10 +1145,12 @@ def by_strategy(histories):
     return {s: groups[s] for s in STRATEGIES if s in groups}
 
 
-PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes (Fig. 1)"),
-          ("eval_return", "average return, 10 evaluation episodes (Fig. 2)"),
-          ("train_success_last10", "success rate, last 10 training episodes (Fig. 3)"),
-          ("train_return_last10", "average return, last 10 training episodes (Fig. 4)"))
+PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "success rate", 1, 1),
+          ("eval_return", "average return, 10 evaluation episodes", "return", 2, 1),
+          ("train_success_last10", "success rate, last 10 training episodes", "success rate", 3, 2),
+          ("train_return_last10", "average return, last 10 training episodes", "return", 4, 2))
+# (history key, title, y label, the paper's figure number, the task that figure is of): the paper
+# shows the evaluation measure only for 1D (Fig. 1-2) and the training measure only for 2D (Fig. 3-4).
 
 
 def run_notes(hists):
@@ -1086,7 +1160,7 @@ def run_notes(hists):
     return ", ".join(f"{n} {what}" for what, n in counts if n)
 
 
-def plot_curves(groups, title=""):
+def plot_curves(groups, title="", dim=None):
     """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std (clipped to the data's range).
 
     Runs of different lengths (one that diverged or was interrupted) are padded
@@ -1096,7 +1170,9 @@ def plot_curves(groups, title=""):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    for ax, (key, label) in zip(axes.ravel(), PANELS):
+    for ax, (key, label, ylabel, figure, paper_dim) in zip(axes.ravel(), PANELS):
+        tag = f" (the paper's Fig. {figure})" if dim == paper_dim else " (not in the paper for this task)"
+        label = label + (tag if dim else "")
         for strategy, hists in groups.items():
             n = max(len(h[key]) for h in hists)
             if n == 0:
@@ -1117,6 +1193,7 @@ def plot_curves(groups, title=""):
                 if h["diverged"] and len(h[key]):
                     ax.plot(len(h[key]), h[key][-1], "x", color=line.get_color(), ms=8)
         ax.set_title(label, fontsize=9)
+        ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("training episode")
@@ -1199,6 +1276,8 @@ def build_parser():
                            help=f.metadata["help"])
         else:
             p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"])
+    p.add_argument("--preset", choices=["paper"], help="the paper's algorithm as printed: " + ", ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in PAPER.items()) + " (flags given explicitly still win)")
     p.add_argument("--seeds", type=_positive_int, default=1, help="repeat over seeds seed, seed+1, ...")
     p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="worker processes for several runs (never more than the runs or the cores)")
@@ -1275,9 +1354,11 @@ def workers_for(jobs, n_runs):
     return max(1, min(jobs, n_runs, os.cpu_count() or 1))
 
 
-def plan_sweep(args):
+def plan_sweep(args, given):
     """The configs a training command asks for, checked (values, then memory) before any is built."""
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    if args.preset == "paper":
+        fields.update({k: v for k, v in PAPER.items() if k not in given})
     strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
     try:
         firsts = [Config(**{**fields, "strategy": s}) for s in strategies]
@@ -1306,15 +1387,19 @@ def load_plan(folder):
 
 
 def summary_table(groups):
-    """Per strategy: median and range of episodes to 90% (both protocols), final success."""
+    """Per strategy: median and range of episodes to the first 90% (both protocols) and to 90%
+    sustained to the end (evaluation), and the final success."""
     width = max(len("strategy"), *map(len, groups))
     runs = {s: f"{len(h)} ({run_notes(h)})" if run_notes(h) else f"{len(h)}" for s, h in groups.items()}
     rw = max(4, *map(len, runs.values()))
-    lines = [f"{'strategy':{width}s} {'runs':>{rw}s}  {'to 90% (eval) median [min-max]':>31s}  "
-             f"{'to 90% (last 10 train)':>23s}  {'final eval':>10s}  {'final train':>11s}"]
+    keys = ("episodes_to_90_eval", "episodes_to_sustained_90_eval", "episodes_to_90_train")
+    heads = ("first 90% (eval) median [min-max]", "sustained 90% (eval)", "first 90% (last 10 train)")
+    cols = [max(len(h), 24) for h in heads]
+    lines = [f"{'strategy':{width}s} {'runs':>{rw}s}  " + "  ".join(f"{h:>{c}s}" for h, c in zip(heads, cols))
+             + f"  {'final eval':>10s}  {'final train':>11s}"]
     for strategy, hists in groups.items():
         cells = []
-        for key in ("episodes_to_90_eval", "episodes_to_90_train"):
+        for key in keys:
             hits = [h[key] for h in hists if h[key] is not None]
             missed = len(hists) - len(hits)
             cell = (f"{np.median(hits):g} [{min(hits)}-{max(hits)}]" if hits else "never")
@@ -1322,8 +1407,8 @@ def summary_table(groups):
         done = [h for h in hists if len(h["episode"])]
         fe = np.mean([np.mean(h["eval_success"][-10:]) for h in done]) if done else np.nan
         ft = np.mean([np.mean(h["train_success"][-10:]) for h in done]) if done else np.nan
-        lines.append(f"{strategy:{width}s} {runs[strategy]:>{rw}s}  {cells[0]:>31s}  {cells[1]:>23s}  "
-                     f"{fe:10.2f}  {ft:11.2f}")
+        lines.append(f"{strategy:{width}s} {runs[strategy]:>{rw}s}  " + "  ".join(f"{x:>{c}s}" for x, c in zip(cells, cols))
+                     + f"  {fe:10.2f}  {ft:11.2f}")
     return "\n".join(lines)
 
 
@@ -1370,13 +1455,13 @@ def eval_main(args):
     return 0
 
 
-def train_main(args):
+def train_main(args, given):
     """Train what the flags ask for (or what --resume's plan lists), save as it goes, report."""
     if args.resume:
         folder = args.resume
         plan, configs = load_plan(folder)
     else:
-        configs = plan_sweep(args)
+        configs = plan_sweep(args, given)
         tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}d_{args.strategy}_seed{args.seed}"
         folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
         plan = {"dim": args.dim, "strategy": args.strategy, "configs": [dataclasses.asdict(c) for c in configs]}
@@ -1424,7 +1509,7 @@ def train_main(args):
         atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
         atomic_write_text(os.path.join(folder, "summary.json"), _json_text([summarize(h) for h in histories]))
         if not args.no_plot and groups and not stop.is_set():  # a stop must be quick: --resume draws it
-            save_figure(plot_curves(groups, f"{plan['dim']}D task"), os.path.join(folder, "curves.png"))
+            save_figure(plot_curves(groups, f"{plan['dim']}D task", plan["dim"]), os.path.join(folder, "curves.png"))
         print(table)
         print(f"results: {folder}")
         for h in histories:
@@ -1457,7 +1542,7 @@ def main(argv=None):
     matplotlib.use("Agg")
     try:
         check_modes(args, given)
-        return eval_main(args) if args.eval else train_main(args)
+        return eval_main(args) if args.eval else train_main(args, given)
     except UsageError as err:
         parser.error(str(err))
     except OSError as err:  # a file that could not be written (reads are UsageErrors): a full disk, say

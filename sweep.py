@@ -34,7 +34,7 @@ import numpy as np
 from maxher import Config, run_many
 from tooling import atomic_write_text
 
-VARIANTS = ("future", "max", "max-soft", "max-future", "future+max")
+VARIANTS = ("future", "episode", "max", "max-soft", "max-future", "future+max")  # episode: max-soft at alpha = 0
 
 
 # ----------------------------------------------------------------------------
@@ -97,6 +97,32 @@ def mann_whitney_u(x, y):
         return float(u1), 1.0
     z = (abs(u1 - mu) - 0.5) / math.sqrt(var)
     return float(u1), float(min(1.0, math.erfc(max(z, 0.0) / math.sqrt(2))))
+
+
+# ----------------------------------------------------------------------------
+# Studies: train groups of runs, keep their numbers, write the tables (also used by ablation.py, groundtruth.py)
+# ----------------------------------------------------------------------------
+def train_groups(groups, jobs, numbers):
+    """{group: [Config, ...]} -> {group: [numbers(history), ...]}, each group trained with run_many."""
+    runs = {}
+    for name, configs in groups.items():
+        runs[name] = [numbers(h) for h in run_many(configs, jobs)]
+        print(f"{name}: {len(configs)} runs done", flush=True)
+    return runs
+
+
+def load_saved(path):
+    """A study's saved OUT.json, to recompute its tables without training."""
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_results(out, saved, text):
+    """OUT.json (the per-run numbers and the tables) and OUT.md (the tables), atomically; prints the tables."""
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    atomic_write_text(out + ".json", json.dumps(saved, indent=1))
+    atomic_write_text(out + ".md", text)
+    print(text)
 
 
 # ----------------------------------------------------------------------------
@@ -176,27 +202,18 @@ def main(argv=None):
     if "future" not in args.strategies:
         p.error("--strategies must include future, the baseline")
     if args.source:
-        with open(args.source) as f:
-            saved = json.load(f)
+        saved = load_saved(args.source)
         runs, seeds, args.hard_tolerance = saved["runs"], saved["seeds"], saved["hard_tolerance"]
     else:
-        runs, seeds = {}, args.seeds
-        for task, base in task_configs(args).items():
-            if task not in args.tasks:
-                continue
-            configs = [dataclasses.replace(base, strategy=s, seed=1000 + k, episodes=args.episodes)
-                       for s in args.strategies for k in range(seeds)]
-            runs[task] = [run_numbers(h) for h in run_many(configs, args.jobs)]
-            print(f"{task}: {len(configs)} runs done", flush=True)
+        seeds = args.seeds
+        groups = {task: [dataclasses.replace(base, strategy=s, seed=1000 + k, episodes=args.episodes)
+                         for s in args.strategies for k in range(seeds)]
+                  for task, base in task_configs(args).items() if task in args.tasks}
+        runs = train_groups(groups, args.jobs, run_numbers)
     table = analyse(runs, np.random.default_rng(0))
-    text = markdown(table, seeds)
     out = os.path.splitext(args.source)[0] if args.source else args.out
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    saved = {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table}
-    atomic_write_text(out + ".json", json.dumps(saved, indent=1))
-    atomic_write_text(out + ".md", text)
-    print(text)
-
+    write_results(out, {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table},
+                  markdown(table, seeds))
 
 if __name__ == "__main__":
     main()

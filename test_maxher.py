@@ -20,6 +20,7 @@ import pytest
 
 import maxher
 import nets
+import optimal
 import sweep
 from classroom import constant_critic_agent
 from envs import Box, PointGoalEnv
@@ -400,6 +401,53 @@ def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure
 
 
 # ----------------------------------------------------------------------------
+# optimal.py: Q* two independent ways
+# ----------------------------------------------------------------------------
+def test_q_star_by_hand_in_1d():
+    """Catches a closed form that miscounts the steps to the goal or mis-discounts the return."""
+    env, gamma = PointGoalEnv(dim=1), 0.98
+    # from s = 0 with g = 1: a = +1 moves to 0.1, then |0.1 - 1| - 0.05 = 0.85 needs 9 more steps of 0.1
+    m = 9
+    expected = -1 + gamma * (100 * gamma ** (m - 1) - (1 - gamma ** (m - 1)) / (1 - gamma))
+    got = optimal.q_star(env, np.array([[0.0]]), np.array([[1.0]]), np.array([[1.0]]), gamma)
+    assert got[0] == pytest.approx(expected, rel=1e-12)
+    assert optimal.q_star(env, np.array([[0.96]]), np.array([[0.5]]), np.array([[1.0]]), gamma)[0] == 100.0
+    assert optimal.min_steps(env, np.array([[0.0], [0.05], [5.0]]), np.array([[1.0], [0.0], [-5.0]])).tolist() == \
+        [10, 1, 100]  # 0.95 / 0.1 -> 10; already within: still one step; across the line: 9.95 / 0.1 -> 100
+
+
+@pytest.mark.parametrize("dim, n", [(1, 10), (2, 5)])
+def test_q_star_closed_form_equals_value_iteration(dim, n):
+    """Catches a closed form that disagrees with dynamic programming on the task's own dynamics."""
+    env, gamma = PointGoalEnv(dim=dim), 0.98
+    axis, V, steps, goal = optimal.value_iteration(env, n, gamma)
+    mesh = np.stack(np.meshgrid(*[axis] * dim, indexing="ij"), axis=-1).reshape(-1, dim)
+    goals = np.broadcast_to(goal, mesh.shape)
+    assert np.array_equal(steps.reshape(-1), optimal.min_steps(env, mesh, goals))
+    assert np.allclose(V.reshape(-1), optimal.value_of_steps(steps.reshape(-1), gamma), rtol=1e-12)
+    rng = np.random.default_rng(dim)
+    pick = rng.choice(len(mesh), 300)
+    a = rng.integers(-n, n + 1, size=(300, dim)) / n  # grid actions: s' is a grid point
+    s2 = optimal.next_state(env, mesh[pick], a)
+    k = np.rint((s2 - axis[0]) / (axis[1] - axis[0])).astype(int)
+    by_vi = np.where(env.compute_terminated(s2, goals[pick], {}), 100.0, -1 + gamma * V[tuple(k.T)])
+    assert np.allclose(optimal.q_star(env, mesh[pick], a, goals[pick], gamma), by_vi, rtol=1e-12)
+
+
+def test_training_records_the_critic_against_q_star_and_the_optimality_gap():
+    """Catches ground-truth measures that are missing, constant, or computed on the wrong episodes."""
+    hist = train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3))
+    snaps = hist["q_snapshots"]
+    assert snaps["episode"].tolist() == [1, 10, 20, 21]
+    assert np.all(np.isfinite(snaps["critic_rms_grid"])) and np.all(np.isfinite(snaps["critic_rms_visited"]))
+    assert snaps["critic_rms_grid"][-1] < snaps["critic_rms_grid"][0]  # the critic learns towards Q*
+    gap = snaps["optimality_gap"][np.isfinite(snaps["optimality_gap"])]
+    assert len(gap) and np.all(gap >= 0)  # never fewer steps than the minimum
+    tiny = train(Config(strategy="max", **TINY), env_factory=TinyGoalEnv)  # no Q* for another env: NaN
+    assert np.all(np.isnan(tiny["q_snapshots"]["critic_rms_grid"]))
+
+
+# ----------------------------------------------------------------------------
 # maxher.py: the DDPG losses, Eq. (4)-(6)
 # ----------------------------------------------------------------------------
 def test_actor_chain_gradient_matches_finite_differences():
@@ -775,10 +823,34 @@ def test_first_reach_and_trailing_mean_by_hand():
     assert np.isnan(m[0]) and m[1:].tolist() == [0.5, 0.5, 1.0]
 
 
+def test_sustained_success_by_hand():
+    """Catches a 'sustained' measure that counts a run that reaches 90% once and falls back."""
+    assert maxher.sustained_from([0.1, 0.95, 0.3, 0.9, 1.0]) == 4
+    assert maxher.sustained_from([0.95, 0.3]) is None
+    assert maxher.sustained_from([1.0, 1.0]) == 1
+    assert maxher.sustained_from([np.nan, 1.0]) == 2
+
+
+def test_actor_penalty_gradient_matches_finite_differences():
+    """Catches a wrong gradient of baselines' action_l2 penalty, and a penalty that changes runs when it is 0."""
+    rng = np.random.default_rng(5)
+    agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
+    o, g = rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
+
+    def loss():
+        a, _ = policy(agent.actor, o, g)
+        return -np.mean(q_value(agent.critic, o, a, g)[0]) + 0.7 * np.mean(a ** 2)
+
+    value, grads = compute_loss_pi(agent, o, g, action_l2=0.7)
+    assert value == pytest.approx(loss(), abs=1e-12)
+    for name in agent.actor.params:
+        assert rel_error(grads[name], numerical_grad(loss, agent.actor.params[name])) < 1e-6, name
+    assert np.array_equal(compute_loss_pi(agent, o, g, 0.0)[1].flat, compute_loss_pi(agent, o, g)[1].flat)
+
+
 def test_relabel_stats_by_hand():
     """Catches wrong relabelling statistics (success share, time in episode, distance, spread)."""
     ep = hand_episode()  # ag = 0, 1, 2, 3; true goal 10
-    t = np.array([0, 1, 2])
     goals = np.array([[3.0], [2.0], [7.0]])  # ag[3], ag[2], and one from elsewhere
     done = np.array([0.0, 1.0, 0.0])
     success, when, distance, spread = relabel_stats(ep, goals, done)
@@ -880,14 +952,17 @@ def test_workers_never_outnumber_runs_or_cores(monkeypatch):
 def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
     """Catches a run diverged in episode 1 crashing plot_curves, and one short seed cutting every curve short."""
     def fake(n, diverged=None):
-        h = {k: np.linspace(0, 1, n) for k, _ in maxher.PANELS}
+        h = {panel[0]: np.linspace(0, 1, n) for panel in maxher.PANELS}
         h.update(episode=np.arange(1, n + 1), eval_success=np.full(n, 1.0), train_success=np.full(n, 1.0),
                  config={"strategy": "future"}, diverged=diverged, interrupted=False,
-                 episodes_to_90_eval=1 if n else None, episodes_to_90_train=None)
+                 episodes_to_90_eval=1 if n else None, episodes_to_90_train=None,
+                 episodes_to_sustained_90_eval=1 if n else None)
         return h
 
     groups = {"future": [fake(20), fake(5, "non-finite loss"), fake(0, "non-finite loss")]}
-    fig = maxher.plot_curves(groups)
+    fig = maxher.plot_curves(groups, dim=2)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert "Fig. 1" not in titles[0] and "not in the paper" in titles[0] and "Fig. 3" in titles[2]
     (line,) = [ln for ln in fig.axes[0].lines if ln.get_label().startswith("future")]
     assert len(line.get_xdata()) == 20  # the longest run, not the shortest
     assert "2 diverged" in line.get_label()
@@ -1237,7 +1312,7 @@ def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_b
     assert f"maxher.py: stopped by {signal.Signals(sig).name}: " in err and f"--resume {run}" in err
     saved = [json.loads(p.read_text()) for p in run.glob("future/seed*/summary.json")]
     assert 1 <= sum(not s["interrupted"] for s in saved) < 4  # the finished runs, not the queue
-    assert all(0 < s["episodes"] < 100 for s in saved if s["interrupted"])
+    assert all(0 <= s["episodes"] < 100 for s in saved if s["interrupted"])  # 0: stopped in its first episode
     assert "interrupted" in (run / "summary.txt").read_text()
     resumed = run_cli("--resume", run, "--quiet")
     assert resumed.returncode == 0, resumed.stderr
@@ -1261,6 +1336,17 @@ def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
     before = {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")}
     assert maxher.main(["--resume", str(run), "--quiet", "--no-plot"]) == 0
     assert {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")} == before
+
+
+def test_collapse_report_reads_a_run_folder(trained_run):
+    """Catches the 1D collapse analysis breaking on a real run folder, or a remedy that is not a valid Config."""
+    import groundtruth
+
+    text = groundtruth.collapse_report(str(trained_run.parent.parent))
+    lines = text.splitlines()
+    assert lines[0].startswith("strategy") and lines[1].split()[:2] == ["max", "0"]
+    for change in groundtruth.REMEDIES.values():
+        Config(dim=1, **change)
 
 
 # ----------------------------------------------------------------------------
@@ -1358,6 +1444,38 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
     pngs = sum("image/png" in o.get("data", {}) for c in code_cells for o in c.get("outputs", []))
     assert pngs >= 6  # delta landscape, Fig. 1-4 for 1D and 2D, Fig. 5, Fig. 6, goal statistics
     assert path.stat().st_size < 5 * 2 ** 20
+
+
+def test_single_run_ordering_probability_by_hand():
+    """Catches a wrong count of the one-seed-per-method comparisons that show the paper's ordering."""
+    import ablation
+
+    # final < future < max holds for (1, 2, 3), (1, 2, 4), (1, 3, 4), (2, 3, 4) out of 2 * 2 * 2 = 8 combinations
+    e90 = {"final": [1, 2], "future": [2, 3], "max": [3, 4]}
+    assert ablation.single_run_ordering(e90) == pytest.approx(4 / 8)
+    assert ablation.single_run_ordering({"final": [5], "future": [5], "max": [6]}) == 0.0  # a tie is no ordering
+    assert set(ablation.SETTINGS["paper (all of them)"]) == set(maxher.PAPER)
+    for change in ablation.SETTINGS.values():
+        Config(dim=2, **change)
+
+
+def test_paper_preset_runs_the_printed_algorithm(tmp_path):
+    """Catches --preset paper that does not apply the printed choices, or overrides a flag given explicitly."""
+    assert maxher.main(["--preset", "paper", "--eps-schedule", "step", "--episodes", "2", "--out", str(tmp_path),
+                        "--quiet", "--no-plot"]) == 0
+    (run,) = tmp_path.iterdir()
+    cfg = json.loads((run / "max" / "seed0" / "config.json").read_text())
+    assert cfg["eps_schedule"] == "step"  # given explicitly: it wins
+    assert all(cfg[k] == v for k, v in maxher.PAPER.items() if k != "eps_schedule")
+    agent = Agent(1, 1, 1, Config(hidden=3).resolved(), np.random.default_rng(0))
+    batch = Batch(np.zeros((4, 1)), np.zeros((4, 1)), np.full(4, 100.0), np.zeros((4, 1)), np.zeros((4, 1)), np.ones(4))
+    with_done = bellman_target(agent, batch.r, batch.o2, batch.g, batch.done, 0.5, (-np.inf, np.inf))
+    assert np.array_equal(with_done, batch.r)  # terminal: no bootstrap
+    printed = dataclasses.replace(Config(hidden=3), terminal_in_target=False, printed_target_update=True).resolved()
+    before = agent.critic.params.flat.copy()
+    maxher.optimise(agent, batch, printed, (-np.inf, np.inf))
+    assert np.array_equal(agent.critic_targ.params.flat, agent.critic.params.flat)  # erratum 1 as printed
+    assert not np.array_equal(agent.critic.params.flat, before)
 
 
 def test_ci_runs_the_readme_test_command():

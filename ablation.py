@@ -1,0 +1,101 @@
+"""Why did the paper see no advantage? One factor at a time, from this project's defaults towards the paper as printed.
+
+    python ablation.py --seeds 20                      # train, then write results/ablation.{json,md}
+    python ablation.py --from results/ablation.json    # the tables from the saved numbers
+
+On the 2D task, for none / final / future / max and seeds 5000, 5001, ... (never used for
+tuning): the defaults, each printed-algorithm factor of ``maxher.PAPER`` alone, and all of
+them (``--preset paper``).  Per setting and strategy: the median episodes to 90% on the
+paper's 2D measure (success over the last 10 training episodes; a run that never gets there
+counts as episodes + 1) with a bootstrap 95% CI, and the final training success.  Then the
+paper's ordering -- `final` before `future`, Max HER last -- in two forms: whether the
+medians show it, and the probability that *one* seed per method shows it (exactly, over every
+combination of one run per strategy), which is what a comparison of single runs would see.
+"""
+
+import argparse
+import itertools
+import os
+
+import tooling
+
+if __name__ == "__main__":
+    tooling.one_blas_thread()  # before NumPy is imported
+
+import numpy as np
+
+from maxher import PAPER, Config
+from sweep import bootstrap_ci, load_saved, train_groups, write_results
+
+STRATEGIES = ("none", "final", "future", "max")
+SETTINGS = {"defaults": {}, **{f"{k} = {v}": {k: v} for k, v in PAPER.items()}, "paper (all of them)": dict(PAPER)}
+
+
+def run_numbers(hist):
+    e90 = hist["episodes_to_90_train"]
+    return {"strategy": hist["config"]["strategy"], "seed": hist["config"]["seed"],
+            "episodes_to_90": e90 if e90 is not None else len(hist["episode"]) + 1, "reached_90": e90 is not None,
+            "final_train_success": float(np.mean(hist["train_success"][-10:]))}
+
+
+def single_run_ordering(e90):
+    """P(final < future < max) when one run per strategy is compared, over every combination of runs."""
+    combos = itertools.product(e90["final"], e90["future"], e90["max"])
+    return float(np.mean([f < fu < m for f, fu, m in combos]))
+
+
+def analyse(runs, rng):
+    table = {}
+    for setting, rs in runs.items():
+        e90 = {s: [r["episodes_to_90"] for r in rs if r["strategy"] == s] for s in STRATEGIES}
+        rows = {}
+        for s in STRATEGIES:
+            fin = [r["final_train_success"] for r in rs if r["strategy"] == s]
+            rows[s] = {"median": float(np.median(e90[s])), "median_ci": bootstrap_ci(e90[s], np.median, rng),
+                       "never": sum(not r["reached_90"] for r in rs if r["strategy"] == s), "runs": len(e90[s]),
+                       "final": float(np.mean(fin))}
+        med = {s: rows[s]["median"] for s in STRATEGIES}
+        table[setting] = {"rows": rows, "paper_ordering_in_medians": bool(med["final"] < med["future"] < med["max"]),
+                          "p_single_run_paper_ordering": single_run_ordering(e90)}
+    return table
+
+
+def markdown(table, seeds):
+    lines = [f"2D task, {seeds} seeds per strategy (5000-{5000 + seeds - 1}); episodes to 90% success over the last "
+             "10 training episodes, median [95% CI] (never / runs); final training success.", "",
+             "| setting | " + " | ".join(STRATEGIES) + " | paper's ordering in the medians | P(one seed each shows it) |",
+             "|---|" + "---|" * (len(STRATEGIES) + 2)]
+    for setting, t in table.items():
+        cells = []
+        for s in STRATEGIES:
+            r = t["rows"][s]
+            cells.append(f"{r['median']:g} [{r['median_ci'][0]:g}, {r['median_ci'][1]:g}] "
+                         f"({r['never']}/{r['runs']}), {r['final']:.2f}")
+        lines.append(f"| {setting} | " + " | ".join(cells) + f" | {'yes' if t['paper_ordering_in_medians'] else 'no'}"
+                     f" | {t['p_single_run_paper_ordering']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=20)
+    p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: Config's, 300 in 2D)")
+    p.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", default="results/ablation")
+    p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables, train nothing")
+    args = p.parse_args(argv)
+    if args.source:
+        saved = load_saved(args.source)
+        runs, seeds = saved["runs"], saved["seeds"]
+    else:
+        seeds = args.seeds
+        groups = {setting: [Config(dim=2, episodes=args.episodes, strategy=s, seed=5000 + k, **SETTINGS[setting])
+                            for s in STRATEGIES for k in range(seeds)] for setting in args.settings}
+        runs = train_groups(groups, args.jobs, run_numbers)
+    table = analyse(runs, np.random.default_rng(0))
+    out = os.path.splitext(args.source)[0] if args.source else args.out
+    write_results(out, {"seeds": seeds, "runs": runs, "table": table}, markdown(table, seeds))
+
+if __name__ == "__main__":
+    main()
