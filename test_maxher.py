@@ -450,22 +450,26 @@ def test_training_records_the_critic_against_q_star_and_the_optimality_gap():
 # ----------------------------------------------------------------------------
 # maxher.py: the DDPG losses, Eq. (4)-(6)
 # ----------------------------------------------------------------------------
-def test_actor_chain_gradient_matches_finite_differences():
-    """d/dtheta^mu of mean(Q(s, mu(s, g), g)), built as in compute_loss_pi (Eq. 6)."""
+@pytest.mark.parametrize("action_l2", [0.0, 0.7])
+def test_actor_chain_gradient_matches_finite_differences(action_l2):
+    """Catches a wrong chain rule through the critic into the actor (Eq. 6), a wrong gradient of baselines'
+    action_l2 penalty, and an actor update that writes into the critic."""
     rng = np.random.default_rng(1)
     agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
     o, g = rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
 
-    def minus_j():
+    def minus_j():  # -J, plus the penalty
         a, _ = policy(agent.actor, o, g)
-        return -np.mean(q_value(agent.critic, o, a, g)[0])
+        return -np.mean(q_value(agent.critic, o, a, g)[0]) + action_l2 * np.mean(a ** 2)
 
-    loss, grads = compute_loss_pi(agent, o, g)
+    loss, grads = compute_loss_pi(agent, o, g, action_l2)
     assert loss == pytest.approx(minus_j(), abs=1e-12)
     critic_before = agent.critic.params.flat.copy()
     for name in agent.actor.params:
         assert rel_error(grads[name], numerical_grad(minus_j, agent.actor.params[name])) < 1e-6, name
     assert np.array_equal(agent.critic.params.flat, critic_before)
+    if not action_l2:  # a penalty of 0 is no penalty, to the bit
+        assert np.array_equal(grads.flat, compute_loss_pi(agent, o, g)[1].flat)
 
 
 def test_critic_loss_gradient_matches_finite_differences():
@@ -829,23 +833,6 @@ def test_sustained_success_by_hand():
     assert maxher.sustained_from([0.95, 0.3]) is None
     assert maxher.sustained_from([1.0, 1.0]) == 1
     assert maxher.sustained_from([np.nan, 1.0]) == 2
-
-
-def test_actor_penalty_gradient_matches_finite_differences():
-    """Catches a wrong gradient of baselines' action_l2 penalty, and a penalty that changes runs when it is 0."""
-    rng = np.random.default_rng(5)
-    agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
-    o, g = rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
-
-    def loss():
-        a, _ = policy(agent.actor, o, g)
-        return -np.mean(q_value(agent.critic, o, a, g)[0]) + 0.7 * np.mean(a ** 2)
-
-    value, grads = compute_loss_pi(agent, o, g, action_l2=0.7)
-    assert value == pytest.approx(loss(), abs=1e-12)
-    for name in agent.actor.params:
-        assert rel_error(grads[name], numerical_grad(loss, agent.actor.params[name])) < 1e-6, name
-    assert np.array_equal(compute_loss_pi(agent, o, g, 0.0)[1].flat, compute_loss_pi(agent, o, g)[1].flat)
 
 
 def test_relabel_stats_by_hand():
