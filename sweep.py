@@ -166,6 +166,16 @@ def analyse(runs, rng):
                            auc_diff_ci=bootstrap_diff_ci(auc, [r["auc"] for r in base], np.mean, rng))
             rows[strategy] = row
         table[task] = rows
+    control = np.random.default_rng(1)  # a stream of its own: the comparisons above keep their draws
+    for task, task_runs in runs.items():
+        soft = [r for r in task_runs if r["strategy"] == "max-soft"]
+        plain = [r for r in task_runs if r["strategy"] == "episode"]
+        if soft and plain:  # max-soft against its alpha = 0 control: what the Bellman error adds
+            auc_s, auc_e = [r["auc"] for r in soft], [r["auc"] for r in plain]
+            table[task]["max-soft"]["vs_episode"] = {
+                "auc_diff": float(np.mean(auc_s) - np.mean(auc_e)),
+                "auc_diff_ci": bootstrap_diff_ci(auc_s, auc_e, np.mean, control),
+                "p": mann_whitney_u([r["episodes_to_90"] for r in soft], [r["episodes_to_90"] for r in plain])[1]}
     return table
 
 
@@ -184,6 +194,10 @@ def markdown(table, seeds):
             lines.append(f"| {strategy} | {r['median_e90']:g} [{lo:g}, {hi:g}] | {r['never']}/{r['seeds']} | "
                          f"{r['final']:.2f} [{r['final_ci'][0]:.2f}, {r['final_ci'][1]:.2f}] | "
                          f"{r['auc']:.3f} [{r['auc_ci'][0]:.3f}, {r['auc_ci'][1]:.3f}] | {cmp[0]} | {cmp[1]} |")
+        vs = rows.get("max-soft", {}).get("vs_episode")
+        if vs:
+            lines += ["", f"max-soft against `episode`, its alpha = 0 control: AUC difference {vs['auc_diff']:+.3f} "
+                      f"[{vs['auc_diff_ci'][0]:+.3f}, {vs['auc_diff_ci'][1]:+.3f}], Mann-Whitney p = {vs['p']:.2g}"]
         lines.append("")
     return "\n".join(lines)
 

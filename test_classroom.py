@@ -261,3 +261,21 @@ def test_classroom_commands_from_the_readme(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "is not a folder of submissions" in proc.stderr
     assert os.path.getsize(tmp_path / "s.ipynb") < 200_000
+
+
+def test_the_grading_sandbox_gets_every_module_the_exercises_import():
+    """Catches a project module missing from the copy each submission is graded with (an ImportError for all)."""
+    import ast
+
+    local = {p.stem for p in HERE.glob("*.py")}
+    needed, todo = set(), ["classroom", "maxher", "sweep"]
+    while todo:
+        name = todo.pop()
+        if name in needed:
+            continue
+        needed.add(name)
+        for node in ast.walk(ast.parse((HERE / f"{name}.py").read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module] if isinstance(node, ast.ImportFrom) and node.module else []
+            todo += [n.split(".")[0] for n in names if n.split(".")[0] in local]
+    assert needed <= {os.path.splitext(f)[0] for f in classroom.PROJECT_FILES}
