@@ -20,8 +20,13 @@ MIN_TOLERANCE = 1e-6  # a smaller goal window is below what the float64 dynamics
 MAX_REDRAWS = 10_000  # start positions drawn before reset() gives up (only a tolerance near the box can need more)
 
 
-def _real(x):
-    """A finite real number that is not a bool."""
+def is_integer(x):
+    """An integer (Python's or NumPy's), and not a bool."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def is_finite_number(x):
+    """A finite real number (an integer or a float), and not a bool."""
     return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
 
 
@@ -65,15 +70,15 @@ class PointGoalEnv:
         if isinstance(dim, bool) or dim not in (1, 2):
             raise ValueError(f"dim must be 1 or 2, got {dim!r}")
         half = 5.0 if dim == 1 else 1.5
-        if not (isinstance(max_steps, numbers.Integral) and not isinstance(max_steps, bool) and max_steps >= 1):
+        if not (is_integer(max_steps) and max_steps >= 1):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        if not (_real(dt) and 0 < dt <= 2 * half):
+        if not (is_finite_number(dt) and 0 < dt <= 2 * half):
             raise ValueError(f"dt must be a finite number in (0, {2 * half:g}] (a step no longer than the box), "
                              f"got {dt!r}")
-        if not (_real(tolerance) and MIN_TOLERANCE <= tolerance < half):
+        if not (is_finite_number(tolerance) and MIN_TOLERANCE <= tolerance < half):
             raise ValueError(f"tolerance must lie in [{MIN_TOLERANCE:g}, {half:g}): at {half:g} or more most episodes "
                              f"would start solved (the box is [{-half:g}, {half:g}]), got {tolerance!r}")
-        if not (_real(goal_reward) and _real(step_reward)):
+        if not (is_finite_number(goal_reward) and is_finite_number(step_reward)):
             raise ValueError("goal_reward and step_reward must be finite numbers")
         self.dim = dim
         self.dt = float(dt)

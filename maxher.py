@@ -30,7 +30,6 @@ import functools
 import io
 import json
 import math
-import numbers
 import os
 import signal
 import sys
@@ -48,7 +47,7 @@ if __name__ == "__main__":
 import numpy as np
 
 import optimal
-from envs import PointGoalEnv
+from envs import PointGoalEnv, is_finite_number, is_integer
 from nets import MLP, Adam, soft_update
 from tooling import atomic_write, atomic_write_text
 
@@ -58,16 +57,6 @@ from tooling import atomic_write, atomic_write_text
 # ----------------------------------------------------------------------------
 def _field(default, help):
     return field(default=default, metadata={"help": help})
-
-
-def is_integer(x):
-    """An integer (Python's or NumPy's), and not a bool."""
-    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
-
-
-def is_finite_number(x):
-    """A finite real number (an integer or a float), and not a bool."""
-    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
 
 
 EPS_SCHEDULES = ("step", "episode")
@@ -1125,13 +1114,8 @@ def load_history(folder):
 
 def finished_run(folder):
     """The saved history in ``folder`` if it holds a whole run that was not interrupted, else None."""
-    try:
-        with open(os.path.join(folder, "summary.json")) as f:
-            if json.load(f).get("interrupted"):
-                return None
-        return load_history(folder)
-    except (OSError, ValueError, KeyError):
-        return None
+    hist = load_saved(folder)
+    return None if hist is None or hist["interrupted"] else hist
 
 
 # ----------------------------------------------------------------------------
