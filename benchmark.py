@@ -16,7 +16,14 @@ table reports medians.  What is measured:
 6. the one optimisation kept in the algorithm's code, against its plain form,
    as a share of a training step: reused gradient buffers (backward's ``out=``);
 7. if PyTorch is importable: the same training loop with PyTorch networks
-   (CPU, one thread, same sizes and batch) as a baseline.  Never a dependency.
+   (CPU, one thread, same sizes and batch) as a baseline.  Never a dependency;
+8. Max HER per episode at PointMaze's T = 300 with the maze's networks: in
+   batches of maxher.MAX_HER_ROWS pairs (as train does) against all 90,000 pairs
+   in one batch, time and peak memory; on the real maze's rewards if the optional
+   extras are installed, else on a NumPy copy of them;
+9. with the extras: what the maze defaults cost, an optimisation step with the
+   maze's networks (2 x 64, batch 128) against OpenAI baselines' size (3 x 256,
+   batch 256), and one evaluation against a training episode.
 """
 
 import argparse
@@ -226,6 +233,63 @@ def scoring_share(cfg):
     return sum(spent) / total
 
 
+class MazeRewards:
+    """PointMaze's sparse reward (1 within 0.45 of the goal) and continuing task, without MuJoCo."""
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return (np.linalg.norm(achieved_goal - desired_goal, axis=-1) <= 0.45).astype(np.float64)
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        return np.zeros(achieved_goal.shape[:-1], dtype=bool)
+
+
+def maze_scoring(repeats):
+    """Max HER's scoring of one T = 300 episode with the maze's networks, in batches and whole."""
+    cfg = Config(env="PointMaze_UMaze-v3").resolved()
+    try:
+        env, rewards = maxher.make_env(cfg), "PointMaze_UMaze-v3"
+    except ValueError:  # no extras: the same rewards in NumPy
+        env, rewards = MazeRewards(), "a NumPy copy of PointMaze's (extras not installed)"
+    rng = np.random.default_rng(0)
+    T = 300
+    ep = Episode(rng.uniform(-1.5, 1.5, (T + 1, 4)), rng.uniform(-1.5, 1.5, (T + 1, 2)), rng.uniform(-1, 1, (T, 2)),
+                 rng.uniform(-1.5, 1.5, 2))
+    agent = Agent(4, 2, 2, cfg, rng)
+    bounds = (0.0, 1 / (1 - cfg.gamma))  # target_bounds of a continuing 0/1 task
+    out = {"T": T, "rewards": rewards, "rows_per_batch": maxher.MAX_HER_ROWS}
+    for name, rows in (("batches", maxher.MAX_HER_ROWS), ("whole", T * T)):
+        score = lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds, rows=rows)  # noqa: E731
+        out[f"{name}_ms"] = 1e3 * median_time(score, repeats)
+        out[f"{name}_peak_mb"] = peak_memory_mb(score)
+    return out
+
+
+def maze_costs(repeats):
+    """The maze defaults' costs (README, "Maze defaults"), or None without the extras."""
+    try:
+        maxher.make_env(Config(env="PointMaze_UMaze-v3"))
+    except ValueError:
+        return None
+
+    def step_s(hidden, depth, batch):
+        cfg = Config(env="PointMaze_UMaze-v3", hidden=hidden, depth=depth, batch_size=batch).resolved()
+        rng = np.random.default_rng(0)
+        agent = Agent(4, 2, 2, cfg, rng)
+        b = maxher.Batch(rng.normal(size=(batch, 4)), rng.uniform(-1, 1, (batch, 2)), np.zeros(batch),
+                         rng.normal(size=(batch, 4)), rng.normal(size=(batch, 2)), np.zeros(batch))
+        return median_time(lambda: [maxher.optimise(agent, b, cfg, (0.0, 50.0)) for _ in range(50)], repeats) / 50
+
+    cfg = Config(env="PointMaze_UMaze-v3").resolved()
+    envs = [maxher.make_env(cfg) for _ in range(cfg.n_eval)]
+    actor = Agent(4, 2, 2, cfg, np.random.default_rng(0)).actor
+    evaluation = median_time(lambda: maxher.evaluate(actor, envs, np.arange(cfg.n_eval)), repeats)
+    run = train(Config(env="PointMaze_UMaze-v3", strategy="future", episodes=10, n_eval=0, seed=100))
+    episode = run["wall_time"][-1] / 10
+    return {"step_ms_2x64_batch128": 1e3 * step_s(64, 2, 128), "step_ms_3x256_batch256": 1e3 * step_s(256, 3, 256),
+            "evaluation_s": evaluation, "future_episode_s": episode,
+            "evaluation_share": evaluation / (cfg.eval_every * episode + evaluation)}
+
+
 # ----------------------------------------------------------------------------
 def peak_memory_mb(fn):
     tracemalloc.start()
@@ -282,6 +346,8 @@ def main(argv=None):
                                                                  np.random.default_rng(0)),
             maxher.make_env(Config(dim=2)), 0.98, (-50.0, 100.0))),
     }
+    result["max_her_at_maze_T"] = maze_scoring(reps)
+    result["maze_costs"] = maze_costs(reps)
     print_table(result)
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(f"\nwritten: {args.out}")
@@ -312,6 +378,18 @@ def print_table(r):
     print(f"seed sweep (8 runs of 2D future): 1 worker {w['jobs=1']:.2f} s, 2 workers {w['jobs=2']:.2f} s, "
           f"speed-up {w['speedup']:.2f}x")
     print("peak memory (tracemalloc): " + ", ".join(f"{k} {v:.1f} MB" for k, v in r["peak_memory_mb"].items()))
+    z = r["max_her_at_maze_T"]
+    print(f"\nMax HER at T = {z['T']} (PointMaze; maze networks; rewards: {z['rewards']}): in batches of "
+          f"{z['rows_per_batch']} pairs {z['batches_ms']:.0f} ms and {z['batches_peak_mb']:.0f} MB peak per episode; "
+          f"one batch of {z['T'] ** 2} pairs {z['whole_ms']:.0f} ms and {z['whole_peak_mb']:.0f} MB")
+    c = r["maze_costs"]
+    if c is None:
+        print("maze step costs: the optional extras are not installed, skipped")
+    else:
+        print(f"maze step costs: an optimisation step {c['step_ms_2x64_batch128']:.2f} ms with 2 x 64 and batch 128, "
+              f"{c['step_ms_3x256_batch256']:.1f} ms with baselines' 3 x 256 and batch 256; one evaluation "
+              f"{c['evaluation_s']:.3f} s against {c['future_episode_s']:.3f} s for a future training episode: "
+              f"{100 * c['evaluation_share']:.1f}% of a run")
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCE = os.path.join(HERE, "course", "source", "exercises", "exercises.ipynb")
 RELEASE = os.path.join(HERE, "course", "release", "exercises", "exercises.ipynb")
-PROJECT_FILES = ("maxher.py", "envs.py", "nets.py", "optimal.py", "tooling.py", "sweep.py", "classroom.py")
+PROJECT_FILES = ("maxher.py", "envs.py", "gymgoal.py", "nets.py", "optimal.py", "tooling.py", "sweep.py", "classroom.py")
 CODE_STUB = "# YOUR CODE HERE\nraise NotImplementedError()"
 TEXT_STUB = "YOUR ANSWER HERE"
 

@@ -46,6 +46,7 @@ if __name__ == "__main__":
 
 import numpy as np
 
+import gymgoal
 import optimal
 from envs import PointGoalEnv, is_finite_number, is_integer
 from nets import MLP, Adam, soft_update
@@ -67,29 +68,35 @@ PAPER = dict(eps_schedule="episode", max_her_critic="online", clip_target=False,
 
 @dataclass(frozen=True)
 class Config:
-    """Every hyperparameter of a run.  ``None`` means "the default for this dim"."""
+    """Every hyperparameter of a run.  ``None`` means "the default for this task" (TASK_DEFAULTS)."""
 
     dim: int = _field(1, "task: 1 = the line [-5, 5], 2 = the 3x3 square (Sec. V)")
+    env: str = _field("point", "'point': the paper's task of --dim; or a Gymnasium goal env such as "
+                      "PointMaze_UMaze-v3 (needs requirements-extra.txt; README, 'On a real benchmark')")
     strategy: str = _field("max", "goal-selection strategy, a key of STRATEGIES")
-    episodes: int = _field(None, "training episodes (None: 100 for dim 1, 300 for dim 2)")
+    episodes: int = _field(None, "training episodes")
     seed: int = _field(0, "seed of every random number generator in the run")
-    hidden: int = _field(None, "hidden units of actor and critic (None: 4 for dim 1, 20 for dim 2; Sec. IV-A)")
+    hidden: int = _field(None, "hidden units per layer of actor and critic (Sec. IV-A for the paper's tasks)")
+    depth: int = _field(None, "hidden layers of actor and critic (Sec. IV-A: one)")
     dt: float = _field(0.1, "time step of s' = s + a dt (paper silent)")
-    max_steps: int = _field(100, "steps before an episode is truncated (paper silent)")
+    max_steps: int = _field(None, "steps before an episode is truncated (paper silent; a Gymnasium env: its own limit)")
+    continuing: bool = _field(True, "maze envs: Gymnasium-Robotics' continuing_task, no termination on success")
     tolerance: float = _field(0.05, "goal reached within this distance (Sec. V)")
     gamma: float = _field(0.98, "discount factor (paper silent)")
     tau: float = _field(0.05, "soft-update rate of Eq. (7), tau << 1 (paper silent)")
     lr_actor: float = _field(1e-3, "Adam learning rate of the actor (paper silent)")
-    lr_critic: float = _field(3e-2, "Adam learning rate of the critic; large because Q spans [-50, 100] (paper silent)")
-    batch_size: int = _field(64, "minibatch size N of Alg. 1 (paper silent)")
+    lr_critic: float = _field(None, "Adam learning rate of the critic; large for the paper's tasks because Q spans "
+                              "[-50, 100] (paper silent)")
+    batch_size: int = _field(None, "minibatch size N of Alg. 1 (paper silent)")
     buffer_size: int = _field(200_000, "replay buffer capacity; no default run overwrites anything (paper silent)")
     k: int = _field(4, "relabelled goals per transition for future/episode/random (HER paper's 4)")
     alpha: float = _field(1.0, "max-soft: P(goal) proportional to delta(goal)^alpha (0: episode; large: max)")
     eps_start: float = _field(1.0, "initial exploration factor epsilon (Sec. IV-B)")
     eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
-    eps_min: float = _field(0.05, "floor of epsilon (Sec. IV-B)")
+    eps_min: float = _field(None, "floor of epsilon (Sec. IV-B for the paper's tasks)")
     eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (see README errata)")
-    clip_target: bool = _field(True, "clip the Bellman target to [r_min / (1 - gamma), r_max]")
+    clip_target: bool = _field(True, "clip the Bellman target to the attainable range of Q, [r_min / (1 - gamma), "
+                               "r_max] for the paper's tasks (target_bounds)")
     action_l2: float = _field(0.0, "actor penalty action_l2 * mean(a^2), as OpenAI baselines' HER (not in the paper)")
     terminal_in_target: bool = _field(True, "no bootstrap past a reached goal, y = r + gamma (1 - done) Q' (False: "
                                       "Alg. 1 as printed, erratum 5)")
@@ -97,13 +104,15 @@ class Config:
                                  "(theta^Q, as printed, erratum 3)")
     printed_target_update: bool = _field(False, "theta^Q' <- tau theta^Q + (1 - tau) theta^Q as printed (erratum 1): "
                                          "the target critic is the online one")
-    n_eval: int = _field(10, "noise-free evaluation episodes after every training episode (Sec. VI-A)")
+    n_eval: int = _field(10, "noise-free evaluation episodes after every eval_every-th training episode (Sec. VI-A)")
+    eval_every: int = _field(None, "training episodes between evaluations, which the episodes between repeat "
+                             "(Sec. VI-A: every episode)")
     snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also after the first and last; 0: none")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):  # types first: booleans are booleans, counts are integers
             value = getattr(self, f.name)
-            if value is None and f.name in ("episodes", "hidden"):
+            if value is None and f.name in TASK_FIELDS:
                 continue
             kind = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string"}[f.type]
             if not {bool: lambda v: isinstance(v, bool), int: is_integer, float: is_finite_number,
@@ -113,39 +122,59 @@ class Config:
                 object.__setattr__(self, f.name, value.item())
         checks = [
             (self.dim in (1, 2), f"dim must be 1 or 2, got {self.dim!r}"),
+            (self.env == "point" or self.env.strip() == self.env != "", f"env must be 'point' or a Gymnasium "
+             f"env id, got {self.env!r}"),
             (self.strategy in STRATEGIES,
              f"strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}"),
             (self.episodes is None or self.episodes >= 1, "episodes must be positive"),
             (self.seed >= 0, f"seed must be non-negative, got {self.seed}"),
             (self.hidden is None or self.hidden >= 1, "hidden must be positive"),
-            (self.max_steps >= 1, "max_steps must be positive"),
+            (self.depth is None or self.depth >= 1, "depth must be positive"),
+            (self.max_steps is None or self.max_steps >= 1, "max_steps must be positive"),
             (0 < self.gamma < 1, "gamma must lie in (0, 1)"),
             (0 < self.tau <= 1, "tau must lie in (0, 1]"),
-            (self.lr_actor > 0 and self.lr_critic > 0, "learning rates must be positive"),
-            (self.batch_size >= 1, "batch_size must be positive"),
-            (self.buffer_size >= self.batch_size, "buffer_size must be at least batch_size"),
+            (self.lr_actor > 0 and (self.lr_critic is None or self.lr_critic > 0), "learning rates must be positive"),
+            (self.batch_size is None or self.batch_size >= 1, "batch_size must be positive"),
+            (self.buffer_size >= (self.batch_size or 1), "buffer_size must be at least batch_size"),
             (self.k >= 1, "k must be positive"),
             (self.alpha >= 0, "alpha must be non-negative"),
             (self.action_l2 >= 0, "action_l2 must be non-negative"),
-            (0 <= self.eps_min <= self.eps_start <= 1, "need 0 <= eps_min <= eps_start <= 1"),
+            (0 <= (self.eps_start if self.eps_min is None else self.eps_min) <= self.eps_start <= 1,
+             "need 0 <= eps_min <= eps_start <= 1"),
             (0 < self.eps_decay <= 1, "eps_decay must lie in (0, 1]"),
             (self.eps_schedule in EPS_SCHEDULES, "eps_schedule must be 'step' or 'episode'"),
             (self.max_her_critic in ("target", "online"), "max_her_critic must be 'target' or 'online'"),
             (self.n_eval >= 0, "n_eval must be non-negative"),
+            (self.eval_every is None or self.eval_every >= 1, "eval_every must be positive"),
             (self.snapshot_every >= 0, "snapshot_every must be non-negative"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
-        PointGoalEnv(self.dim, dt=self.dt, max_steps=self.max_steps, tolerance=self.tolerance)  # dt, tolerance
+        if self.env == "point":
+            PointGoalEnv(self.dim, dt=self.dt, tolerance=self.tolerance)  # checks dt and tolerance
+
+    @property
+    def task(self):
+        """The key of TASK_DEFAULTS for this config: 1, 2 (the paper's tasks) or "gym"."""
+        return self.dim if self.env == "point" else "gym"
 
     def resolved(self):
-        """The same config with every ``None`` replaced by this dim's default."""
-        return dataclasses.replace(
-            self,
-            episodes=self.episodes or (100 if self.dim == 1 else 300),
-            hidden=self.hidden or (4 if self.dim == 1 else 20),
-        )
+        """The same config with every ``None`` replaced by its task's default (TASK_DEFAULTS)."""
+        defaults = TASK_DEFAULTS[self.task]
+        return dataclasses.replace(self, **{k: defaults[k] for k in TASK_FIELDS if getattr(self, k) is None})
+
+
+# The defaults that differ between tasks, each None in Config (README, "Choices the paper leaves open"
+# and "On a real benchmark").  "gym" is for Gymnasium envs such as PointMaze, where max_steps None keeps
+# the env's own time limit (300 for PointMaze_UMaze-v3).
+TASK_DEFAULTS = {
+    1: dict(episodes=100, hidden=4, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1),
+    2: dict(episodes=300, hidden=20, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1),
+    "gym": dict(episodes=300, hidden=64, depth=2, max_steps=None, lr_critic=1e-3, batch_size=128, eps_min=0.2,
+                eval_every=5),
+}
+TASK_FIELDS = tuple(TASK_DEFAULTS[1])
 
 
 # ----------------------------------------------------------------------------
@@ -155,10 +184,10 @@ class Agent:
     """Actor, critic, their target copies (Alg. 1, lines 1-2) and their optimisers."""
 
     def __init__(self, obs_dim, act_dim, goal_dim, cfg, rng):
-        h = cfg.hidden
+        hidden = [cfg.hidden] * cfg.depth
         self.obs_dim, self.act_dim, self.goal_dim = obs_dim, act_dim, goal_dim
-        self.actor = MLP([obs_dim + goal_dim, h, act_dim], out_activation="tanh", rng=rng)
-        self.critic = MLP([obs_dim + act_dim + goal_dim, h, 1], rng=rng)
+        self.actor = MLP([obs_dim + goal_dim, *hidden, act_dim], out_activation="tanh", rng=rng)
+        self.critic = MLP([obs_dim + act_dim + goal_dim, *hidden, 1], rng=rng)
         self.actor_targ = self.actor.copy()  # theta^mu' <- theta^mu
         self.critic_targ = self.critic.copy()  # theta^Q' <- theta^Q
         self.actor_opt = Adam(self.actor.params, lr=cfg.lr_actor)
@@ -252,16 +281,19 @@ class GoalArchive:
 # ----------------------------------------------------------------------------
 # DDPG losses and the optimisation step, Eq. (4)-(7)
 # ----------------------------------------------------------------------------
-def target_bounds(cfg, reward_range):
+def target_bounds(cfg, reward_range, continuing=False):
     """The attainable range of Q, used to clip the Bellman target (README, choices).
 
-    With rewards in [r_min, r_max] and r_max paid only on the terminal step (as
-    here: +100 ends the episode), any return lies in [r_min / (1 - gamma), r_max].
+    With rewards in [r_min, r_max] and r_max paid only on the terminal step (as in
+    the paper's tasks: +100 ends the episode), any return lies in
+    [r_min / (1 - gamma), r_max].  A continuing task (PointMaze) can pay r_max on
+    every step, so its returns reach r_max / (1 - gamma).
     """
     if not cfg.clip_target or reward_range is None:
         return -np.inf, np.inf
     r_min, r_max = reward_range
-    return min(r_min / (1 - cfg.gamma), r_min), r_max
+    top = max(r_max, r_max / (1 - cfg.gamma)) if continuing else r_max
+    return min(r_min / (1 - cfg.gamma), r_min), top
 
 
 def bellman_target(agent, r, o2, g, done, gamma, bounds, critic=None):
@@ -423,7 +455,10 @@ def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds, terminal=Tru
     return (q - y) ** 2  # Eq. (8): delta = Q(s_t, a_t, g) - y_t, squared
 
 
-def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic=None):
+MAX_HER_ROWS = 2 ** 14  # (candidate, transition) pairs scored at once: T <= 128 in one batch (benchmark.py)
+
+
+def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic=None, rows=MAX_HER_ROWS):
     """Max HER (Alg. 1, bottom; Eq. 9-10).  Returns (g_new, delta for every candidate).
 
     Candidates g^_i = ag[i], i = 1..T: every state the episode reached.  For each,
@@ -432,15 +467,21 @@ def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic=None):
         delta(g^) = sum_t ( Q(s_t, a_t, g^) - (r^_t + gamma Q'(s_{t+1}, mu'(s_{t+1}, g^), g^)) )^2
 
     with the *target* networks inside the target, as in the training target of
-    Alg. 1 (the paper writes theta^Q in Q' here; README, erratum 3).  All T x T
-    (candidate, transition) pairs go through the networks in one batch.
+    Alg. 1 (the paper writes theta^Q in Q' here; README, erratum 3).  The T x T
+    (candidate, transition) pairs go through the networks in batches of about
+    ``rows`` pairs: one batch for the paper's T = 100; PointMaze's T = 300 (90,000
+    pairs) in six, which bounds the memory and gives the same deltas.
     """
     T = ep.T
     cand = ep.ag[1:]  # (T, goal_dim) candidate goals
-    t = np.tile(np.arange(T), T)  # row i*T + t pairs candidate i with transition t   (T*T,)
-    g = np.repeat(cand, T, axis=0)  # (T*T, goal_dim)
-    errors = squared_bellman_errors(ep, t, g, agent, env, gamma, bounds, terminal, critic)  # (T*T,)
-    delta = errors.reshape(T, T).sum(axis=1)  # Eq. (9)-(10)
+    delta = np.empty(T)
+    per = max(1, rows // T)  # candidates per batch
+    for c in range(0, T, per):
+        block = cand[c:c + per]  # (n, goal_dim)
+        t = np.tile(np.arange(T), len(block))  # row i*T + t pairs candidate c+i with transition t   (n*T,)
+        g = np.repeat(block, T, axis=0)  # (n*T, goal_dim)
+        errors = squared_bellman_errors(ep, t, g, agent, env, gamma, bounds, terminal, critic)  # (n*T,)
+        delta[c:c + len(block)] = errors.reshape(len(block), T).sum(axis=1)  # Eq. (9)-(10)
     return cand[np.argmax(delta)], delta  # g_new: the candidate of largest delta (ties: the earliest)
 
 
@@ -579,8 +620,11 @@ class EpisodeRecorder:
 
 
 def make_env(cfg):
-    """The paper's task for this config."""
-    return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
+    """The task of this config: the paper's, or a Gymnasium env (gymgoal.py, the optional extra)."""
+    cfg = cfg.resolved()
+    if cfg.env == "point":
+        return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
+    return gymgoal.make(cfg.env, cfg.max_steps, cfg.continuing)  # imports Gymnasium-Robotics only now
 
 
 class Interrupted(Exception):
@@ -633,7 +677,10 @@ def check_env(env):
 def episode_limit(env, cfg):
     """The most steps an episode of ``env`` can last: its ``max_steps``, Gymnasium's TimeLimit, or the config's."""
     spec_limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
-    return int(getattr(env, "max_steps", None) or spec_limit or cfg.max_steps)
+    limit = getattr(env, "max_steps", None) or spec_limit or cfg.resolved().max_steps
+    if limit is None:
+        raise ValueError("the env has no time limit (no max_steps, no spec.max_episode_steps): give --max-steps")
+    return int(limit)
 
 
 def never():
@@ -656,7 +703,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never):
     obs_dim, act_dim, goal_dim = check_env(env)
     check_memory(memory_estimate(cfg, (obs_dim, act_dim, goal_dim), episode_limit(env, cfg)))
     relabel = STRATEGIES[cfg.strategy]
-    bounds = target_bounds(cfg, getattr(env, "reward_range", None))
+    bounds = target_bounds(cfg, getattr(env, "reward_range", None), getattr(env, "continuing", False))
     agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
     buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size)  # line 3: initialise replay buffer R
     explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
@@ -725,10 +772,13 @@ class Recorder:
         snapshot = every and (episode % every == 0 or episode in (1, self.cfg.episodes))
         row["eval_success"] = row["eval_return"] = np.nan
         ev = None
-        if self.eval_envs:
+        due = (episode - 1) % self.cfg.eval_every == 0 or episode == self.cfg.episodes  # the first, every k-th, the last
+        if self.eval_envs and due:
             ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
                           record=snapshot)
             row["eval_success"], row["eval_return"] = ev["success"].mean(), ev["return"].mean()
+        elif self.eval_envs:  # between evaluations: the latest one
+            row["eval_success"], row["eval_return"] = self.rows["eval_success"][-1], self.rows["eval_return"][-1]
         (row["relabel_success"], row["relabel_time"], row["relabel_distance"],
          row["relabel_spread"]) = relabel_stats(ep, relabelled.g, relabelled.done)
         row["wall_time"] = time.perf_counter() - self.start
@@ -892,20 +942,21 @@ def memory_estimate(cfg, dims, max_steps):
     """Bytes one run allocates, by part ({part: bytes}): an estimate that errs on the high side."""
     cfg = cfg.resolved()
     obs, act, goal = dims
-    f, h = 8, cfg.hidden  # float64
+    f, h, deep = 8, cfg.hidden, cfg.depth - 1  # float64
     row = 2 * obs + act + goal + 2  # one transition (s, a, r, s', g, done)
-    params = (obs + goal + 1) * h + (h + 1) * act + (obs + act + goal + 1) * h + (h + 1)
+    params = (obs + goal + 1) * h + (h + 1) * act + (obs + act + goal + 1) * h + (h + 1) + 2 * deep * (h + 1) * h
     per_transition = {"none": 0, "final": 1, "max": 1, "future+max": cfg.k + 1}.get(cfg.strategy, cfg.k)
     parts = {
         "replay buffer": cfg.buffer_size * (row + goal) * f,  # R and the archive of achieved goals
         "networks": 8 * params * f,  # online and target, Adam's m and v, gradients, temporaries
-        "minibatch": 12 * cfg.batch_size * (row + 2 * h) * f,
+        "minibatch": 12 * cfg.batch_size * (row + 2 * cfg.depth * h) * f,
         "relabelled transitions": 4 * max_steps * per_transition * (row + goal + 2) * f,
         "evaluation envs": cfg.n_eval * 4096 + 8 * cfg.n_eval * (obs + goal) * f,
         "history": history_bytes(cfg),
     }
     if cfg.strategy in ("max", "max-soft", "future+max"):
-        parts["Max HER's T x T batch"] = 6 * max_steps ** 2 * (row + goal + 2 * h) * f
+        pairs = min(max_steps ** 2, max_steps * max(1, MAX_HER_ROWS // max_steps))  # one batch of max_her_scores
+        parts["Max HER's T x T batch"] = 6 * pairs * (row + goal + 2 * cfg.depth * h) * f
     return parts
 
 
@@ -1196,11 +1247,30 @@ def save_figure(fig, path):
     plt.close(fig)
 
 
-def plot_trajectories(result, dim):
-    """Noise-free evaluation episodes: 1D position against time; 2D paths to the goal."""
+def task_label(cfg):
+    """'1D', '2D' (the paper's tasks) or the Gymnasium env id."""
+    return f"{cfg.dim}D" if cfg.env == "point" else cfg.env
+
+
+def draw_walls(ax, walls):
+    """A maze's wall cells (GoalEnvAdapter.walls()) as grey squares; the axes fitted to the maze."""
+    import matplotlib.patches as patches
+
+    centres, size = walls
+    for x, y in centres:
+        ax.add_patch(patches.Rectangle((x - size / 2, y - size / 2), size, size, color="0.8", lw=0))
+    lo, hi = centres.min(axis=0) - size / 2, centres.max(axis=0) + size / 2
+    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal")
+
+
+def plot_trajectories(result, dim, walls=None):
+    """Noise-free evaluation episodes: 1D position against time; 2D paths to the goal (in a maze: among
+    its ``walls``, see draw_walls)."""
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
+    if walls is not None:
+        draw_walls(ax, walls)
     for path, goal in zip(result["paths"], result["goals"]):
         if dim == 1:
             line, = ax.plot(np.arange(len(path)), path[:, 0])
@@ -1212,8 +1282,9 @@ def plot_trajectories(result, dim):
     if dim == 1:
         ax.set(xlabel="step", ylabel="position", title="position against time (dotted: goal)")
     else:
-        ax.set(xlabel="x", ylabel="y", xlim=(-1.5, 1.5), ylim=(-1.5, 1.5), aspect="equal",
-               title="paths from start (o) to goal (*)")
+        ax.set(xlabel="x", ylabel="y", title="paths from start (o) to goal (*)")
+        if walls is None:
+            ax.set(xlim=(-1.5, 1.5), ylim=(-1.5, 1.5), aspect="equal")
     fig.tight_layout()
     return fig
 
@@ -1241,13 +1312,24 @@ def _positive_int(text):
     return value
 
 
+def task_defaults_help(name):
+    """'; None: 100 for dim 1, 300 for dim 2, 300 for --env' for a field of TASK_FIELDS, else ''."""
+    if name not in TASK_FIELDS:
+        return ""
+    where = {1: "dim 1", 2: "dim 2", "gym": "--env"}
+    values = [f"{'its own' if d[name] is None else format(d[name], 'g')} for {where[t]}" for t, d in TASK_DEFAULTS.items()]
+    return "; None: " + ", ".join(values)
+
+
 def build_parser():
     """Flags: one per Config field (generated from it), plus how to run and report."""
     p = Parser(prog="maxher.py", description="DDPG + HER with Max HER goal selection on the paper's "
-               "1D and 2D point-robot tasks.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+               "1D and 2D point-robot tasks, or on a Gymnasium goal env such as PointMaze (--env).",
+               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Config):
         flag = "--" + f.name.replace("_", "-")
-        kind = _positive_int if f.name in ("episodes", "hidden") else f.type
+        kind = _positive_int if f.name in ("episodes", "hidden", "depth", "max_steps", "batch_size", "eval_every") \
+            else f.type
         if f.name == "eps_schedule":
             p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
         elif f.name == "strategy":
@@ -1259,7 +1341,7 @@ def build_parser():
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
                            help=f.metadata["help"])
         else:
-            p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"])
+            p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"] + task_defaults_help(f.name))
     p.add_argument("--preset", choices=["paper"], help="the paper's algorithm as printed: " + ", ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in PAPER.items()) + " (flags given explicitly still win)")
     p.add_argument("--seeds", type=_positive_int, default=1, help="repeat over seeds seed, seed+1, ...")
@@ -1309,6 +1391,13 @@ def check_modes(args, given):
             raise UsageError(f"{flag(idle[0])} does nothing with --resume, which uses the sweep's saved plan")
     else:
         strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
+        point_only = ("dim", "dt", "tolerance", "snapshot_every")  # the paper's task, its Q landscapes and Q*
+        if args.env != "point" and given & set(point_only):
+            raise UsageError(f"{flag(sorted(given & set(point_only))[0])} does nothing with --env {args.env}, "
+                             "which has its own dynamics and goal radius")
+        if "continuing" in given and not (args.env != "point" and gymgoal.is_maze(args.env)):
+            where = "the paper's tasks" if args.env == "point" else f"--env {args.env}"
+            raise UsageError(f"{flag('continuing')} does nothing with {where} (only maze envs have it)")
         if "eval_episodes" in given:
             raise UsageError("--eval-episodes does nothing without --eval")
         if "k" in given and not set(strategies) & set(USES_K):
@@ -1349,7 +1438,12 @@ def plan_sweep(args, given):
     except ValueError as err:
         raise UsageError(str(err)) from None
     n_runs = len(strategies) * args.seeds
-    largest = max((memory_estimate(c, (args.dim,) * 3, c.max_steps) for c in firsts), key=lambda p: sum(p.values()))
+    try:
+        env = make_env(firsts[0])  # for a Gymnasium env: are the extras installed, is the id known
+        dims, steps = check_env(env), episode_limit(env, firsts[0].resolved())
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    largest = max((memory_estimate(c, dims, steps) for c in firsts), key=lambda p: sum(p.values()))
     try:
         check_memory(largest, copies=workers_for(args.jobs, n_runs), extra=n_runs * history_bytes(firsts[0]))
     except ValueError as err:
@@ -1414,13 +1508,15 @@ def evaluate_run(folder, episodes, seed):
     folder = find_trained_run(folder)
     with open(os.path.join(folder, "config.json")) as f:
         cfg = Config(**json.load(f)).resolved()
-    check_memory({"evaluation envs": episodes * 4096 + 8 * cfg.max_steps * episodes * 2 * cfg.dim})
     env = make_env(cfg)
+    goal_dim = check_env(env)[2]
+    check_memory({"evaluation envs": episodes * 4096 + 8 * episode_limit(env, cfg) * episodes * 2 * goal_dim})
     agent = Agent(*check_env(env), cfg, np.random.default_rng(0))
     for name, net in (("actor.npz", agent.actor), ("critic.npz", agent.critic)):
         net.load(os.path.join(folder, name))
     seeds = np.random.default_rng(seed).integers(2 ** 63, size=episodes)
     result = evaluate(agent.actor, [make_env(cfg) for _ in range(episodes)], seeds, record=True)
+    result["walls"] = env.walls() if hasattr(env, "walls") else None
     return folder, cfg, result
 
 
@@ -1434,7 +1530,7 @@ def eval_main(args):
           f"noise-free episodes, average return {result['return'].mean():.1f}")
     if not args.no_plot:
         path = os.path.join(folder, "eval_trajectories.png")
-        save_figure(plot_trajectories(result, cfg.dim), path)
+        save_figure(plot_trajectories(result, cfg.dim if cfg.env == "point" else 2, result["walls"]), path)
         print(f"trajectories: {path}")
     return 0
 
@@ -1446,9 +1542,11 @@ def train_main(args, given):
         plan, configs = load_plan(folder)
     else:
         configs = plan_sweep(args, given)
-        tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}d_{args.strategy}_seed{args.seed}"
+        task = task_label(configs[0]).lower().replace("/", "-")
+        tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{task}_{args.strategy}_seed{args.seed}"
         folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
-        plan = {"dim": args.dim, "strategy": args.strategy, "configs": [dataclasses.asdict(c) for c in configs]}
+        plan = {"dim": args.dim, "env": args.env, "strategy": args.strategy,
+                "configs": [dataclasses.asdict(c) for c in configs]}
         atomic_write_text(os.path.join(folder, "plan.json"), _json_text(plan))
     kept = {i: h for i, cfg in enumerate(configs)
             if (h := finished_run(run_folder(folder, cfg.strategy, cfg.seed))) is not None}
@@ -1461,7 +1559,7 @@ def train_main(args, given):
     def progress(episode, row):
         total = todo[0].resolved().episodes
         if show and (in_place or episode % max(1, total // 10) == 0):
-            print(f"{start}{todo[0].dim}D {todo[0].strategy} seed {todo[0].seed}:"
+            print(f"{start}{task_label(todo[0])} {todo[0].strategy} seed {todo[0].seed}:"
                   f" episode {episode}/{total}  eval success {row['eval_success']:.2f}"
                   f"  return {row['train_return']:7.1f}  eps {row['epsilon']:.3f}",
                   end=end, file=sys.stderr, flush=True)
@@ -1493,7 +1591,9 @@ def train_main(args, given):
         atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
         atomic_write_text(os.path.join(folder, "summary.json"), _json_text([summarize(h) for h in histories]))
         if not args.no_plot and groups and not stop.is_set():  # a stop must be quick: --resume draws it
-            save_figure(plot_curves(groups, f"{plan['dim']}D task", plan["dim"]), os.path.join(folder, "curves.png"))
+            point = plan.get("env", "point") == "point"
+            title = f"{plan['dim']}D task" if point else plan["env"]
+            save_figure(plot_curves(groups, title, plan["dim"] if point else None), os.path.join(folder, "curves.png"))
         print(table)
         print(f"results: {folder}")
         for h in histories:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import gymgoal
 import maxher
 import nets
 import optimal
@@ -911,10 +912,13 @@ def test_train_checks_the_env_contract_up_front():
 
 def test_memory_is_estimated_before_anything_is_allocated():
     """Catches a run that cannot fit (Max HER's T x T batch, the buffer) starting anyway and dying of MemoryError."""
-    parts = maxher.memory_estimate(Config(dim=2, strategy="max", max_steps=10 ** 5), (2, 2, 2), 10 ** 5)
-    assert parts["Max HER's T x T batch"] > 10 ** 13
-    with pytest.raises(ValueError, match=r"needs about 2\d\.\d TB of memory \(Max HER's T x T batch 2\d\.\d TB"):
+    parts = maxher.memory_estimate(Config(dim=2, strategy="future", buffer_size=10 ** 12), (2, 2, 2), 100)
+    assert parts["replay buffer"] > 10 ** 13
+    with pytest.raises(ValueError, match=r"needs about \d+(\.\d+)? TB of memory \(replay buffer \d+(\.\d+)? TB"):
         maxher.check_memory(parts)
+    maze = maxher.memory_estimate(Config(env="PointMaze_UMaze-v3", strategy="max"), (4, 2, 2), 300)
+    long = maxher.memory_estimate(Config(dim=2, strategy="max", max_steps=10 ** 5), (2, 2, 2), 10 ** 5)
+    assert maze["Max HER's T x T batch"] < 2 ** 28 > long["Max HER's T x T batch"]  # scored in batches of MAX_HER_ROWS
     small = maxher.memory_estimate(Config(dim=1, strategy="future"), (1, 1, 1), 100)
     assert "Max HER's T x T batch" not in small and 10 ** 6 < sum(small.values()) < 10 ** 9
     maxher.check_memory(small)  # a default run fits
@@ -1063,6 +1067,214 @@ def test_a_real_gymnasium_goal_env_trains_when_gymnasium_is_installed():
 
 # ----------------------------------------------------------------------------
 # maxher.py: the command line
+# -- PointMaze through gymgoal.py, without MuJoCo: a stand-in with Gymnasium-Robotics' quirks --------
+class StandInPointMaze(GymLikeMaze):
+    """What gymgoal.GoalEnvAdapter must cope with in Gymnasium-Robotics' PointMaze (maze_v4.py): a
+    compute_terminated that returns *one* bool for a whole batch (False for a continuing task, else
+    whether the *batch's* norm is within the radius), info["success"] (not "is_success"), no
+    reward_range, continuing_task, reward_type, and a maze with maze_map and cell_rowcol_to_xy."""
+
+    def __init__(self, continuing_task=True, max_episode_steps=12):
+        super().__init__()
+        self.continuing_task, self.reward_type = continuing_task, "sparse"
+        self.spec = type("Spec", (), {"max_episode_steps": max_episode_steps})()
+        self.maze = type("Maze", (), {"maze_map": [[1, 1, 1], [1, 0, 1], [1, 1, 1]], "maze_size_scaling": 1.0,
+                                      "cell_rowcol_to_xy": staticmethod(lambda rc: np.array([rc[1] - 1.0, 1.0 - rc[0]]))})()
+
+    @property
+    def unwrapped(self):
+        return self
+
+    def reset(self, *, seed=None, options=None):
+        obs, _ = super().reset(seed=seed, options=options)
+        return obs, {"success": False}
+
+    def step(self, action):
+        obs, reward, _, truncated, _ = super().step(action)
+        terminated = self.compute_terminated(obs["achieved_goal"], obs["desired_goal"], {})
+        return obs, reward, terminated, truncated or self.t >= self.spec.max_episode_steps, {"success": reward == 1.0}
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        if self.continuing_task:
+            return False
+        return bool(np.linalg.norm(np.asarray(achieved_goal) - desired_goal) <= 0.3)
+
+
+def test_adapter_vectorises_compute_terminated_and_reads_success():
+    """Catches a batch of relabelled goals all getting one terminal flag (PointMaze's compute_terminated
+    is not vectorised), and success never being seen because PointMaze calls it info["success"]."""
+    ag = np.array([[0.0, 0.0], [0.5, 0.0], [0.1, 0.1]])
+    g = np.zeros((3, 2))
+    episodic = gymgoal.GoalEnvAdapter(StandInPointMaze(continuing_task=False), (0.0, 1.0))
+    assert episodic.compute_terminated(ag, g, {}).tolist() == [True, False, True]  # row by row
+    assert episodic.compute_reward(ag, g, {}).tolist() == [1.0, 0.0, 1.0]
+    continuing = gymgoal.GoalEnvAdapter(StandInPointMaze(), (0.0, 1.0))
+    assert continuing.compute_terminated(ag, g, {}).tolist() == [False] * 3 and continuing.continuing
+    assert not episodic.continuing and continuing.max_steps == 12
+    assert maxher.check_env(continuing) == (4, 2, 2)
+    obs, info = continuing.reset(seed=0)
+    continuing.env.goal = obs["achieved_goal"].astype(np.float64)  # put the goal under the robot
+    assert continuing.step(np.zeros(2))[4]["is_success"] is True
+    centres, size = continuing.walls()
+    assert size == 1.0 and len(centres) == 8 and [0.0, 0.0] not in centres.tolist()  # the open centre cell
+
+
+def test_target_bounds_for_continuing_and_terminal_tasks_by_hand():
+    """Catches a continuing 0/1 task clipped to [0, 1] (its returns reach 1 / (1 - gamma) = 50), the paper's
+    task losing its tight clip at +100, or a clip invented for an env with no declared reward range."""
+    cfg = Config(gamma=0.98)
+    assert maxher.target_bounds(cfg, (0.0, 1.0), continuing=True) == pytest.approx((0.0, 50.0))
+    assert maxher.target_bounds(cfg, (0.0, 1.0), continuing=False) == (0.0, 1.0)
+    assert maxher.target_bounds(cfg, (-1.0, 100.0)) == pytest.approx((-50.0, 100.0))
+    assert maxher.target_bounds(cfg, None, continuing=True) == (-np.inf, np.inf)
+    assert maxher.target_bounds(Config(clip_target=False), (0.0, 1.0), True) == (-np.inf, np.inf)
+
+
+def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
+    """Catches --continuing or --max-steps not reaching gymnasium.make, a dense-reward maze clipped as if
+    sparse, or an unknown id raising something other than a ValueError (the CLI's one line)."""
+    made = []
+
+    class FakeGymnasium:
+        class error:
+            class Error(Exception):
+                pass
+
+        @classmethod
+        def make(cls, env_id, **kwargs):
+            if "Nope" in env_id:
+                raise cls.error.Error(f"Environment `{env_id}` doesn't exist.")
+            made.append((env_id, kwargs))
+            env = StandInPointMaze(continuing_task=kwargs.get("continuing_task", False))
+            env.reward_type = "dense" if "Dense" in env_id else "sparse"
+            return env
+
+    monkeypatch.setattr(gymgoal, "_import_robotics", lambda env_id: FakeGymnasium)
+    env = gymgoal.make("PointMaze_UMaze-v3", max_steps=50, continuing=False)
+    assert made[-1] == ("PointMaze_UMaze-v3", {"continuing_task": False, "max_episode_steps": 50})
+    assert env.reward_range == (0.0, 1.0) and not env.continuing
+    assert gymgoal.make("PointMaze_UMazeDense-v3").reward_range is None
+    assert made[-1][1] == {"continuing_task": True}  # the env's own time limit
+    assert gymgoal.make("FetchReach-v4").reward_range is None and made[-1][1] == {}
+    with pytest.raises(ValueError, match="env 'PointMaze_Nope-v3': Environment `PointMaze_Nope-v3` doesn't exist"):
+        gymgoal.make("PointMaze_Nope-v3")
+
+
+def test_missing_extras_are_one_line_saying_what_to_install():
+    """Catches `--env PointMaze_UMaze-v3` without Gymnasium-Robotics ending in an ImportError traceback."""
+    code = ("import sys; sys.modules['gymnasium_robotics'] = None; sys.argv[0] = 'maxher.py'; import maxher; "
+            "sys.exit(maxher.main(['--env', 'PointMaze_UMaze-v3', '--episodes', '1']))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=HERE)
+    assert_one_line_error(proc, "env PointMaze_UMaze-v3 needs the optional extras: pip install -r requirements-extra.txt")
+    assert (HERE / "requirements-extra.txt").read_text().count("==") == 3  # gymnasium, -robotics, mujoco pinned
+
+
+@pytest.mark.parametrize("continuing", [True, False])
+def test_maze_stand_in_trains_with_the_right_terminal_flags(continuing):
+    """Catches a continuing task storing terminal transitions (its Bellman targets would stop bootstrapping
+    at a reached goal it never leaves) or an episodic maze losing them; and success read from info."""
+    make = lambda: gymgoal.GoalEnvAdapter(StandInPointMaze(continuing_task=continuing), (0.0, 1.0))  # noqa: E731
+    hist = train(Config(strategy="final", hidden=8, depth=2, episodes=30, batch_size=8, n_eval=2, seed=3),
+                 env_factory=make)
+    assert hist["diverged"] is None and hist["agent"].critic.sizes == [8, 8, 8, 1]
+    if continuing:  # final's goal is reached by the last transition, but that is never terminal
+        assert hist["train_length"].tolist() == [12] * 30 and np.all(hist["relabel_success"] == 0)
+    else:
+        assert np.all(hist["relabel_success"] > 0) and np.all(hist["train_length"] <= 12)
+    lucky = hist["train_success"].astype(bool)
+    assert lucky.any() and np.all(hist["train_return"][lucky] > 0)  # success comes from info["success"]
+
+
+def test_eval_every_k_evaluates_the_first_every_kth_and_last_episode(monkeypatch):
+    """Catches evaluations on the wrong episodes, or a curve with holes between them."""
+    calls = []
+    real = maxher.evaluate
+
+    def counting(actor, envs, seeds, record=False):
+        calls.append(len(calls))
+        return real(actor, envs, seeds, record)
+
+    monkeypatch.setattr(maxher, "evaluate", counting)
+    hist = train(Config(strategy="future", hidden=8, episodes=8, batch_size=8, n_eval=2, eval_every=3),
+                 env_factory=GymLikeMaze)
+    assert len(calls) == 4  # episodes 1, 4, 7 and 8
+    ev = hist["eval_success"]
+    assert ev[1] == ev[2] == ev[0] and ev[4] == ev[5] == ev[3] and not np.isnan(ev).any()
+
+
+def test_max_her_in_batches_equals_one_batch_and_leaves_t_100_whole():
+    """Catches the chunked T x T scoring skipping, repeating or misaligning candidates, and a batch size
+    that would split the paper's T = 100 (changing every published number in the last bits)."""
+    rng = np.random.default_rng(0)
+    T = 300
+    ep = Episode(rng.normal(size=(T + 1, 4)), rng.normal(size=(T + 1, 2)), rng.uniform(-1, 1, (T, 2)), rng.normal(size=2))
+    agent = Agent(4, 2, 2, Config(env="PointMaze_UMaze-v3").resolved(), rng)
+    env = gymgoal.GoalEnvAdapter(StandInPointMaze(), (0.0, 1.0))
+    whole = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=T * T)
+    for rows in (1, 1000, maxher.MAX_HER_ROWS):
+        parts = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=rows)
+        np.testing.assert_allclose(parts[1], whole[1], rtol=1e-12)
+        assert np.array_equal(parts[0], whole[0])
+    assert maxher.MAX_HER_ROWS >= 100 * 100
+
+
+def test_maze_defaults_are_documented_and_used():
+    """Catches the maze defaults drifting from the README's table, or leaking into the paper's tasks."""
+    maze = Config(env="PointMaze_UMaze-v3").resolved()
+    readme = (HERE / "README.md").read_text()
+    for name, value in maxher.TASK_DEFAULTS["gym"].items():
+        assert getattr(maze, name) == value
+        if value is not None:
+            assert f"| `--{name.replace('_', '-')}` | {value:g} |" in readme, name
+    assert Config(dim=2).resolved().hidden == 20 and Config(dim=2).resolved().depth == 1
+    assert Agent(4, 2, 2, maze, np.random.default_rng(0)).actor.sizes == [6, 64, 64, 2]
+
+
+def test_maze_goal_recorder_only_reads_and_the_study_tables_recompute(tmp_path):
+    """Catches the goal figure's recorder changing the run it records (it must be the study's own run of that
+    seed, bit for bit), recording the wrong goal, or maze.py --from failing on its own saved numbers."""
+    import maze
+
+    make = lambda: gymgoal.GoalEnvAdapter(StandInPointMaze(), (0.0, 1.0))  # noqa: E731
+    cfg = Config(strategy="max", hidden=8, episodes=5, batch_size=8, n_eval=1, eval_every=2)
+    records, recorded = maze.record_max_her_goals(cfg, env_factory=make)
+    plain = train(cfg, env_factory=make)
+    assert np.array_equal(recorded["critic_loss"], plain["critic_loss"], equal_nan=True)
+    assert len(records) == 5 and all(np.any(np.all(r["ag"][1:] == r["chosen"], axis=1)) for r in records)
+    assert all(np.array_equal(r["chosen"], r["ag"][1 + np.argmax(r["delta"])]) for r in records)
+    records[1] = {k: (v[:-3] if k in ("ag", "delta") else v) for k, v in records[1].items()}  # a shorter episode
+    maze.save_goals(records, tmp_path / "goals.npz")
+    back = maze.load_goals(tmp_path / "goals.npz")
+    assert all(np.array_equal(a[k], b[k]) for a, b in zip(records, back) for k in ("ag", "delta", "goal", "chosen"))
+    runs = [dict(maze.numbers(train(dataclasses.replace(cfg, strategy=s, seed=k), env_factory=make)))
+            for s in ("future", "max") for k in range(2)]
+    saved = tmp_path / "m.json"
+    saved.write_text(json.dumps({"env": "stand-in", "seeds": 2, "runs": runs, "table": {}}))
+    maze.main(["--from", str(saved), "--figures", str(tmp_path / "fig")])
+    text = (tmp_path / "m.md").read_text()
+    assert "| max |" in text and "wall time per run" in text and (tmp_path / "fig_curves.png").exists()
+
+
+def robotics_or_skip():
+    pytest.importorskip("mujoco", reason="the optional extras are not installed: pip install -r requirements-extra.txt")
+    pytest.importorskip("gymnasium_robotics", reason="the optional extras are not installed: "
+                        "pip install -r requirements-extra.txt")
+
+
+def test_smoke_real_point_maze_trains_from_the_command_line(tmp_path):
+    """Runs a few episodes of `python maxher.py --env PointMaze_UMaze-v3` on the real MuJoCo maze
+    (skipped, with its reason, without the extras): catches the adapter missing what the real env does."""
+    robotics_or_skip()
+    proc = run_cli("--env", "PointMaze_UMaze-v3", "--strategy", "max", "--episodes", "2", "--n-eval", "1",
+                   "--out", tmp_path, "--quiet", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (run,) = tmp_path.iterdir()
+    hist = maxher.load_history(run / "max" / "seed0")
+    assert hist["train_length"].tolist() == [300, 300] and hist["config"]["depth"] == 2
+    assert hist["config"]["env"] == "PointMaze_UMaze-v3" and (run / "curves.png").exists()
+    assert_one_line_error(run_cli("--env", "PointMaze_Nope-v3", "--out", tmp_path), "PointMaze_Nope")
+
+
 # ----------------------------------------------------------------------------
 def run_cli(*args, timeout=120, **kwargs):
     return subprocess.run([sys.executable, str(HERE / "maxher.py"), *map(str, args)], capture_output=True,
@@ -1105,7 +1317,12 @@ BAD_FLAGS = [  # (flags, what the one line must say)
     (["--buffer-size", str(10 ** 12)], "needs about"), (["--hidden", str(10 ** 9)], "needs about"),
     (["--n-eval", str(10 ** 9)], "needs about"), (["--seeds", str(10 ** 9)], "needs about"),
     (["--strategy", "future", "--k", str(10 ** 6)], "needs about"),
-    (["--max-steps", str(10 ** 5)], "Max HER's T x T batch"),
+    (["--max-steps", str(10 ** 9)], "needs about"),
+    (["--env", "PointMaze_UMaze-v3", "--dim", "2"], "--dim does nothing with --env PointMaze_UMaze-v3"),
+    (["--env", "PointMaze_UMaze-v3", "--tolerance", "0.1"], "--tolerance does nothing with --env"),
+    (["--continuing"], "--continuing does nothing with the paper's tasks"),
+    (["--env", ""], "env must be 'point' or a Gymnasium env id"),
+    (["--depth", "0"], "expected a positive integer"), (["--eval-every", "0"], "expected a positive integer"),
     (["--eval", "/nonexistent/run"], "holds no trained run"), (["--resume", "/nonexistent/run"], "no plan.json"),
     (["--eval", "RUN", "--strategy", "max"], "--strategy does nothing with --eval"),
     (["--eval", "RUN", "--resume", "RUN"], "two different modes"),

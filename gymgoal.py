@@ -1,0 +1,118 @@
+"""Gymnasium goal envs for train(), above all Gymnasium-Robotics' PointMaze: the optional extra.
+
+    pip install -r requirements-extra.txt          # gymnasium-robotics and mujoco
+    python maxher.py --env PointMaze_UMaze-v3 --strategy max
+
+The core of the project never imports this file's dependencies: ``make`` imports
+them when it is called, and without them raises MissingExtra, which says what to
+install.  ``GoalEnvAdapter`` turns such an env into what train() reads
+(maxher.check_env), the way HER implementations for these envs do it:
+
+  * the observation is not the goal: ``observation`` (PointMaze: position and
+    velocity) is what the networks see, ``achieved_goal`` (position) is what HER
+    relabels with -- nothing here assumes they are the same;
+  * continuing tasks (PointMaze's ``continuing_task=True``, its default) never
+    terminate on success: an episode ends only by the time limit, so no stored
+    transition is terminal and every Bellman target bootstraps;
+  * the reward range, which Gymnasium 1.x envs no longer declare, is given here
+    for the envs whose documentation states it (SPARSE_REWARDS), so that the
+    Bellman target can be clipped (maxher.target_bounds); other envs, and dense
+    rewards, are not clipped;
+  * compute_terminated is vectorised when the env's is not (PointMaze's returns
+    one bool for a whole batch), and ``info["success"]`` is also given as
+    ``info["is_success"]``, the key train() and evaluate() read.
+"""
+
+import contextlib
+import io
+
+import numpy as np
+
+EXTRA = "pip install -r requirements-extra.txt  (gymnasium-robotics and mujoco)"
+# Sparse rewards from the envs' documentation: PointMaze pays 1 within 0.45 of the goal, else 0 (its
+# "Dense" ids pay exp(-distance) on every step: no clip is derived for those).
+SPARSE_REWARDS = {"PointMaze": (0.0, 1.0)}
+
+
+class MissingExtra(ValueError):
+    """The optional extras (Gymnasium-Robotics, MuJoCo) are not installed."""
+
+
+def _import_robotics(env_id):
+    try:
+        import gymnasium
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            import gymnasium_robotics  # prints a notice about Adroit envs on import: not ours to show
+    except ImportError as err:
+        raise MissingExtra(f"env {env_id} needs the optional extras: {EXTRA} ({err})") from None
+    gymnasium.register_envs(gymnasium_robotics)
+    return gymnasium
+
+
+def is_maze(env_id):
+    """PointMaze and AntMaze ids: the envs that take ``continuing_task``."""
+    return "Maze" in env_id
+
+
+def make(env_id, max_steps=None, continuing=True):
+    """The Gymnasium env ``env_id``, adapted: ``max_steps`` replaces its time limit (None: its own);
+    ``continuing`` is PointMaze's ``continuing_task`` (maze ids only).  ValueError for an unknown id."""
+    gymnasium = _import_robotics(env_id)
+    kwargs = {"continuing_task": continuing} if is_maze(env_id) else {}
+    if max_steps is not None:
+        kwargs["max_episode_steps"] = max_steps
+    try:
+        env = gymnasium.make(env_id, **kwargs)
+    except gymnasium.error.Error as err:  # an unknown id or version
+        raise ValueError(f"env {env_id!r}: {err}") from None
+    family = next((name for name in SPARSE_REWARDS if env_id.startswith(name)), None)
+    sparse = getattr(env.unwrapped, "reward_type", None) == "sparse"
+    return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None)
+
+
+class GoalEnvAdapter:
+    """A Gymnasium goal env as train() reads it (see the module docstring)."""
+
+    def __init__(self, env, reward_range=None):
+        self.env = env
+        self.observation_space, self.action_space, self.spec = env.observation_space, env.action_space, env.spec
+        self.reward_range = reward_range  # (r_min, r_max), or None: the target is not clipped
+        self.continuing = bool(getattr(env.unwrapped, "continuing_task", False))
+        self.max_steps = env.spec.max_episode_steps if env.spec is not None else None
+
+    @staticmethod
+    def _info(info):
+        return {**info, "is_success": bool(info.get("is_success", info.get("success", False)))}
+
+    def reset(self, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return obs, self._info(info)
+
+    def step(self, action):
+        obs, r, terminated, truncated, info = self.env.step(action)
+        return obs, float(r), bool(terminated), bool(truncated), self._info(info)
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return np.asarray(self.env.unwrapped.compute_reward(achieved_goal, desired_goal, info), dtype=np.float64)
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        """Row by row when the env's own method does not return one value per row."""
+        achieved_goal, desired_goal = np.asarray(achieved_goal), np.asarray(desired_goal)
+        out = np.asarray(self.env.unwrapped.compute_terminated(achieved_goal, desired_goal, info))
+        if out.shape == achieved_goal.shape[:-1]:
+            return out.astype(bool)
+        flat = [self.env.unwrapped.compute_terminated(a, d, info) for a, d in
+                zip(achieved_goal.reshape(-1, achieved_goal.shape[-1]), desired_goal.reshape(-1, desired_goal.shape[-1]))]
+        return np.array(flat, dtype=bool).reshape(achieved_goal.shape[:-1])
+
+    def walls(self):
+        """(x, y) centres of the maze's wall cells and the cell size, for figures; None if not a maze."""
+        maze = getattr(self.env.unwrapped, "maze", None)
+        if maze is None:
+            return None
+        cells = [maze.cell_rowcol_to_xy(np.array([i, j])) for i, row in enumerate(maze.maze_map)
+                 for j, c in enumerate(row) if c == 1]
+        return np.array(cells), float(maze.maze_size_scaling)
+
+    def close(self):
+        self.env.close()

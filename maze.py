@@ -1,0 +1,200 @@
+"""On a real benchmark: none / final / future / max / max-soft on Gymnasium-Robotics' PointMaze.
+
+    pip install -r requirements-extra.txt
+    python maze.py --seeds 10                  # train; write results/maze.{json,md}, results/maze_goals.npz,
+                                               # docs/maze_curves.png and docs/maze_goals.png
+    python maze.py --from results/maze.json    # the tables and both figures from the saved numbers, no training
+    python maze.py --from results/maze.json --record-goals    # the same, and the goal figure's one run again
+    python maze.py --env PointMaze_Medium-v3 --strategies future max --episodes 200 --no-goals \
+        --out results/maze_medium                  # the larger maze: results/maze_medium.*, docs/maze_medium_curves.png
+
+Seeds 3000, 3001, ... (never used for tuning; the maze defaults were checked on seed 100 only).
+Per strategy, the statistics of sweep.py: episodes to 90% evaluation success (median, bootstrap
+95% CI; a run that never gets there counts as episodes + 1), final success and AUC (means with
+bootstrap CIs), Mann-Whitney p and the AUC difference against `future`, and max-soft against
+`episode` when both ran.  Also the wall time per run.  The goal figure replays the first seed's
+Max HER run in this process, recording each episode's chosen goal: the same numbers as the
+study's run of that seed (the recorder only reads).
+"""
+
+import argparse
+import dataclasses
+import os
+
+import tooling
+
+if __name__ == "__main__":
+    tooling.one_blas_thread()  # before NumPy is imported
+
+import numpy as np
+
+import maxher
+from maxher import Config
+from sweep import analyse, load_saved, markdown, run_numbers, train_groups, write_results
+from tooling import atomic_write
+
+STRATEGIES = ("none", "final", "future", "max", "max-soft")
+FIRST_SEED = 3000
+
+
+def numbers(hist):
+    """sweep.run_numbers, plus what the maze's table and curves need."""
+    out = run_numbers(hist)
+    out.update(wall_time=float(hist["wall_time"][-1]) if len(hist["wall_time"]) else 0.0,
+               eval_success=hist["eval_success"].tolist())
+    return out
+
+
+def cost_lines(runs):
+    """Wall time per run, by strategy: mean and range, in seconds."""
+    lines = ["| strategy | wall time per run, mean [min-max] |", "|---|---|"]
+    for s in dict.fromkeys(r["strategy"] for r in runs):
+        t = [r["wall_time"] for r in runs if r["strategy"] == s]
+        lines.append(f"| {s} | {np.mean(t):.0f} s [{min(t):.0f}-{max(t):.0f}] |")
+    return lines
+
+
+def plot_maze_curves(runs, title):
+    """Evaluation success against training episode: mean over seeds, band = +-1 std."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for s in dict.fromkeys(r["strategy"] for r in runs):
+        ys = np.array([r["eval_success"] for r in runs if r["strategy"] == s])
+        x = np.arange(1, ys.shape[1] + 1)
+        mean, std = ys.mean(axis=0), ys.std(axis=0)
+        line, = ax.plot(x, mean, label=f"{s} ({len(ys)} seeds)")
+        ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=line.get_color(),
+                        alpha=0.15, lw=0)
+    ax.set(xlabel="training episode", ylabel="success rate",
+           title=f"{title}: noise-free evaluation success (the latest evaluation at each episode)\n"
+                 "(line: mean over seeds; band: +-1 std)")
+    ax.title.set_fontsize(9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def record_max_her_goals(cfg, env_factory=None):
+    """Train ``cfg`` (strategy max) in this process, keeping each episode's achieved goals, desired
+    goal, Max HER's chosen goal and its delta over the candidates.  Returns (records, history)."""
+    records = []
+
+    def spying(ep, ctx):
+        g_new, delta = maxher.max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
+        records.append({"ag": ep.ag, "goal": ep.goal, "chosen": g_new, "delta": delta})
+        return maxher.relabel_max(ep, ctx)  # the same call as the study's run: the scores are recomputed
+
+    maxher.STRATEGIES["max (recorded)"] = spying
+    try:
+        hist = maxher.train(dataclasses.replace(cfg, strategy="max (recorded)"), env_factory=env_factory)
+    finally:
+        del maxher.STRATEGIES["max (recorded)"]
+    return records, hist
+
+
+def plot_max_her_goals(records, walls, title, episodes=(1, 20, 100, 300)):
+    """One panel per episode: the achieved path coloured by Max HER's delta, the desired goal and the chosen one."""
+    import matplotlib.pyplot as plt
+
+    episodes = [e for e in episodes if e <= len(records)]
+    fig, axes = plt.subplots(1, len(episodes), figsize=(3.3 * len(episodes), 3.6))
+    for ax, e in zip(np.atleast_1d(axes), episodes):
+        r = records[e - 1]
+        maxher.draw_walls(ax, walls)
+        top = np.argsort(r["delta"])  # the largest delta drawn last, on top, where a path crosses itself
+        path = r["ag"][1:][top]
+        dots = ax.scatter(path[:, 0], path[:, 1], c=r["delta"][top], s=6, cmap="viridis")
+        ax.plot(*r["ag"][0], "o", color="k", ms=5, label="start")
+        ax.plot(*r["goal"], "*", color="tab:red", ms=13, label="desired goal g")
+        ax.plot(*r["chosen"], "X", color="tab:orange", mec="k", ms=10, label="Max HER's g_new")
+        fig.colorbar(dots, ax=ax, fraction=0.046, pad=0.03, label="delta(g^) of Eq. (10)")
+        ax.set_title(f"episode {e}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"{title}: the states an episode achieved, coloured by Max HER's delta; X marks the goal "
+                 "it relabels the episode with", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def goal_summary(records, radius=0.45):
+    """Where Max HER's goal sits in its episode (j / T for g_new = ag[j]) and how often it is within
+    ``radius`` (PointMaze's goal radius) of the desired goal: one line."""
+    when = np.array([(np.argmax(r["delta"]) + 1) / len(r["delta"]) for r in records])
+    near = np.mean([np.linalg.norm(r["chosen"] - r["goal"]) <= radius for r in records])
+    return (f"Max HER's goals over the {len(records)} episodes of the recorded run: at j/T = {when.mean():.2f} on average, "
+            f"{np.mean(when <= 0.1):.0%} in the first tenth of the episode and {np.mean(when > 0.9):.0%} in the last; "
+            f"{near:.0%} within {radius} of the desired goal.")
+
+
+def save_goals(records, path):
+    """The recorded episodes as one .npz (episodes padded with NaN to the longest)."""
+    n = max(len(r["ag"]) for r in records)
+    pad = lambda x, m: np.concatenate([x, np.full((m - len(x),) + x.shape[1:], np.nan)])  # noqa: E731
+    arrays = {"ag": np.stack([pad(r["ag"], n) for r in records]), "delta": np.stack([pad(r["delta"], n - 1) for r in records]),
+              "goal": np.stack([r["goal"] for r in records]), "chosen": np.stack([r["chosen"] for r in records]),
+              "length": np.array([len(r["delta"]) for r in records])}
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def load_goals(path):
+    """What save_goals wrote, as records again."""
+    with np.load(path) as z:
+        return [{"ag": z["ag"][i, :T + 1], "delta": z["delta"][i, :T], "goal": z["goal"][i], "chosen": z["chosen"][i]}
+                for i, T in enumerate(z["length"])]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Goal strategies on Gymnasium-Robotics' PointMaze, over seeds.")
+    p.add_argument("--env", default="PointMaze_UMaze-v3")
+    p.add_argument("--seeds", type=int, default=10, help=f"seeds per strategy (from {FIRST_SEED} up)")
+    p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), help="must include future")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: the maze default, 300)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", default="results/maze", help="writes OUT.json and OUT.md")
+    p.add_argument("--figures", help="writes FIGURES_curves.png and FIGURES_goals.png (default: docs/ and OUT's name)")
+    p.add_argument("--from", dest="source", help="a saved OUT.json: tables and curves again, train nothing")
+    p.add_argument("--no-goals", action="store_true", help="skip the goal figure (one more Max HER run)")
+    p.add_argument("--record-goals", action="store_true", help="with --from: record the goal figure's run anyway")
+    args = p.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    if "future" not in args.strategies:
+        p.error("--strategies must include future, the baseline")
+    if args.source:
+        saved = load_saved(args.source)
+        runs, seeds, env_id = saved["runs"], saved["seeds"], saved["env"]
+    else:
+        seeds, env_id = args.seeds, args.env
+        base = Config(env=env_id, episodes=args.episodes)
+        try:
+            maxher.make_env(base)
+        except ValueError as err:  # the extras are missing, or the id is unknown
+            p.exit(2, f"maze.py: error: {err}\n")
+        configs = [dataclasses.replace(base, strategy=s, seed=FIRST_SEED + k) for s in args.strategies
+                   for k in range(seeds)]
+        runs = train_groups({env_id: configs}, args.jobs, numbers)[env_id]
+    table = analyse({env_id: runs}, np.random.default_rng(0))
+    text = markdown(table, seeds) + "\n" + "\n".join(cost_lines(runs)) + "\n"
+    out = os.path.splitext(args.source)[0] if args.source else args.out
+    figures = args.figures or os.path.join("docs", os.path.basename(out))
+    os.makedirs(os.path.dirname(figures) or ".", exist_ok=True)
+    saved = {"env": env_id, "seeds": seeds, "runs": runs, "table": table}
+    write_results(out, saved, text)  # before the goal figure's run: nothing trained is lost if it is stopped
+    maxher.save_figure(plot_maze_curves(runs, env_id), figures + "_curves.png")
+    goals = out + "_goals.npz"  # Max HER's goals in the first seed's run
+    if (not args.source or args.record_goals) and "max" in args.strategies and not args.no_goals:
+        records, _ = record_max_her_goals(Config(env=env_id, strategy="max", episodes=args.episodes, seed=FIRST_SEED))
+        save_goals(records, goals)
+    if os.path.exists(goals) and not args.no_goals:
+        walls = maxher.make_env(Config(env=env_id)).walls()
+        maxher.save_figure(plot_max_her_goals(load_goals(goals), walls, env_id), figures + "_goals.png")
+        write_results(out, saved, text + "\n" + goal_summary(load_goals(goals)) + "\n")
+
+
+if __name__ == "__main__":
+    main()
