@@ -5,6 +5,7 @@
                                                # docs/maze_curves.png and docs/maze_goals.png
     python maze.py --from results/maze.json    # the tables and both figures from the saved numbers, no training
     python maze.py --from results/maze.json --record-goals    # the same, and the goal figure's one run again
+    python maze.py --from results/maze.json --add episode     # train max-soft's alpha = 0 control too, and merge it
     python maze.py --env PointMaze_Medium-v3 --strategies future max --episodes 200 --no-goals \
         --out results/maze_medium                  # the larger maze: results/maze_medium.*, docs/maze_medium_curves.png
 
@@ -159,15 +160,25 @@ def main(argv=None):
     p.add_argument("--from", dest="source", help="a saved OUT.json: tables and curves again, train nothing")
     p.add_argument("--no-goals", action="store_true", help="skip the goal figure (one more Max HER run)")
     p.add_argument("--record-goals", action="store_true", help="with --from: record the goal figure's run anyway")
+    p.add_argument("--add", nargs="+", default=[], metavar="STRATEGY",
+                   help="with --from: train these strategies too, on the saved seeds and episodes, and merge them")
     args = p.parse_args(argv)
     import matplotlib
 
     matplotlib.use("Agg")
     if "future" not in args.strategies:
         p.error("--strategies must include future, the baseline")
+    if args.add and not args.source:
+        p.error("--add needs --from")
     if args.source:
         saved = load_saved(args.source)
         runs, seeds, env_id = saved["runs"], saved["seeds"], saved["env"]
+        new = [s for s in args.add if s not in {r["strategy"] for r in runs}]
+        if new:  # the same seeds and episodes as the saved runs; listed in registry order
+            base = Config(env=env_id, episodes=runs[0]["episodes"])
+            runs += train_groups({env_id: [dataclasses.replace(base, strategy=s, seed=FIRST_SEED + k) for s in new
+                                           for k in range(seeds)]}, args.jobs, numbers)[env_id]
+            runs.sort(key=lambda r: list(maxher.STRATEGIES).index(r["strategy"]))
     else:
         seeds, env_id = args.seeds, args.env
         base = Config(env=env_id, episodes=args.episodes)

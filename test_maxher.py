@@ -1255,6 +1255,36 @@ def test_maze_goal_recorder_only_reads_and_the_study_tables_recompute(tmp_path):
     assert "| max |" in text and "wall time per run" in text and (tmp_path / "fig_curves.png").exists()
 
 
+
+def test_maze_add_trains_only_the_missing_strategy_on_the_saved_seeds_and_merges_it(tmp_path, monkeypatch):
+    """Catches --add retraining what is saved, using other seeds or episodes, or leaving max-soft's control
+    comparison out of the merged table."""
+    import maze
+
+    def fake_run(strategy, seed, auc):
+        curve = [auc] * 5
+        return {"strategy": strategy, "seed": seed, "episodes": 5, "episodes_to_90": 6, "reached_90": False,
+                "final_success": auc, "auc": auc, "diverged": None, "wall_time": 1.0, "eval_success": curve}
+
+    asked = []
+
+    def fake_train_groups(groups, jobs, numbers):
+        (configs,) = groups.values()
+        asked.extend(configs)
+        return {k: [fake_run(c.strategy, c.seed, 0.5) for c in configs] for k in groups}
+
+    monkeypatch.setattr(maze, "train_groups", fake_train_groups)
+    monkeypatch.setattr(maze.maxher, "make_env", lambda cfg: None)
+    runs = [fake_run(s, maze.FIRST_SEED + k, 0.2 + 0.1 * k) for s in ("future", "max-soft") for k in range(2)]
+    saved = tmp_path / "m.json"
+    saved.write_text(json.dumps({"env": "stand-in", "seeds": 2, "runs": runs, "table": {}}))
+    maze.main(["--from", str(saved), "--add", "episode", "max-soft", "--figures", str(tmp_path / "fig")])
+    assert [(c.strategy, c.seed, c.episodes) for c in asked] == [("episode", 3000, 5), ("episode", 3001, 5)]
+    merged = json.loads(saved.read_text())["runs"]
+    assert [r["strategy"] for r in merged] == ["future"] * 2 + ["episode"] * 2 + ["max-soft"] * 2
+    assert "max-soft against `episode`" in (tmp_path / "m.md").read_text()
+
+
 def robotics_or_skip():
     pytest.importorskip("mujoco", reason="the optional extras are not installed: pip install -r requirements-extra.txt")
     pytest.importorskip("gymnasium_robotics", reason="the optional extras are not installed: "
