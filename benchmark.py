@@ -255,7 +255,7 @@ def maze_scoring(repeats):
     ep = Episode(rng.uniform(-1.5, 1.5, (T + 1, 4)), rng.uniform(-1.5, 1.5, (T + 1, 2)), rng.uniform(-1, 1, (T, 2)),
                  rng.uniform(-1.5, 1.5, 2))
     agent = Agent(4, 2, 2, cfg, rng)
-    bounds = (0.0, 1 / (1 - cfg.gamma))  # target_bounds of a continuing 0/1 task
+    bounds = maxher.target_bounds(cfg, (0.0, 1.0), continuing=True)  # PointMaze's sparse reward
     out = {"T": T, "rewards": rewards, "rows_per_batch": maxher.MAX_HER_ROWS}
     for name, rows in (("batches", maxher.MAX_HER_ROWS), ("whole", T * T)):
         score = lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds, rows=rows)  # noqa: E731
@@ -277,7 +277,8 @@ def maze_costs(repeats):
         agent = Agent(4, 2, 2, cfg, rng)
         b = maxher.Batch(rng.normal(size=(batch, 4)), rng.uniform(-1, 1, (batch, 2)), np.zeros(batch),
                          rng.normal(size=(batch, 4)), rng.normal(size=(batch, 2)), np.zeros(batch))
-        return median_time(lambda: [maxher.optimise(agent, b, cfg, (0.0, 50.0)) for _ in range(50)], repeats) / 50
+        bounds = maxher.target_bounds(cfg, (0.0, 1.0), continuing=True)
+        return median_time(lambda: [maxher.optimise(agent, b, cfg, bounds) for _ in range(50)], repeats) / 50
 
     cfg = Config(env="PointMaze_UMaze-v3").resolved()
     envs = [maxher.make_env(cfg) for _ in range(cfg.n_eval)]

@@ -1328,8 +1328,7 @@ def build_parser():
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Config):
         flag = "--" + f.name.replace("_", "-")
-        kind = _positive_int if f.name in ("episodes", "hidden", "depth", "max_steps", "batch_size", "eval_every") \
-            else f.type
+        kind = _positive_int if f.name in TASK_FIELDS and f.type is int else f.type  # counts that None may leave open
         if f.name == "eps_schedule":
             p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
         elif f.name == "strategy":
@@ -1395,7 +1394,7 @@ def check_modes(args, given):
         if args.env != "point" and given & set(point_only):
             raise UsageError(f"{flag(sorted(given & set(point_only))[0])} does nothing with --env {args.env}, "
                              "which has its own dynamics and goal radius")
-        if "continuing" in given and not (args.env != "point" and gymgoal.is_maze(args.env)):
+        if "continuing" in given and not gymgoal.is_maze(args.env):
             where = "the paper's tasks" if args.env == "point" else f"--env {args.env}"
             raise UsageError(f"{flag('continuing')} does nothing with {where} (only maze envs have it)")
         if "eval_episodes" in given:
@@ -1509,9 +1508,9 @@ def evaluate_run(folder, episodes, seed):
     with open(os.path.join(folder, "config.json")) as f:
         cfg = Config(**json.load(f)).resolved()
     env = make_env(cfg)
-    goal_dim = check_env(env)[2]
-    check_memory({"evaluation envs": episodes * 4096 + 8 * episode_limit(env, cfg) * episodes * 2 * goal_dim})
-    agent = Agent(*check_env(env), cfg, np.random.default_rng(0))
+    dims = check_env(env)  # (obs_dim, act_dim, goal_dim)
+    check_memory({"evaluation envs": episodes * 4096 + 8 * episode_limit(env, cfg) * episodes * 2 * dims[2]})
+    agent = Agent(*dims, cfg, np.random.default_rng(0))
     for name, net in (("actor.npz", agent.actor), ("critic.npz", agent.critic)):
         net.load(os.path.join(folder, name))
     seeds = np.random.default_rng(seed).integers(2 ** 63, size=episodes)
@@ -1591,9 +1590,9 @@ def train_main(args, given):
         atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
         atomic_write_text(os.path.join(folder, "summary.json"), _json_text([summarize(h) for h in histories]))
         if not args.no_plot and groups and not stop.is_set():  # a stop must be quick: --resume draws it
-            point = plan.get("env", "point") == "point"
-            title = f"{plan['dim']}D task" if point else plan["env"]
-            save_figure(plot_curves(groups, title, plan["dim"] if point else None), os.path.join(folder, "curves.png"))
+            point = configs[0].env == "point"
+            title = task_label(configs[0]) + (" task" if point else "")
+            save_figure(plot_curves(groups, title, configs[0].dim if point else None), os.path.join(folder, "curves.png"))
         print(table)
         print(f"results: {folder}")
         for h in histories:
