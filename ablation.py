@@ -25,7 +25,7 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import PAPER, Config
-from sweep import bootstrap_ci, load_saved, train_groups, write_results
+from sweep import bootstrap_ci, load_saved, study_configs, train_groups, write_results
 
 STRATEGIES = ("none", "final", "future", "max")
 SETTINGS = {"defaults": {}, **{f"{k} = {v}": {k: v} for k, v in PAPER.items()}, "paper (all of them)": dict(PAPER)}
@@ -90,8 +90,8 @@ def main(argv=None):
         runs, seeds = saved["runs"], saved["seeds"]
     else:
         seeds = args.seeds
-        groups = {setting: [Config(dim=2, episodes=args.episodes, strategy=s, seed=5000 + k, **SETTINGS[setting])
-                            for s in STRATEGIES for k in range(seeds)] for setting in args.settings}
+        groups = {setting: study_configs(Config(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,
+                                         range(5000, 5000 + seeds)) for setting in args.settings}
         runs = train_groups(groups, args.jobs, run_numbers)
     table = analyse(runs, np.random.default_rng(0))
     out = os.path.splitext(args.source)[0] if args.source else args.out

@@ -30,7 +30,7 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import STRATEGIES, Config, run_many
-from sweep import bootstrap_ci, bootstrap_diff_ci, load_saved, train_groups, write_results
+from sweep import bootstrap_ci, bootstrap_diff_ci, load_saved, study_configs, train_groups, write_results
 from tooling import atomic_write
 
 MEASURES = (("critic_rms_grid", "RMS of Q - Q* over a fixed (s, a, g) grid"),
@@ -210,7 +210,7 @@ def remedies_report(seeds, jobs):
     strategies = ("none", "final", "future", "max")
     lines = ["| setting | " + " | ".join(strategies) + " |", "|---|" + "---|" * len(strategies)]
     for name, change in REMEDIES.items():
-        configs = [Config(dim=1, strategy=s, seed=k, snapshot_every=0, **change) for s in strategies for k in seeds]
+        configs = study_configs(Config(dim=1, snapshot_every=0, **change), strategies, seeds)
         hists = run_many(configs, jobs)
         cells = []
         for s in strategies:
@@ -247,8 +247,8 @@ def main(argv=None):
         runs, seeds = saved["runs"], saved["seeds"]
     else:
         seeds = args.seeds
-        groups = {task: [Config(dim=1 if task == "1D" else 2, episodes=args.episodes, strategy=s, seed=2000 + k)
-                         for s in args.strategies for k in range(seeds)] for task in args.tasks}
+        groups = {task: study_configs(Config(dim=1 if task == "1D" else 2, episodes=args.episodes), args.strategies,
+                                      range(2000, 2000 + seeds)) for task in args.tasks}
         runs = train_groups(groups, args.jobs, run_numbers)
     at = {task: [e for e in AT[task] if e in runs[task][0]["episode"]] for task in runs}
     table = analyse(runs, at, np.random.default_rng(0))

@@ -31,7 +31,7 @@ import numpy as np
 
 import maxher
 from maxher import Config
-from sweep import analyse, load_saved, markdown, run_numbers, train_groups, write_results
+from sweep import analyse, load_saved, markdown, run_numbers, study_configs, train_groups, write_results
 from tooling import atomic_write
 
 STRATEGIES = ("none", "final", "future", "max", "max-soft")
@@ -176,8 +176,8 @@ def main(argv=None):
         new = [s for s in args.add if s not in {r["strategy"] for r in runs}]
         if new:  # the same seeds and episodes as the saved runs; listed in registry order
             base = Config(env=env_id, episodes=runs[0]["episodes"])
-            runs += train_groups({env_id: [dataclasses.replace(base, strategy=s, seed=FIRST_SEED + k) for s in new
-                                           for k in range(seeds)]}, args.jobs, numbers)[env_id]
+            configs = study_configs(base, new, range(FIRST_SEED, FIRST_SEED + seeds))
+            runs += train_groups({env_id: configs}, args.jobs, numbers)[env_id]
             runs.sort(key=lambda r: list(maxher.STRATEGIES).index(r["strategy"]))
     else:
         seeds, env_id = args.seeds, args.env
@@ -186,8 +186,7 @@ def main(argv=None):
             maxher.make_env(base)
         except ValueError as err:  # the extras are missing, or the id is unknown
             p.exit(2, f"maze.py: error: {err}\n")
-        configs = [dataclasses.replace(base, strategy=s, seed=FIRST_SEED + k) for s in args.strategies
-                   for k in range(seeds)]
+        configs = study_configs(base, args.strategies, range(FIRST_SEED, FIRST_SEED + seeds))
         runs = train_groups({env_id: configs}, args.jobs, numbers)[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
     text = markdown(table, seeds) + "\n" + "\n".join(cost_lines(runs)) + "\n"
@@ -202,9 +201,9 @@ def main(argv=None):
         records, _ = record_max_her_goals(Config(env=env_id, strategy="max", episodes=args.episodes, seed=FIRST_SEED))
         save_goals(records, goals)
     if os.path.exists(goals) and not args.no_goals:
-        walls = maxher.make_env(Config(env=env_id)).walls()
-        maxher.save_figure(plot_max_her_goals(load_goals(goals), walls, env_id), figures + "_goals.png")
-        write_results(out, saved, text + "\n" + goal_summary(load_goals(goals)) + "\n")
+        records, walls = load_goals(goals), maxher.make_env(Config(env=env_id)).walls()
+        maxher.save_figure(plot_max_her_goals(records, walls, env_id), figures + "_goals.png")
+        write_results(out, saved, text + "\n" + goal_summary(records) + "\n")
 
 
 if __name__ == "__main__":

@@ -102,6 +102,11 @@ def mann_whitney_u(x, y):
 # ----------------------------------------------------------------------------
 # Studies: train groups of runs, keep their numbers, write the tables (also used by ablation.py, groundtruth.py)
 # ----------------------------------------------------------------------------
+def study_configs(base, strategies, seeds):
+    """``base`` with every strategy over every seed, strategy by strategy: the runs of one table."""
+    return [dataclasses.replace(base, strategy=s, seed=k) for s in strategies for k in seeds]
+
+
 def train_groups(groups, jobs, numbers):
     """{group: [Config, ...]} -> {group: [numbers(history), ...]}, each group trained with run_many."""
     runs = {}
@@ -220,8 +225,8 @@ def main(argv=None):
         runs, seeds, args.hard_tolerance = saved["runs"], saved["seeds"], saved["hard_tolerance"]
     else:
         seeds = args.seeds
-        groups = {task: [dataclasses.replace(base, strategy=s, seed=1000 + k, episodes=args.episodes)
-                         for s in args.strategies for k in range(seeds)]
+        groups = {task: study_configs(dataclasses.replace(base, episodes=args.episodes), args.strategies,
+                                      range(1000, 1000 + seeds))
                   for task, base in task_configs(args).items() if task in args.tasks}
         runs = train_groups(groups, args.jobs, run_numbers)
     table = analyse(runs, np.random.default_rng(0))
