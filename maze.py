@@ -173,9 +173,9 @@ def main(argv=None):
     if args.source:
         saved = load_saved(args.source)
         runs, seeds, env_id = saved["runs"], saved["seeds"], saved["env"]
+        base = Config(env=env_id, episodes=max(r["episodes"] for r in runs))  # the saved study's episodes
         new = [s for s in args.add if s not in {r["strategy"] for r in runs}]
         if new:  # the same seeds and episodes as the saved runs; listed in registry order
-            base = Config(env=env_id, episodes=runs[0]["episodes"])
             configs = study_configs(base, new, range(FIRST_SEED, FIRST_SEED + seeds))
             runs += train_groups({env_id: configs}, args.jobs, numbers)[env_id]
             runs.sort(key=lambda r: list(maxher.STRATEGIES).index(r["strategy"]))
@@ -198,7 +198,7 @@ def main(argv=None):
     maxher.save_figure(plot_maze_curves(runs, env_id), figures + "_curves.png")
     goals = out + "_goals.npz"  # Max HER's goals in the first seed's run
     if (not args.source or args.record_goals) and "max" in args.strategies and not args.no_goals:
-        records, _ = record_max_her_goals(Config(env=env_id, strategy="max", episodes=args.episodes, seed=FIRST_SEED))
+        records, _ = record_max_her_goals(dataclasses.replace(base, strategy="max", seed=FIRST_SEED))
         save_goals(records, goals)
     if os.path.exists(goals) and not args.no_goals:
         records, walls = load_goals(goals), maxher.make_env(Config(env=env_id)).walls()
