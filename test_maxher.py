@@ -1100,15 +1100,20 @@ class StandInPointMaze(GymLikeMaze):
         return bool(np.linalg.norm(np.asarray(achieved_goal) - desired_goal) <= 0.3)
 
 
+def adapted_stand_in(continuing=True):
+    """The stand-in maze as gymgoal.make returns a sparse PointMaze: adapted, reward range (0, 1)."""
+    return gymgoal.GoalEnvAdapter(StandInPointMaze(continuing_task=continuing), (0.0, 1.0))
+
+
 def test_adapter_vectorises_compute_terminated_and_reads_success():
     """Catches a batch of relabelled goals all getting one terminal flag (PointMaze's compute_terminated
     is not vectorised), and success never being seen because PointMaze calls it info["success"]."""
     ag = np.array([[0.0, 0.0], [0.5, 0.0], [0.1, 0.1]])
     g = np.zeros((3, 2))
-    episodic = gymgoal.GoalEnvAdapter(StandInPointMaze(continuing_task=False), (0.0, 1.0))
+    episodic = adapted_stand_in(continuing=False)
     assert episodic.compute_terminated(ag, g, {}).tolist() == [True, False, True]  # row by row
     assert episodic.compute_reward(ag, g, {}).tolist() == [1.0, 0.0, 1.0]
-    continuing = gymgoal.GoalEnvAdapter(StandInPointMaze(), (0.0, 1.0))
+    continuing = adapted_stand_in()
     assert continuing.compute_terminated(ag, g, {}).tolist() == [False] * 3 and continuing.continuing
     assert not episodic.continuing and continuing.max_steps == 12
     assert maxher.check_env(continuing) == (4, 2, 2)
@@ -1173,9 +1178,8 @@ def test_missing_extras_are_one_line_saying_what_to_install():
 def test_maze_stand_in_trains_with_the_right_terminal_flags(continuing):
     """Catches a continuing task storing terminal transitions (its Bellman targets would stop bootstrapping
     at a reached goal it never leaves) or an episodic maze losing them; and success read from info."""
-    make = lambda: gymgoal.GoalEnvAdapter(StandInPointMaze(continuing_task=continuing), (0.0, 1.0))  # noqa: E731
     hist = train(Config(strategy="final", hidden=8, depth=2, episodes=30, batch_size=8, n_eval=2, seed=3),
-                 env_factory=make)
+                 env_factory=lambda: adapted_stand_in(continuing))
     assert hist["diverged"] is None and hist["agent"].critic.sizes == [8, 8, 8, 1]
     if continuing:  # final's goal is reached by the last transition, but that is never terminal
         assert hist["train_length"].tolist() == [12] * 30 and np.all(hist["relabel_success"] == 0)
@@ -1209,7 +1213,7 @@ def test_max_her_in_batches_equals_one_batch_and_leaves_t_100_whole():
     T = 300
     ep = Episode(rng.normal(size=(T + 1, 4)), rng.normal(size=(T + 1, 2)), rng.uniform(-1, 1, (T, 2)), rng.normal(size=2))
     agent = Agent(4, 2, 2, Config(env="PointMaze_UMaze-v3").resolved(), rng)
-    env = gymgoal.GoalEnvAdapter(StandInPointMaze(), (0.0, 1.0))
+    env = adapted_stand_in()
     whole = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=T * T)
     for rows in (1, 1000, maxher.MAX_HER_ROWS):
         parts = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=rows)
@@ -1235,7 +1239,7 @@ def test_maze_goal_recorder_only_reads_and_the_study_tables_recompute(tmp_path):
     seed, bit for bit), recording the wrong goal, or maze.py --from failing on its own saved numbers."""
     import maze
 
-    make = lambda: gymgoal.GoalEnvAdapter(StandInPointMaze(), (0.0, 1.0))  # noqa: E731
+    make = adapted_stand_in
     cfg = Config(strategy="max", hidden=8, episodes=5, batch_size=8, n_eval=1, eval_every=2)
     records, recorded = maze.record_max_her_goals(cfg, env_factory=make)
     plain = train(cfg, env_factory=make)
