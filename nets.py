@@ -6,6 +6,7 @@ Everything here is NumPy, float64, and written to be read beside the paper:
     MLP.backward(dy, cache) -> (grads, dx)     grads mirrors MLP.params
     Adam(params).step(grads)                   Kingma & Ba, in place
     soft_update(target, source, tau)           Eq. (7)
+    numerical_grad(f, x)                       centred finite differences, to check every backward
 
 A network's parameters live in one flat vector; ``params["W1"]`` etc. are
 *views* into it.  That changes nothing in the maths -- ``params`` reads as an
@@ -198,4 +199,26 @@ class Adam:
 
 def soft_update(target, source, tau):
     """Eq. (7): theta' <- tau theta + (1 - tau) theta', for every parameter."""
-    target.params.flat[:] = tau * source.params.flat + (1.0 - tau) * target.params.flat
+    target.params.flat[:] = tau * source.params.flat + (1.0 - tau) * target.params.flat  # Eq. (7), all layers at once
+
+
+def numerical_grad(f, x, h=1e-6):
+    """Centred finite differences of the scalar f() with respect to the array x, changed in place and restored:
+    df/dx_i ~ (f(x + h e_i) - f(x - h e_i)) / 2h, the independent check of every hand-written gradient."""
+    grad = np.zeros_like(x)
+    it = np.nditer(x, flags=["multi_index"])
+    for _ in it:
+        i = it.multi_index
+        old = x[i]
+        x[i] = old + h
+        f_plus = f()
+        x[i] = old - h
+        f_minus = f()
+        x[i] = old
+        grad[i] = (f_plus - f_minus) / (2 * h)
+    return grad
+
+
+def rel_error(a, b):
+    """The largest relative difference |a - b| / (|a| + |b|) over the entries (1e-8 keeps 0 / 0 at 0)."""
+    return np.max(np.abs(a - b) / np.maximum(1e-8, np.abs(a) + np.abs(b)))

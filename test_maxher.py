@@ -1,59 +1,34 @@
-"""Tests for maxher.  Each compares the code with something independent of it:
-centred finite differences, values worked out by hand, or a plain re-derivation.
+"""Tests for the tutorial's files: nets.py, envs.py, maxher.py, experiments.ipynb and the README.
+
+Each compares the code with something independent of it: centred finite differences,
+values worked out by hand, or a plain re-derivation.  The support code's tests are in
+tooling/test_cli.py, the studies' in studies/test_studies.py, the classroom's in
+course/test_classroom.py.
 
 Run:  python -m pytest -q
 """
 
 import dataclasses
 import json
-import math
-import os
 import re
-import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-import gymgoal
 import maxher
-import nets
-import optimal
-import sweep
-from classroom import constant_critic_agent
+from course.classroom import constant_critic_agent
 from envs import Box, PointGoalEnv
 from maxher import (STRATEGIES, Agent, Batch, Config, Episode, RelabelContext, bellman_target,
-                    compute_loss_pi, compute_loss_q, first_reach, max_her_scores, policy, q_value,
-                    relabel_stats, relabelled_transitions, run_many, trailing_mean, train)
-from nets import MLP, Adam, soft_update
+                    compute_loss_pi, compute_loss_q, max_her_scores, policy, q_value,
+                    relabelled_transitions, train)
+from nets import MLP, Adam, numerical_grad, rel_error, soft_update
+from tooling import checks, gymgoal, record
+from tooling.record import first_reach, relabel_stats, trailing_mean
+from tooling.runs import run_many
 
 HERE = Path(__file__).resolve().parent
-
-
-# ----------------------------------------------------------------------------
-# Finite differences (the independent reference for every gradient)
-# ----------------------------------------------------------------------------
-def numerical_grad(f, x, h=1e-6):
-    """Centred finite differences of the scalar f() with respect to array x (in place)."""
-    grad = np.zeros_like(x)
-    it = np.nditer(x, flags=["multi_index"])
-    for _ in it:
-        i = it.multi_index
-        old = x[i]
-        x[i] = old + h
-        f_plus = f()
-        x[i] = old - h
-        f_minus = f()
-        x[i] = old
-        grad[i] = (f_plus - f_minus) / (2 * h)
-    return grad
-
-
-def rel_error(a, b):
-    return np.max(np.abs(a - b) / np.maximum(1e-8, np.abs(a) + np.abs(b)))
 
 
 # ----------------------------------------------------------------------------
@@ -378,77 +353,6 @@ def test_env_reset_takes_gymnasium_options():
 
 
 # ----------------------------------------------------------------------------
-# tooling.py
-# ----------------------------------------------------------------------------
-def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure(tmp_path):
-    """Catches a failed write (a full disk) that leaves a half-written file, a temp file, or an error naming neither."""
-    import errno
-    import tooling
-
-    path = tmp_path / "out.txt"
-    tooling.atomic_write_text(path, "old")
-
-    def fails(f):
-        f.write(b"half")
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    with pytest.raises(OSError, match="No space left on device") as info:
-        tooling.atomic_write(path, fails)
-    assert info.value.filename == str(path) and info.value.errno == errno.ENOSPC
-    assert path.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["out.txt"]
-    umask = os.umask(0)
-    os.umask(umask)
-    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # the usual mode of a new file, not mkstemp's 0600
-
-
-# ----------------------------------------------------------------------------
-# optimal.py: Q* two independent ways
-# ----------------------------------------------------------------------------
-def test_q_star_by_hand_in_1d():
-    """Catches a closed form that miscounts the steps to the goal or mis-discounts the return."""
-    env, gamma = PointGoalEnv(dim=1), 0.98
-    # from s = 0 with g = 1: a = +1 moves to 0.1, then |0.1 - 1| - 0.05 = 0.85 needs 9 more steps of 0.1
-    m = 9
-    expected = -1 + gamma * (100 * gamma ** (m - 1) - (1 - gamma ** (m - 1)) / (1 - gamma))
-    got = optimal.q_star(env, np.array([[0.0]]), np.array([[1.0]]), np.array([[1.0]]), gamma)
-    assert got[0] == pytest.approx(expected, rel=1e-12)
-    assert optimal.q_star(env, np.array([[0.96]]), np.array([[0.5]]), np.array([[1.0]]), gamma)[0] == 100.0
-    assert optimal.min_steps(env, np.array([[0.0], [0.05], [5.0]]), np.array([[1.0], [0.0], [-5.0]])).tolist() == \
-        [10, 1, 100]  # 0.95 / 0.1 -> 10; already within: still one step; across the line: 9.95 / 0.1 -> 100
-
-
-@pytest.mark.parametrize("dim, n", [(1, 10), (2, 5)])
-def test_q_star_closed_form_equals_value_iteration(dim, n):
-    """Catches a closed form that disagrees with dynamic programming on the task's own dynamics."""
-    env, gamma = PointGoalEnv(dim=dim), 0.98
-    axis, V, steps, goal = optimal.value_iteration(env, n, gamma)
-    mesh = np.stack(np.meshgrid(*[axis] * dim, indexing="ij"), axis=-1).reshape(-1, dim)
-    goals = np.broadcast_to(goal, mesh.shape)
-    assert np.array_equal(steps.reshape(-1), optimal.min_steps(env, mesh, goals))
-    assert np.allclose(V.reshape(-1), optimal.value_of_steps(steps.reshape(-1), gamma), rtol=1e-12)
-    rng = np.random.default_rng(dim)
-    pick = rng.choice(len(mesh), 300)
-    a = rng.integers(-n, n + 1, size=(300, dim)) / n  # grid actions: s' is a grid point
-    s2 = optimal.next_state(env, mesh[pick], a)
-    k = np.rint((s2 - axis[0]) / (axis[1] - axis[0])).astype(int)
-    by_vi = np.where(env.compute_terminated(s2, goals[pick], {}), 100.0, -1 + gamma * V[tuple(k.T)])
-    assert np.allclose(optimal.q_star(env, mesh[pick], a, goals[pick], gamma), by_vi, rtol=1e-12)
-
-
-def test_training_records_the_critic_against_q_star_and_the_optimality_gap():
-    """Catches ground-truth measures that are missing, constant, or computed on the wrong episodes."""
-    hist = train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3))
-    snaps = hist["q_snapshots"]
-    assert snaps["episode"].tolist() == [1, 10, 20, 21]
-    assert np.all(np.isfinite(snaps["critic_rms_grid"])) and np.all(np.isfinite(snaps["critic_rms_visited"]))
-    assert snaps["critic_rms_grid"][-1] < snaps["critic_rms_grid"][0]  # the critic learns towards Q*
-    gap = snaps["optimality_gap"][np.isfinite(snaps["optimality_gap"])]
-    assert len(gap) and np.all(gap >= 0)  # never fewer steps than the minimum
-    tiny = train(Config(strategy="max", **TINY), env_factory=TinyGoalEnv)  # no Q* for another env: NaN
-    assert np.all(np.isnan(tiny["q_snapshots"]["critic_rms_grid"]))
-
-
-# ----------------------------------------------------------------------------
 # maxher.py: the DDPG losses, Eq. (4)-(6)
 # ----------------------------------------------------------------------------
 @pytest.mark.parametrize("action_l2", [0.0, 0.7])
@@ -518,7 +422,7 @@ def hand_env():
 def relabel(strategy, ep, rng=0, k=4, seen=None, agent=None, bounds=(-np.inf, np.inf), gamma=0.98, alpha=1.0):
     ctx = RelabelContext(rng=np.random.default_rng(rng), k=k, agent=agent, env=hand_env(), gamma=gamma,
                          bounds=bounds, seen=seen, alpha=alpha)
-    t, goals = STRATEGIES[strategy](ep, ctx)
+    t, goals = STRATEGIES[strategy].relabel(ep, ctx)
     return t, goals, relabelled_transitions(ep, t, goals, hand_env())
 
 
@@ -746,10 +650,23 @@ def test_train_runs_every_strategy_on_a_duck_typed_env(strategy):
     eval_rng = maxher.RunGenerators.from_seed(0).eval
     for _ in range(6):
         seeds = eval_rng.integers(2 ** 63, size=2)
-    again = maxher.evaluate(hist["agent"].actor, [TinyGoalEnv(), TinyGoalEnv()], seeds)
+    again = record.evaluate(hist["agent"].actor, [TinyGoalEnv(), TinyGoalEnv()], seeds)
     assert hist["eval_success"][-1] == again["success"].mean()
     assert hist["eval_return"][-1] == again["return"].mean()
     assert (strategy == "none") == bool(np.all(np.isnan(hist["relabel_success"])))
+
+
+def test_recording_is_a_hook_that_train_calls_once_per_episode():
+    """Catches train() that records by itself instead of through its recorder, or calls it out of step."""
+    calls = []
+
+    class Counting(record.Recorder):
+        def record(self, episode, *args):
+            calls.append(episode)
+            return super().record(episode, *args)
+
+    hist = train(Config(**TINY), env_factory=TinyGoalEnv, recorder=Counting)
+    assert calls == [1, 2, 3, 4, 5, 6] and len(hist["eval_success"]) == 6
 
 
 def test_time_limit_is_not_terminal_but_reaching_the_goal_is(monkeypatch):
@@ -830,10 +747,10 @@ def test_first_reach_and_trailing_mean_by_hand():
 
 def test_sustained_success_by_hand():
     """Catches a 'sustained' measure that counts a run that reaches 90% once and falls back."""
-    assert maxher.sustained_from([0.1, 0.95, 0.3, 0.9, 1.0]) == 4
-    assert maxher.sustained_from([0.95, 0.3]) is None
-    assert maxher.sustained_from([1.0, 1.0]) == 1
-    assert maxher.sustained_from([np.nan, 1.0]) == 2
+    assert record.sustained_from([0.1, 0.95, 0.3, 0.9, 1.0]) == 4
+    assert record.sustained_from([0.95, 0.3]) is None
+    assert record.sustained_from([1.0, 1.0]) == 1
+    assert record.sustained_from([np.nan, 1.0]) == 2
 
 
 def test_relabel_stats_by_hand():
@@ -906,58 +823,8 @@ def test_train_checks_the_env_contract_up_front():
     env = TinyGoalEnv()
     env.observation_space = {"observation": env.observation_space["observation"]}
     with pytest.raises(ValueError, match="observation_space must map 'observation', 'achieved_goal'"):
-        maxher.check_env(env)
-    assert maxher.check_env(TinyGoalEnv()) == (2, 1, 1)
-
-
-def test_memory_is_estimated_before_anything_is_allocated():
-    """Catches a run that cannot fit (Max HER's T x T batch, the buffer) starting anyway and dying of MemoryError."""
-    parts = maxher.memory_estimate(Config(dim=2, strategy="future", buffer_size=10 ** 12), (2, 2, 2), 100)
-    assert parts["replay buffer"] > 10 ** 13
-    with pytest.raises(ValueError, match=r"needs about \d+(\.\d+)? TB of memory \(replay buffer \d+(\.\d+)? TB"):
-        maxher.check_memory(parts)
-    maze = maxher.memory_estimate(Config(env="PointMaze_UMaze-v3", strategy="max"), (4, 2, 2), 300)
-    long = maxher.memory_estimate(Config(dim=2, strategy="max", max_steps=10 ** 5), (2, 2, 2), 10 ** 5)
-    assert maze["Max HER's T x T batch"] < 2 ** 28 > long["Max HER's T x T batch"]  # scored in batches of MAX_HER_ROWS
-    small = maxher.memory_estimate(Config(dim=1, strategy="future"), (1, 1, 1), 100)
-    assert "Max HER's T x T batch" not in small and 10 ** 6 < sum(small.values()) < 10 ** 9
-    maxher.check_memory(small)  # a default run fits
-
-
-def test_workers_never_outnumber_runs_or_cores(monkeypatch):
-    """Catches --jobs 100000 --seeds 2 forking thousands of processes."""
-    assert maxher.workers_for(100_000, 2) == min(2, os.cpu_count())
-    assert maxher.workers_for(6, 100) == min(6, os.cpu_count()) and maxher.workers_for(3, 1) == 1
-    seen = []
-
-    class Pool(maxher.ProcessPoolExecutor):
-        def __init__(self, max_workers, **kwargs):
-            seen.append(max_workers)
-            super().__init__(max_workers=max_workers, **kwargs)
-
-    monkeypatch.setattr(maxher, "ProcessPoolExecutor", Pool)
-    run_many([Config(episodes=1, n_eval=0, seed=s) for s in range(2)], jobs=6)
-    assert seen == [2]
-
-
-def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
-    """Catches a run diverged in episode 1 crashing plot_curves, and one short seed cutting every curve short."""
-    def fake(n, diverged=None):
-        h = {panel[0]: np.linspace(0, 1, n) for panel in maxher.PANELS}
-        h.update(episode=np.arange(1, n + 1), eval_success=np.full(n, 1.0), train_success=np.full(n, 1.0),
-                 config={"strategy": "future"}, diverged=diverged, interrupted=False,
-                 episodes_to_90_eval=1 if n else None, episodes_to_90_train=None,
-                 episodes_to_sustained_90_eval=1 if n else None)
-        return h
-
-    groups = {"future": [fake(20), fake(5, "non-finite loss"), fake(0, "non-finite loss")]}
-    fig = maxher.plot_curves(groups, dim=2)
-    titles = [ax.get_title() for ax in fig.axes]
-    assert "Fig. 1" not in titles[0] and "not in the paper" in titles[0] and "Fig. 3" in titles[2]
-    (line,) = [ln for ln in fig.axes[0].lines if ln.get_label().startswith("future")]
-    assert len(line.get_xdata()) == 20  # the longest run, not the shortest
-    assert "2 diverged" in line.get_label()
-    assert "3 (2 diverged)" in maxher.summary_table(groups)
+        checks.check_env(env)
+    assert checks.check_env(TinyGoalEnv()) == (2, 1, 1)
 
 
 # -- Gymnasium's goal-env API, without Gymnasium -------------------------------
@@ -1066,8 +933,7 @@ def test_a_real_gymnasium_goal_env_trains_when_gymnasium_is_installed():
 
 
 # ----------------------------------------------------------------------------
-# maxher.py: the command line
-# -- PointMaze through gymgoal.py, without MuJoCo: a stand-in with Gymnasium-Robotics' quirks --------
+# tooling/gymgoal.py, without MuJoCo: a stand-in with Gymnasium-Robotics' quirks --------
 class StandInPointMaze(GymLikeMaze):
     """What gymgoal.GoalEnvAdapter must cope with in Gymnasium-Robotics' PointMaze (maze_v4.py): a
     compute_terminated that returns *one* bool for a whole batch (False for a continuing task, else
@@ -1116,7 +982,7 @@ def test_adapter_vectorises_compute_terminated_and_reads_success():
     continuing = adapted_stand_in()
     assert continuing.compute_terminated(ag, g, {}).tolist() == [False] * 3 and continuing.continuing
     assert not episodic.continuing and continuing.max_steps == 12
-    assert maxher.check_env(continuing) == (4, 2, 2)
+    assert checks.check_env(continuing) == (4, 2, 2)
     obs, info = continuing.reset(seed=0)
     continuing.env.goal = obs["achieved_goal"].astype(np.float64)  # put the goal under the robot
     assert continuing.step(np.zeros(2))[4]["is_success"] is True
@@ -1165,15 +1031,6 @@ def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
         gymgoal.make("PointMaze_Nope-v3")
 
 
-def test_missing_extras_are_one_line_saying_what_to_install():
-    """Catches `--env PointMaze_UMaze-v3` without Gymnasium-Robotics ending in an ImportError traceback."""
-    code = ("import sys; sys.modules['gymnasium_robotics'] = None; sys.argv[0] = 'maxher.py'; import maxher; "
-            "sys.exit(maxher.main(['--env', 'PointMaze_UMaze-v3', '--episodes', '1']))")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=HERE)
-    assert_one_line_error(proc, "env PointMaze_UMaze-v3 needs the optional extras: pip install -r requirements-extra.txt")
-    assert (HERE / "requirements-extra.txt").read_text().count("==") == 3  # gymnasium, -robotics, mujoco pinned
-
-
 @pytest.mark.parametrize("continuing", [True, False])
 def test_maze_stand_in_trains_with_the_right_terminal_flags(continuing):
     """Catches a continuing task storing terminal transitions (its Bellman targets would stop bootstrapping
@@ -1192,13 +1049,13 @@ def test_maze_stand_in_trains_with_the_right_terminal_flags(continuing):
 def test_eval_every_k_evaluates_the_first_every_kth_and_last_episode(monkeypatch):
     """Catches evaluations on the wrong episodes, or a curve with holes between them."""
     calls = []
-    real = maxher.evaluate
+    real = record.evaluate
 
     def counting(actor, envs, seeds, record=False):
         calls.append(len(calls))
         return real(actor, envs, seeds, record)
 
-    monkeypatch.setattr(maxher, "evaluate", counting)
+    monkeypatch.setattr(record, "evaluate", counting)
     hist = train(Config(strategy="future", hidden=8, episodes=8, batch_size=8, n_eval=2, eval_every=3),
                  env_factory=GymLikeMaze)
     assert len(calls) == 4  # episodes 1, 4, 7 and 8
@@ -1232,419 +1089,6 @@ def test_maze_defaults_are_documented_and_used():
             assert f"| `--{name.replace('_', '-')}` | {value:g} |" in readme, name
     assert Config(dim=2).resolved().hidden == 20 and Config(dim=2).resolved().depth == 1
     assert Agent(4, 2, 2, maze, np.random.default_rng(0)).actor.sizes == [6, 64, 64, 2]
-
-
-def test_maze_goal_recorder_only_reads_and_the_study_tables_recompute(tmp_path):
-    """Catches the goal figure's recorder changing the run it records (it must be the study's own run of that
-    seed, bit for bit), recording the wrong goal, or maze.py --from failing on its own saved numbers."""
-    import maze
-
-    make = adapted_stand_in
-    cfg = Config(strategy="max", hidden=8, episodes=5, batch_size=8, n_eval=1, eval_every=2)
-    records, recorded = maze.record_max_her_goals(cfg, env_factory=make)
-    plain = train(cfg, env_factory=make)
-    assert np.array_equal(recorded["critic_loss"], plain["critic_loss"], equal_nan=True)
-    assert len(records) == 5 and all(np.any(np.all(r["ag"][1:] == r["chosen"], axis=1)) for r in records)
-    assert all(np.array_equal(r["chosen"], r["ag"][1 + np.argmax(r["delta"])]) for r in records)
-    records[1] = {k: (v[:-3] if k in ("ag", "delta") else v) for k, v in records[1].items()}  # a shorter episode
-    maze.save_goals(records, tmp_path / "goals.npz")
-    back = maze.load_goals(tmp_path / "goals.npz")
-    assert all(np.array_equal(a[k], b[k]) for a, b in zip(records, back) for k in ("ag", "delta", "goal", "chosen"))
-    runs = [dict(maze.numbers(train(dataclasses.replace(cfg, strategy=s, seed=k), env_factory=make)))
-            for s in ("future", "max") for k in range(2)]
-    saved = tmp_path / "m.json"
-    saved.write_text(json.dumps({"env": "stand-in", "seeds": 2, "runs": runs, "table": {}}))
-    maze.main(["--from", str(saved), "--figures", str(tmp_path / "fig")])
-    text = (tmp_path / "m.md").read_text()
-    assert "| max |" in text and "wall time per run" in text and (tmp_path / "fig_curves.png").exists()
-
-
-
-def test_maze_add_trains_only_the_missing_strategy_on_the_saved_seeds_and_merges_it(tmp_path, monkeypatch):
-    """Catches --add retraining what is saved, using other seeds or episodes, or leaving max-soft's control
-    comparison out of the merged table."""
-    import maze
-
-    def fake_run(strategy, seed, auc):
-        curve = [auc] * 5
-        return {"strategy": strategy, "seed": seed, "episodes": 5, "episodes_to_90": 6, "reached_90": False,
-                "final_success": auc, "auc": auc, "diverged": None, "wall_time": 1.0, "eval_success": curve}
-
-    asked = []
-
-    def fake_train_groups(groups, jobs, numbers):
-        (configs,) = groups.values()
-        asked.extend(configs)
-        return {k: [fake_run(c.strategy, c.seed, 0.5) for c in configs] for k in groups}
-
-    monkeypatch.setattr(maze, "train_groups", fake_train_groups)
-    monkeypatch.setattr(maze.maxher, "make_env", lambda cfg: None)
-    runs = [fake_run(s, maze.FIRST_SEED + k, 0.2 + 0.1 * k) for s in ("future", "max-soft") for k in range(2)]
-    saved = tmp_path / "m.json"
-    saved.write_text(json.dumps({"env": "stand-in", "seeds": 2, "runs": runs, "table": {}}))
-    maze.main(["--from", str(saved), "--add", "episode", "max-soft", "--figures", str(tmp_path / "fig")])
-    assert [(c.strategy, c.seed, c.episodes) for c in asked] == [("episode", 3000, 5), ("episode", 3001, 5)]
-    merged = json.loads(saved.read_text())["runs"]
-    assert [r["strategy"] for r in merged] == ["future"] * 2 + ["episode"] * 2 + ["max-soft"] * 2
-    assert "max-soft against `episode`" in (tmp_path / "m.md").read_text()
-
-
-def robotics_or_skip():
-    pytest.importorskip("mujoco", reason="the optional extras are not installed: pip install -r requirements-extra.txt")
-    pytest.importorskip("gymnasium_robotics", reason="the optional extras are not installed: "
-                        "pip install -r requirements-extra.txt")
-
-
-def test_smoke_real_point_maze_trains_from_the_command_line(tmp_path):
-    """Runs a few episodes of `python maxher.py --env PointMaze_UMaze-v3` on the real MuJoCo maze
-    (skipped, with its reason, without the extras): catches the adapter missing what the real env does."""
-    robotics_or_skip()
-    proc = run_cli("--env", "PointMaze_UMaze-v3", "--strategy", "max", "--episodes", "2", "--n-eval", "1",
-                   "--out", tmp_path, "--quiet", timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    (run,) = tmp_path.iterdir()
-    hist = maxher.load_history(run / "max" / "seed0")
-    assert hist["train_length"].tolist() == [300, 300] and hist["config"]["depth"] == 2
-    assert hist["config"]["env"] == "PointMaze_UMaze-v3" and (run / "curves.png").exists()
-    assert_one_line_error(run_cli("--env", "PointMaze_Nope-v3", "--out", tmp_path), "PointMaze_Nope")
-
-
-# ----------------------------------------------------------------------------
-def run_cli(*args, timeout=120, **kwargs):
-    return subprocess.run([sys.executable, str(HERE / "maxher.py"), *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout, **kwargs)
-
-
-def assert_one_line_error(proc, fragment):
-    """Exit status 2, no traceback, and one line that says what is wrong."""
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("maxher.py: error: "), proc.stderr
-    assert fragment in lines[0], lines[0]
-
-
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory):
-    """A run folder of one tiny 1D run, made once for the tests that read one."""
-    out = tmp_path_factory.mktemp("trained")
-    assert maxher.main(["--episodes", "2", "--out", str(out), "--quiet", "--no-plot"]) == 0
-    (run,) = out.iterdir()
-    return run / "max" / "seed0"
-
-
-BAD_FLAGS = [  # (flags, what the one line must say)
-    (["--strategy", "maxx"], "invalid choice: 'maxx'"), (["--dim", "3"], "invalid choice: 3"),
-    (["--episodes", "0"], "expected a positive integer"), (["--seeds", "0"], "expected a positive integer"),
-    (["--episodes", "ten"], "expected a positive integer, got 'ten'"), (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
-    (["--bogus"], "unrecognized arguments: --bogus"), (["--seed", "-1"], "seed must be non-negative"),
-    (["--seed", "1.5"], "invalid int value: '1.5'"), (["--gamma", "nan"], "gamma must be a finite number"),
-    (["--dt", "inf"], "dt must be a finite number"), (["--dt", "50"], "dt must be a finite number in (0, 10]"),
-    (["--tolerance", "inf"], "tolerance must be a finite number"),
-    (["--tolerance", "5"], "most episodes would start solved"),
-    (["--dim", "2", "--tolerance", "3"], "tolerance must lie in [1e-06, 1.5)"),
-    (["--tolerance", "1e-9"], "tolerance must lie in [1e-06, 5)"),
-    (["--lr-critic", "-1"], "learning rates must be positive"),
-    (["--eval-episodes", "3"], "--eval-episodes does nothing without --eval"),
-    (["--strategy", "max", "--k", "3"], "--k does nothing with --strategy max"),
-    (["--strategy", "future", "--alpha", "2"], "--alpha does nothing with --strategy future"),
-    (["--buffer-size", str(10 ** 12)], "needs about"), (["--hidden", str(10 ** 9)], "needs about"),
-    (["--n-eval", str(10 ** 9)], "needs about"), (["--seeds", str(10 ** 9)], "needs about"),
-    (["--strategy", "future", "--k", str(10 ** 6)], "needs about"),
-    (["--max-steps", str(10 ** 9)], "needs about"),
-    (["--env", "PointMaze_UMaze-v3", "--dim", "2"], "--dim does nothing with --env PointMaze_UMaze-v3"),
-    (["--env", "PointMaze_UMaze-v3", "--tolerance", "0.1"], "--tolerance does nothing with --env"),
-    (["--continuing"], "--continuing does nothing with the paper's tasks"),
-    (["--env", ""], "env must be 'point' or a Gymnasium env id"),
-    (["--depth", "0"], "expected a positive integer"), (["--eval-every", "0"], "expected a positive integer"),
-    (["--eval", "/nonexistent/run"], "holds no trained run"), (["--resume", "/nonexistent/run"], "no plan.json"),
-    (["--eval", "RUN", "--strategy", "max"], "--strategy does nothing with --eval"),
-    (["--eval", "RUN", "--resume", "RUN"], "two different modes"),
-    (["--resume", "RUN", "--episodes", "5"], "--episodes does nothing with --resume"),
-]
-
-
-@pytest.mark.parametrize("flags, fragment", BAD_FLAGS, ids=[" ".join(f)[:40] for f, _ in BAD_FLAGS])
-def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(flags, fragment, tmp_path, trained_run):
-    """Catches a CLI mistake that prints a traceback, exits with another status, hangs, or starts a run folder."""
-    flags = [str(trained_run) if f == "RUN" else f for f in flags]
-    out = [] if "--eval" in flags or "--resume" in flags else ["--out", tmp_path]
-    start = time.perf_counter()
-    assert_one_line_error(run_cli(*flags, *out, timeout=60), fragment)
-    assert time.perf_counter() - start < 30  # refused up front, not after allocating or training
-    assert not any(tmp_path.iterdir())  # nothing was started
-
-
-@pytest.mark.parametrize("where, fragment", [("file", "cannot make a run folder there (File exists)"),
-                                              ("/dev/null", "cannot make a run folder there"),
-                                              ("/dev/null/sub", "Not a directory"),
-                                              ("/proc/maxher-runs", "cannot make a run folder there")])
-def test_cli_unusable_out_folder_is_one_line(where, fragment, tmp_path):
-    """Catches a traceback when --out names a file, /dev/null or a place nobody can write."""
-    if where == "file":
-        where = tmp_path / "a-file"
-        where.write_text("not a folder")
-    assert_one_line_error(run_cli("--episodes", "1", "--out", where), fragment)
-
-
-def test_cli_corrupt_or_mismatched_parameter_file_is_one_line(trained_run, tmp_path):
-    """Catches BadZipFile/EOFError tracebacks from a truncated actor.npz, and a mismatched one accepted."""
-    import shutil
-
-    run = tmp_path / "run"
-    shutil.copytree(trained_run, run)
-    whole = (run / "actor.npz").read_bytes()
-    (run / "actor.npz").write_bytes(whole[:len(whole) // 2])
-    assert_one_line_error(run_cli("--eval", run), "actor.npz is not a readable .npz parameter file")
-    MLP([3, 7, 1]).save(run / "actor.npz")
-    assert_one_line_error(run_cli("--eval", run), "needs {'W1': (2, 4)")
-
-
-def test_cli_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
-    """Catches a full disk turning into chained tracebacks instead of one line naming the file."""
-    import errno
-    import tooling
-
-    def full(path, write):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
-
-    monkeypatch.setattr(tooling, "atomic_write", full)
-    monkeypatch.setattr(maxher, "atomic_write", full)
-    monkeypatch.setattr(maxher, "atomic_write_text", lambda path, text: full(path, None))
-    monkeypatch.setattr(nets, "atomic_write", full)
-    with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--episodes", "1", "--out", str(tmp_path), "--quiet"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("maxher.py: error: cannot write ")
-    assert err[0].endswith("plan.json: No space left on device (see --help)")
-
-
-def test_cli_help_lists_the_registry():
-    """Catches --strategy choices that are not exactly the registry's (plus 'all')."""
-    proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), "--help"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0
-    assert "--strategy {" + ",".join([*STRATEGIES, "all"]) + "}" in proc.stdout.replace("\n", "")
-    assert "--eval RUN_DIR" in proc.stdout
-
-
-def test_cli_run_folder_and_eval(tmp_path, capsys):
-    """Catches a run folder missing a file, half-written files, and --eval failing on a real run."""
-    assert maxher.main(["--dim", "2", "--strategy", "future", "--episodes", "3", "--out", str(tmp_path),
-                        "--quiet"]) == 0
-    (run,) = tmp_path.iterdir()
-    leaf = run / "future" / "seed0"
-    for name in ("config.json", "metrics.csv", "history.npz", "actor.npz", "critic.npz", "summary.json"):
-        assert (leaf / name).is_file(), name
-    assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"
-    lines = (leaf / "metrics.csv").read_text().splitlines()
-    assert lines[0].startswith("episode,train_return") and len(lines) == 4
-    assert json.loads((leaf / "config.json").read_text())["hidden"] == 20
-    hist = maxher.load_history(leaf)
-    assert hist["eval_success"].shape == (3,) and hist["q_snapshots"]["q"].shape == (2, 41, 41)
-    assert not [p for p in tmp_path.rglob(".tmp-*")]  # no half-written files
-    capsys.readouterr()
-    assert maxher.main(["--eval", str(run), "--eval-episodes", "4"]) == 0
-    assert "success rate" in capsys.readouterr().out
-    assert (leaf / "eval_trajectories.png").is_file()
-    # a critic of the wrong shape is a clear error, exit status 2
-    MLP([3, 7, 1]).save(leaf / "critic.npz")
-    with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--eval", str(leaf)])
-    assert "needs" in capsys.readouterr().err
-
-
-def test_cli_several_strategies_and_seeds(tmp_path, capsys):
-    """Catches --strategy all / --seeds losing runs or writing them to the wrong folders."""
-    assert maxher.main(["--strategy", "all", "--seeds", "2", "--episodes", "2", "--jobs", "2",
-                        "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
-    (run,) = tmp_path.iterdir()
-    assert sorted(p.name for p in run.iterdir() if p.is_dir()) == sorted(STRATEGIES)
-    assert (run / "max" / "seed1" / "actor.npz").is_file()
-    summary = json.loads((run / "summary.json").read_text())
-    assert len(summary) == 2 * len(STRATEGIES)
-    out = capsys.readouterr().out
-    assert all(s in out for s in STRATEGIES)
-
-
-def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
-    """Catches a diverged run that exits 0, hides where it diverged, or writes nothing."""
-    code = maxher.main(["--episodes", "3", "--lr-critic", "1e200", "--no-clip-target",
-                        "--out", str(tmp_path), "--quiet"])
-    assert code == 1
-    err = capsys.readouterr().err
-    assert "max seed 0 stopped: non-finite loss at episode 1, step" in err  # diverges in its first episode
-    (run,) = tmp_path.iterdir()
-    assert json.loads((run / "max" / "seed0" / "summary.json").read_text())["diverged"]
-    assert "1 (1 diverged)" in (run / "summary.txt").read_text()
-    assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"  # a run with no finished episode still plots
-
-
-# -- Ctrl-C, SIGTERM and --resume ---------------------------------------------------
-def session_processes(sid):
-    """Pids of the live processes in session ``sid`` (a CLI started with start_new_session=True and its workers)."""
-    pids = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[3]) == sid and fields[0] != "Z":  # field 6 of stat: the session id
-                pids.append(int(entry))
-    return pids
-
-
-def interrupted_cli(tmp_path, flags, sig, to_group, after_saved):
-    """Start the CLI in its own session, wait until ``after_saved`` runs are saved, send ``sig`` (to the
-    whole process group, as a terminal's Ctrl-C does, or to the main process only); return what it did."""
-    proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.time() + 120
-    while len(list(tmp_path.glob("*/*/seed*/summary.json"))) < after_saved or not list(tmp_path.glob("*/plan.json")):
-        assert proc.poll() is None and time.time() < deadline, "the run ended before it could be interrupted"
-        time.sleep(0.05)
-    time.sleep(1.0)  # well inside a run
-    sent = time.time()
-    (os.killpg if to_group else os.kill)(proc.pid, sig)
-    out, err = proc.communicate(timeout=60)
-    took = time.time() - sent
-    time.sleep(0.2)
-    return proc.returncode, out, err, took, session_processes(proc.pid)
-
-
-def metrics(run_dir):
-    """{run: its saved arrays, wall time aside} for every run of a run folder."""
-    out = {}
-    for npz in sorted(run_dir.glob("*/seed*/history.npz")):
-        with np.load(npz) as data:
-            out[str(npz.parent.relative_to(run_dir))] = {k: data[k] for k in data.files if k != "wall_time"}
-    return out
-
-
-def test_ctrl_c_on_a_single_run_keeps_every_finished_episode(tmp_path):
-    """Catches Ctrl-C losing every finished episode, leaving an empty folder, a traceback or a half-written file."""
-    code, out, err, took, left = interrupted_cli(tmp_path, ["--dim", "2", "--episodes", "300", "--quiet"],
-                                                 signal.SIGINT, to_group=True, after_saved=0)
-    assert code == 130 and took < 5 and not left
-    assert "Traceback" not in err
-    line = err.strip().splitlines()[-1]
-    assert line.startswith("maxher.py: stopped by SIGINT: 0 of 1 runs finished and 1 saved up to the last "
-                           "finished episode")
-    (run,) = tmp_path.iterdir()
-    summary = json.loads((run / "max" / "seed0" / "summary.json").read_text())
-    assert summary["interrupted"] is True and 0 < summary["episodes"] < 300
-    assert len((run / "max" / "seed0" / "metrics.csv").read_text().splitlines()) == summary["episodes"] + 1
-    assert not list(tmp_path.rglob(".tmp-*"))
-
-
-@pytest.mark.parametrize("sig, to_group", [(signal.SIGINT, True), (signal.SIGTERM, False)])
-def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_bit(tmp_path, sig, to_group):
-    """Catches a sweep that runs its queue after Ctrl-C, discards finished runs, leaves orphan workers on
-    SIGTERM, or resumes into numbers that differ from an uninterrupted sweep."""
-    flags = ["--dim", "2", "--strategy", "future", "--seeds", "4", "--episodes", "100", "--jobs", "2", "--quiet"]
-    code, out, err, took, left = interrupted_cli(tmp_path / "cut", flags, sig, to_group, after_saved=1)
-    assert code == 128 + sig and took < 5 and not left, (code, took, left)
-    (run,) = (tmp_path / "cut").iterdir()
-    assert f"maxher.py: stopped by {signal.Signals(sig).name}: " in err and f"--resume {run}" in err
-    saved = [json.loads(p.read_text()) for p in run.glob("future/seed*/summary.json")]
-    assert 1 <= sum(not s["interrupted"] for s in saved) < 4  # the finished runs, not the queue
-    assert all(0 <= s["episodes"] < 100 for s in saved if s["interrupted"])  # 0: stopped in its first episode
-    assert "interrupted" in (run / "summary.txt").read_text()
-    resumed = run_cli("--resume", run, "--quiet")
-    assert resumed.returncode == 0, resumed.stderr
-    whole = run_cli(*flags, "--out", tmp_path / "whole")
-    assert whole.returncode == 0, whole.stderr
-    (reference,) = (tmp_path / "whole").iterdir()
-    a, b = metrics(run), metrics(reference)
-    assert sorted(a) == [f"future/seed{s}" for s in range(4)] and sorted(a) == sorted(b)
-    for name in a:
-        assert sorted(a[name]) == sorted(b[name])
-        for key in a[name]:
-            assert np.array_equal(a[name][key], b[name][key], equal_nan=True), (name, key)
-    assert (run / "summary.txt").read_text() == (reference / "summary.txt").read_text()
-    assert (run / "curves.png").is_file()
-
-
-def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
-    """Catches --resume retraining runs that were already complete."""
-    assert maxher.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
-    (run,) = tmp_path.iterdir()
-    before = {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")}
-    assert maxher.main(["--resume", str(run), "--quiet", "--no-plot"]) == 0
-    assert {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")} == before
-
-
-def test_collapse_report_reads_a_run_folder(trained_run):
-    """Catches the 1D collapse analysis breaking on a real run folder, or a remedy that is not a valid Config."""
-    import groundtruth
-
-    text = groundtruth.collapse_report(str(trained_run.parent.parent))
-    lines = text.splitlines()
-    assert lines[0].startswith("strategy") and lines[1].split()[:2] == ["max", "0"]
-    for change in groundtruth.REMEDIES.values():
-        Config(dim=1, **change)
-
-
-# ----------------------------------------------------------------------------
-# sweep.py: the statistics, against values worked out by hand
-# ----------------------------------------------------------------------------
-def test_mann_whitney_without_ties_by_hand():
-    """Catches a Mann-Whitney U or p-value that differs from the hand computation."""
-    # x all below y: U_x = 0, mean n1 n2 / 2 = 4.5, variance n1 n2 (n + 1) / 12 = 5.25,
-    # z = (4.5 - 0.5) / sqrt(5.25), two-sided p = erfc(z / sqrt 2) = 0.0808556
-    u, p = sweep.mann_whitney_u([1, 2, 3], [4, 5, 6])
-    assert u == 0.0
-    assert p == pytest.approx(math.erfc(4 / math.sqrt(5.25) / math.sqrt(2)), rel=1e-12)
-    assert p == pytest.approx(0.0808556, abs=1e-7)
-    assert sweep.mann_whitney_u([4, 5, 6], [1, 2, 3])[0] == 9.0
-
-
-def test_mann_whitney_with_ties_by_hand():
-    """Catches a tie correction that is missing or wrong."""
-    # pooled 1,1,1 -> rank 2; 2,2,2 -> 5; 3,3 -> 7.5; 5 -> 9.  R_x = 2+2+5+9 = 18, U_x = 18 - 10 = 8.
-    # tie term sum(t^3 - t) = 24 + 24 + 6 = 54; var = 20/12 * (10 - 54/72) = 15.41667
-    u, p = sweep.mann_whitney_u([1, 1, 2, 5], [1, 2, 2, 3, 3])
-    assert u == 8.0
-    assert p == pytest.approx(math.erfc((2 - 0.5) / math.sqrt(20 / 12 * 9.25) / math.sqrt(2)), rel=1e-12)
-    assert sweep.mann_whitney_u([3, 3], [3, 3, 3]) == (3.0, 1.0)  # all tied: no evidence
-    assert sweep.average_ranks([3, 1, 3, 2]).tolist() == [3.5, 1.0, 3.5, 2.0]
-
-
-def test_bootstrap_intervals():
-    """Catches bootstrap intervals that do not approach the normal-theory interval."""
-    rng = np.random.default_rng(0)
-    assert sweep.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
-    x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
-    lo, hi = sweep.bootstrap_ci(x, np.mean, rng)
-    half = 1.96 * x.std() / math.sqrt(len(x))  # the normal-theory interval it should approach
-    assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
-    lo, hi = sweep.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
-    assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)
-
-
-def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
-    """Catches a sweep whose tables cannot be regenerated from the saved numbers."""
-    out = tmp_path / "s"
-    sweep.main(["--seeds", "2", "--tasks", "1D", "--strategies", "future", "max", "--episodes", "3",
-                "--jobs", "1", "--out", str(out)])
-    saved = json.loads((tmp_path / "s.json").read_text())
-    assert [r["strategy"] for r in saved["runs"]["1D"]] == ["future", "future", "max", "max"]
-    assert set(saved["table"]["1D"]) == {"future", "max"} and "p_vs_future" in saved["table"]["1D"]["max"]
-    text = (tmp_path / "s.md").read_text()
-    assert "| max |" in text and "Mann-Whitney" in text
-    sweep.main(["--from", str(tmp_path / "s.json")])
-    assert (tmp_path / "s.md").read_text() == text  # the same tables from the saved numbers
-
-
-def test_spearman_by_hand():
-    """Catches a rank correlation that differs from the hand computation."""
-    assert sweep.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert sweep.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
-    # ranks (1, 2, 3) against (1, 3, 2): 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 24 = 0.5
-    assert sweep.spearman([1, 2, 3], [5, 9, 7]) == pytest.approx(0.5)
-    assert np.isnan(sweep.spearman([1, 1, 1], [1, 2, 3]))
 
 
 # ----------------------------------------------------------------------------
@@ -1684,43 +1128,63 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
     assert path.stat().st_size < 5 * 2 ** 20
 
 
-def test_single_run_ordering_probability_by_hand():
-    """Catches a wrong count of the one-seed-per-method comparisons that show the paper's ordering."""
-    import ablation
-
-    # final < future < max holds for (1, 2, 3), (1, 2, 4), (1, 3, 4), (2, 3, 4) out of 2 * 2 * 2 = 8 combinations
-    e90 = {"final": [1, 2], "future": [2, 3], "max": [3, 4]}
-    assert ablation.single_run_ordering(e90) == pytest.approx(4 / 8)
-    assert ablation.single_run_ordering({"final": [5], "future": [5], "max": [6]}) == 0.0  # a tie is no ordering
-    assert set(ablation.SETTINGS["paper (all of them)"]) == set(maxher.PAPER)
-    for change in ablation.SETTINGS.values():
-        Config(dim=2, **change)
-
-
-def test_paper_preset_runs_the_printed_algorithm(tmp_path):
-    """Catches --preset paper that does not apply the printed choices, or overrides a flag given explicitly."""
-    assert maxher.main(["--preset", "paper", "--eps-schedule", "step", "--episodes", "2", "--out", str(tmp_path),
-                        "--quiet", "--no-plot"]) == 0
-    (run,) = tmp_path.iterdir()
-    cfg = json.loads((run / "max" / "seed0" / "config.json").read_text())
-    assert cfg["eps_schedule"] == "step"  # given explicitly: it wins
-    assert all(cfg[k] == v for k, v in maxher.PAPER.items() if k != "eps_schedule")
-    agent = Agent(1, 1, 1, Config(hidden=3).resolved(), np.random.default_rng(0))
-    batch = Batch(np.zeros((4, 1)), np.zeros((4, 1)), np.full(4, 100.0), np.zeros((4, 1)), np.zeros((4, 1)), np.ones(4))
-    with_done = bellman_target(agent, batch.r, batch.o2, batch.g, batch.done, 0.5, (-np.inf, np.inf))
-    assert np.array_equal(with_done, batch.r)  # terminal: no bootstrap
-    printed = dataclasses.replace(Config(hidden=3), terminal_in_target=False, printed_target_update=True).resolved()
-    before = agent.critic.params.flat.copy()
-    maxher.optimise(agent, batch, printed, (-np.inf, np.inf))
-    assert np.array_equal(agent.critic_targ.params.flat, agent.critic.params.flat)  # erratum 1 as printed
-    assert not np.array_equal(agent.critic.params.flat, before)
-
-
 def test_ci_runs_the_readme_test_command():
     """Catches CI running a different test command from the README's."""
     readme = (HERE / "README.md").read_text()
     ci = (HERE / ".ci" / "run").read_text()
     command = "python -m pytest -q"
-    assert f"pip install -r requirements.txt && {command}" in readme.split("## ")[0]  # the first screen
+    assert f"pip install -r requirements.txt && {command}" in readme.split("## The paper in the code")[0]  # first
     assert ci.strip().splitlines()[-1] == command
     assert "pip install" in ci and "-r requirements.txt" in ci
+
+
+def test_readme_points_at_the_lines_that_implement_the_paper():
+    """Catches the README's map from Algorithm 1 and Eq. (1)-(10) to the code going stale: every row names the
+    text that must stand at its file:line, and every line of Algorithm 1's box and every equation has a row."""
+    readme = (HERE / "README.md").read_text()
+    section = readme.split("## The paper in the code")[1].split("\n## ")[0]
+    rows = re.findall(r"^\| (.+?) \| `(.+?)` \| \[([\w/.]+):(\d+)\]\(([\w/.]+)#L(\d+)\) \|$", section, re.M)
+    assert len(rows) >= 30, "the table lost its rows, or their form"
+    for label, anchor, path, line, link, link_line in rows:
+        assert (path, line) == (link, link_line), f"{label}: the text says {path}:{line}, the link {link}#L{link_line}"
+        lines = (HERE / path).read_text().splitlines()
+        now = [i + 1 for i, text in enumerate(lines) if anchor in text]
+        assert anchor in lines[int(line) - 1], f"{label}: `{anchor}` is no longer at {path}:{line} (now at {now})"
+    labels = " ".join(r[0] for r in rows)
+    for eq in ["(1)", "(2)", "(3)", "(4)", "(5)", "(6)", "(7)", "(8)", "(9)–(10)"]:
+        assert f"Eq. {eq}:" in labels, f"no row for Eq. {eq}"
+    for step in ("initialise replay buffer R", "for episode = 1, M", "for t = 1, T", "sample a random minibatch",
+                 "set y_t", "update the critic", "gradient ascent", "update the target networks", "for ĝ ∈ E",
+                 "δ_E", "g_new ← ĝ", "compute r̂_t", "store the new transitions", "decay exploration factor"):
+        assert step in labels, f"no row for Algorithm 1's {step!r}"
+
+
+def test_readme_fits_three_readers_and_links_the_rest():
+    """Catches the README growing back into the manual: 250 lines at most, and a link to each folder's README."""
+    readme = (HERE / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    for target in ("studies/README.md", "course/README.md", "docs/reference.md"):
+        assert f"]({target})" in readme and (HERE / target).is_file(), target
+    assert readme.index("## Start here") < readme.index("## The paper in the code") < readme.index("## Results") \
+        < readme.index("## Errata") < readme.index("## Choices the paper leaves open")
+
+
+def test_the_top_level_holds_the_six_files_of_the_design():
+    """Catches a module or script added at the top level instead of in the folder that says what it is."""
+    files = {p.name for p in HERE.iterdir() if p.is_file() and not p.name.startswith(".")}
+    tracked = set(subprocess.run(["git", "ls-files"], cwd=HERE, capture_output=True, text=True).stdout.split())
+    files &= tracked or files  # what the repository holds (not a stray file of a local run)
+    design = {"README.md", "maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py"}
+    assert files == design | {"requirements.txt", "requirements-extra.txt", "pytest.ini"}, files
+
+
+def test_default_runs_are_bit_for_bit_the_saved_ones():
+    """Catches a change that moves the numbers of a default run, by one bit anywhere: four default runs (1D and 2D,
+    max and future) against the digests saved before the layout redesign (python -m studies.reference_runs)."""
+    from studies import reference_runs
+
+    saved = json.loads(Path(reference_runs.PATH).read_text())
+    if saved["platform"] != reference_runs.platform_id():
+        pytest.skip(f"the digests were made with another NumPy, BLAS or processor: {saved['platform']}; "
+                    "python -m studies.reference_runs --write records this machine's")
+    assert reference_runs.differences(saved["runs"], reference_runs.current()) == []

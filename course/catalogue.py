@@ -80,7 +80,7 @@ def relabel_window(ep, ctx):
     return np.array(t), ep.ag[np.array(j)]
 """],
     "ex9_solution": ["""
-STRATEGIES["window"] = relabel_window
+STRATEGIES["window"] = Strategy(relabel_window, goals=lambda k: k, uses_k=True)
 seeds = range(100, 104)
 auc = {}
 for strategy in ("future", "window"):

@@ -1,7 +1,7 @@
 """The classroom: graded exercises in nbgrader's format, a student version, and a grader.
 
-    python classroom.py release                  # the student version of the exercises
-    python classroom.py grade SUBMITTED          # every submission in SUBMITTED -> grades.csv
+    python course/classroom.py release           # the student version of the exercises
+    python course/classroom.py grade SUBMITTED   # every submission in SUBMITTED -> grades.csv
 
 The exercises (course/source/exercises/exercises.ipynb, the teacher's version)
 follow nbgrader's conventions, so a teacher who has nbgrader runs its usual
@@ -37,10 +37,16 @@ import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-SOURCE = os.path.join(HERE, "course", "source", "exercises", "exercises.ipynb")
-RELEASE = os.path.join(HERE, "course", "release", "exercises", "exercises.ipynb")
-PROJECT_FILES = ("maxher.py", "envs.py", "gymgoal.py", "nets.py", "optimal.py", "tooling.py", "sweep.py", "classroom.py")
+HERE = os.path.dirname(os.path.abspath(__file__))  # course/
+ROOT = os.path.dirname(HERE)  # the repository
+SOURCE = os.path.join(HERE, "source", "exercises", "exercises.ipynb")
+RELEASE = os.path.join(HERE, "release", "exercises", "exercises.ipynb")
+# What a submission's sandbox holds, as (path in the repository, path in the sandbox): the project's
+# code the exercises import, laid out as in the repository, and this file beside the notebook.
+PROJECT_FILES = (*((f, f) for f in ("maxher.py", "envs.py", "nets.py", "studies/__init__.py", "studies/optimal.py",
+                                     "studies/sweep.py")),
+                 *((f"tooling/{m}.py",) * 2 for m in ("__init__", "checks", "cli", "gymgoal", "plots", "record", "runs")),
+                 ("course/classroom.py", "classroom.py"))
 CODE_STUB = "# YOUR CODE HERE\nraise NotImplementedError()"
 TEXT_STUB = "YOUR ANSWER HERE"
 
@@ -246,6 +252,13 @@ def outcome(cell):
     return False, f"not yet: {err.get('ename')}: {err.get('evalue', '')}"
 
 
+def copy_project(box):
+    """The project's files a submission needs (PROJECT_FILES), copied into the folder ``box``."""
+    for source, dest in PROJECT_FILES:
+        os.makedirs(os.path.dirname(os.path.join(box, dest)), exist_ok=True)
+        shutil.copy(os.path.join(ROOT, source), os.path.join(box, dest))
+
+
 def grade_one(student, path, teacher, timeout, limit):
     """Rows (student, exercise, points, total, message) for one submission, graded in a sandbox."""
     import nbformat
@@ -256,8 +269,7 @@ def grade_one(student, path, teacher, timeout, limit):
     except Exception as err:  # not a notebook, or not one of ours
         return [(student, g, 0, pts, f"not gradable: {err}") for g, pts, _ in cells]
     with tempfile.TemporaryDirectory(prefix="grade-") as box:
-        for name in PROJECT_FILES:
-            shutil.copy(os.path.join(HERE, name), box)
+        copy_project(box)
         nbformat.write(nb, os.path.join(box, "submission.ipynb"))
         env = {**os.environ, "HOME": box, "MPLBACKEND": "Agg", "PYTHONPATH": box}
         proc = subprocess.Popen([sys.executable, os.path.join(box, "classroom.py"), "_execute", "submission.ipynb",

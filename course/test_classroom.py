@@ -10,7 +10,6 @@ Run:  python -m pytest -q
 import copy
 import csv
 import os
-import shutil
 import sys
 from pathlib import Path
 
@@ -18,12 +17,12 @@ import nbclient
 import nbformat
 import pytest
 
-import classroom
 import maxher
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE / "course"))
-import catalogue  # noqa: E402  (the teacher's answers, in course/)
+ROOT = Path(__file__).resolve().parent.parent  # the repository
+sys.path.insert(0, str(ROOT / "course"))  # as the exercises import it: `from classroom import checking`
+import catalogue  # noqa: E402  (the teacher's answers)
+import classroom  # noqa: E402
 
 TEACHER = nbformat.read(classroom.SOURCE, as_version=4)
 
@@ -162,8 +161,7 @@ def test_student_version_executes_and_every_check_says_not_yet(tmp_path):
     """Catches a student version whose checks crash (an error that is not "not yet") before any answer is written."""
     out = classroom.release(classroom.SOURCE, tmp_path / "exercises.ipynb")
     nb = nbformat.read(out, as_version=4)
-    for name in classroom.PROJECT_FILES:
-        shutil.copy(HERE / name, tmp_path)
+    classroom.copy_project(tmp_path)
     nbclient.NotebookClient(nb, timeout=120, kernel_name="python3", allow_errors=True,
                             resources={"metadata": {"path": str(tmp_path)}}).execute()
     for c in nb.cells:
@@ -231,7 +229,7 @@ def test_grader_writes_the_expected_csv_for_a_class(tmp_path):
     assert by[("alice", "ex6_tests")]["points"] == "0"
     assert all(by[("alice", g)]["points"] == str(p) for g, p, k in graded
                if k == "auto" and g not in ("ex2_tests", "ex5_tests", "ex6_tests")), "the others still count"
-    assert (HERE / "maxher.py").is_file()  # the submission deleted only its own sandbox's copy
+    assert (ROOT / "maxher.py").is_file()  # the submission deleted only its own sandbox's copy
     assert not list(submitted.rglob("executed.ipynb"))
 
 
@@ -252,12 +250,12 @@ def test_classroom_commands_from_the_readme(tmp_path):
     """Catches README commands for teachers that do not run as written."""
     import subprocess
 
-    readme = (HERE / "README.md").read_text()
-    assert "python classroom.py release" in readme and "python classroom.py grade submitted/" in readme
-    proc = subprocess.run([sys.executable, str(HERE / "classroom.py"), "release", "--out", str(tmp_path / "s.ipynb")],
-                          capture_output=True, text=True, timeout=120)
+    readme = (ROOT / "course" / "README.md").read_text()
+    assert "python course/classroom.py release" in readme and "python course/classroom.py grade submitted/" in readme
+    proc = subprocess.run([sys.executable, str(ROOT / "course" / "classroom.py"), "release", "--out",
+                           str(tmp_path / "s.ipynb")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and (tmp_path / "s.ipynb").is_file()
-    proc = subprocess.run([sys.executable, str(HERE / "classroom.py"), "grade", str(tmp_path / "nowhere")],
+    proc = subprocess.run([sys.executable, str(ROOT / "course" / "classroom.py"), "grade", str(tmp_path / "nowhere")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "is not a folder of submissions" in proc.stderr
     assert os.path.getsize(tmp_path / "s.ipynb") < 200_000
@@ -267,15 +265,35 @@ def test_the_grading_sandbox_gets_every_module_the_exercises_import():
     """Catches a project module missing from the copy each submission is graded with (an ImportError for all)."""
     import ast
 
-    local = {p.stem for p in HERE.glob("*.py")}
-    needed, todo = set(), ["classroom", "maxher", "sweep"]
+    def path_of(module):
+        """The project file of a module name ("tooling.runs" -> tooling/runs.py), or None for another package's."""
+        for candidate in (ROOT / (module.replace(".", "/") + ".py"), ROOT / module.replace(".", "/") / "__init__.py",
+                          ROOT / "course" / (module + ".py")):
+            if candidate.is_file():
+                return candidate.relative_to(ROOT).as_posix()
+        return None
+
+    imported = set()
+    for c in nbformat.read(classroom.SOURCE, as_version=4).cells:  # what the exercises import, then what that imports
+        if c.cell_type == "code":
+            for node in ast.walk(ast.parse("\n".join(l for l in c.source.splitlines() if not l.startswith(("%", "!"))))):
+                if isinstance(node, ast.Import):
+                    imported |= {a.name for a in node.names}
+                elif isinstance(node, ast.ImportFrom) and node.module:
+                    imported |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    needed, todo = set(), [p for p in map(path_of, imported) if p]
     while todo:
-        name = todo.pop()
-        if name in needed:
+        path = todo.pop()
+        if path in needed:
             continue
-        needed.add(name)
-        for node in ast.walk(ast.parse((HERE / f"{name}.py").read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module] if isinstance(node, ast.ImportFrom) and node.module else []
-            todo += [n.split(".")[0] for n in names if n.split(".")[0] in local]
-    assert needed <= {os.path.splitext(f)[0] for f in classroom.PROJECT_FILES}
+        needed.add(path)
+        for node in ast.walk(ast.parse((ROOT / path).read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            todo += [p for p in map(path_of, names) if p]
+    assert {"maxher.py", "course/classroom.py", "studies/sweep.py"} <= needed
+    assert needed <= {source for source, _ in classroom.PROJECT_FILES}, needed - {s for s, _ in classroom.PROJECT_FILES}

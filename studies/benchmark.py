@@ -1,7 +1,7 @@
 """Speed and memory of maxher, measured (not tested).
 
-    python benchmark.py                 # prints a table, writes benchmark.json
-    python benchmark.py --quick         # fewer repeats, for a smoke run
+    python -m studies.benchmark          # prints a table, writes studies/results/benchmark.json
+    python -m studies.benchmark --quick  # fewer repeats, for a smoke run
 
 Every timing is ``time.perf_counter`` over repeated runs after a warm-up; the
 table reports medians.  What is measured:
@@ -43,8 +43,10 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import Agent, Config, Episode, max_her_scores, q_value, run_many, train
+from maxher import Agent, Config, Episode, max_her_scores, q_value, train
 from tooling import atomic_write_text
+from tooling.record import evaluate
+from tooling.runs import run_many
 
 
 def median_time(fn, repeats, warmup=1):
@@ -283,7 +285,7 @@ def maze_costs(repeats):
     cfg = Config(env="PointMaze_UMaze-v3").resolved()
     envs = [maxher.make_env(cfg) for _ in range(cfg.n_eval)]
     actor = Agent(4, 2, 2, cfg, np.random.default_rng(0)).actor
-    evaluation = median_time(lambda: maxher.evaluate(actor, envs, np.arange(cfg.n_eval)), repeats)
+    evaluation = median_time(lambda: evaluate(actor, envs, np.arange(cfg.n_eval)), repeats)
     run = train(Config(env="PointMaze_UMaze-v3", strategy="future", episodes=10, n_eval=0, seed=100))
     episode = run["wall_time"][-1] / 10
     return {"step_ms_2x64_batch128": 1e3 * step_s(64, 2, 128), "step_ms_3x256_batch256": 1e3 * step_s(256, 3, 256),
@@ -303,7 +305,7 @@ def peak_memory_mb(fn):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer repeats and episodes (a smoke run)")
-    p.add_argument("--out", default="benchmark.json", help="where to write the results as JSON")
+    p.add_argument("--out", default="studies/results/benchmark.json", help="where to write the results as JSON")
     args = p.parse_args(argv)
     reps = 2 if args.quick else 5
     episodes = 10 if args.quick else 40

@@ -1,15 +1,15 @@
 """On a real benchmark: none / final / future / max / max-soft on Gymnasium-Robotics' PointMaze.
 
     pip install -r requirements-extra.txt
-    python maze.py --seeds 10                  # train; write results/maze.{json,md}, results/maze_goals.npz,
-                                               # docs/maze_curves.png and docs/maze_goals.png
-    python maze.py --from results/maze.json    # the tables and both figures from the saved numbers, no training
-    python maze.py --from results/maze.json --record-goals    # the same, and the goal figure's one run again
-    python maze.py --from results/maze.json --add episode     # train max-soft's alpha = 0 control too, and merge it
-    python maze.py --env PointMaze_Medium-v3 --strategies future max --episodes 200 --no-goals \
-        --out results/maze_medium                  # the larger maze: results/maze_medium.*, docs/maze_medium_curves.png
+    python -m studies.maze --seeds 10     # train; write studies/results/maze.{json,md}, maze_goals.npz,
+                                          # docs/maze_curves.png and docs/maze_goals.png
+    python -m studies.maze --from studies/results/maze.json   # the tables and both figures again, no training
+    python -m studies.maze --from studies/results/maze.json --record-goals   # and the goal figure's one run again
+    python -m studies.maze --from studies/results/maze.json --add episode    # train max-soft's alpha = 0 control too
+    python -m studies.maze --env PointMaze_Medium-v3 --strategies future max --episodes 200 --no-goals \
+        --out studies/results/maze_medium    # the larger maze: maze_medium.*, docs/maze_medium_curves.png
 
-Seeds 3000, 3001, ... (never used for tuning; the maze defaults were checked on seed 100 only).
+Seeds 3000, 3001, ... (--seed0; never used for tuning; the maze defaults were checked on seed 100 only).
 Per strategy, the statistics of sweep.py: episodes to 90% evaluation success (median, bootstrap
 95% CI; a run that never gets there counts as episodes + 1), final success and AUC (means with
 bootstrap CIs), Mann-Whitney p and the AUC difference against `future`, and max-soft against
@@ -31,8 +31,9 @@ import numpy as np
 
 import maxher
 from maxher import Config
-from sweep import analyse, load_saved, markdown, run_numbers, study_configs, train_groups, write_results
+from studies.sweep import analyse, load_saved, markdown, run_numbers, study_configs, train_groups, write_results
 from tooling import atomic_write
+from tooling.plots import draw_walls, save_figure
 
 STRATEGIES = ("none", "final", "future", "max", "max-soft")
 FIRST_SEED = 3000
@@ -87,7 +88,7 @@ def record_max_her_goals(cfg, env_factory=None):
         records.append({"ag": ep.ag, "goal": ep.goal, "chosen": g_new, "delta": delta})
         return maxher.relabel_max(ep, ctx)  # the same call as the study's run: the scores are recomputed
 
-    maxher.STRATEGIES["max (recorded)"] = spying
+    maxher.STRATEGIES["max (recorded)"] = dataclasses.replace(maxher.STRATEGIES["max"], relabel=spying)
     try:
         hist = maxher.train(dataclasses.replace(cfg, strategy="max (recorded)"), env_factory=env_factory)
     finally:
@@ -103,7 +104,7 @@ def plot_max_her_goals(records, walls, title, episodes=(1, 20, 100, 300)):
     fig, axes = plt.subplots(1, len(episodes), figsize=(3.3 * len(episodes), 3.6))
     for ax, e in zip(np.atleast_1d(axes), episodes):
         r = records[e - 1]
-        maxher.draw_walls(ax, walls)
+        draw_walls(ax, walls)
         top = np.argsort(r["delta"])  # the largest delta drawn last, on top, where a path crosses itself
         path = r["ag"][1:][top]
         dots = ax.scatter(path[:, 0], path[:, 1], c=r["delta"][top], s=6, cmap="viridis")
@@ -151,11 +152,12 @@ def load_goals(path):
 def main(argv=None):
     p = argparse.ArgumentParser(description="Goal strategies on Gymnasium-Robotics' PointMaze, over seeds.")
     p.add_argument("--env", default="PointMaze_UMaze-v3")
-    p.add_argument("--seeds", type=int, default=10, help=f"seeds per strategy (from {FIRST_SEED} up)")
+    p.add_argument("--seeds", type=int, default=10, help="seeds per strategy")
+    p.add_argument("--seed0", type=int, default=FIRST_SEED, help=f"the first seed (the saved study: {FIRST_SEED}, ...)")
     p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), help="must include future")
     p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: the maze default, 300)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", default="results/maze", help="writes OUT.json and OUT.md")
+    p.add_argument("--out", default="studies/results/maze", help="writes OUT.json and OUT.md")
     p.add_argument("--figures", help="writes FIGURES_curves.png and FIGURES_goals.png (default: docs/ and OUT's name)")
     p.add_argument("--from", dest="source", help="a saved OUT.json: tables and curves again, train nothing")
     p.add_argument("--no-goals", action="store_true", help="skip the goal figure (one more Max HER run)")
@@ -172,21 +174,21 @@ def main(argv=None):
         p.error("--add needs --from")
     if args.source:
         saved = load_saved(args.source)
-        runs, seeds, env_id = saved["runs"], saved["seeds"], saved["env"]
+        runs, seeds, env_id, seed0 = saved["runs"], saved["seeds"], saved["env"], saved.get("seed0", FIRST_SEED)
         base = Config(env=env_id, episodes=max(r["episodes"] for r in runs))  # the saved study's episodes
         new = [s for s in args.add if s not in {r["strategy"] for r in runs}]
         if new:  # the same seeds and episodes as the saved runs; listed in registry order
-            configs = study_configs(base, new, range(FIRST_SEED, FIRST_SEED + seeds))
+            configs = study_configs(base, new, range(seed0, seed0 + seeds))
             runs += train_groups({env_id: configs}, args.jobs, numbers)[env_id]
             runs.sort(key=lambda r: list(maxher.STRATEGIES).index(r["strategy"]))
     else:
-        seeds, env_id = args.seeds, args.env
+        seeds, env_id, seed0 = args.seeds, args.env, args.seed0
         base = Config(env=env_id, episodes=args.episodes)
         try:
             maxher.make_env(base)
         except ValueError as err:  # the extras are missing, or the id is unknown
             p.exit(2, f"maze.py: error: {err}\n")
-        configs = study_configs(base, args.strategies, range(FIRST_SEED, FIRST_SEED + seeds))
+        configs = study_configs(base, args.strategies, range(seed0, seed0 + seeds))
         runs = train_groups({env_id: configs}, args.jobs, numbers)[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
     text = markdown(table, seeds) + "\n" + "\n".join(cost_lines(runs)) + "\n"
@@ -194,15 +196,17 @@ def main(argv=None):
     figures = args.figures or os.path.join("docs", os.path.basename(out))
     os.makedirs(os.path.dirname(figures) or ".", exist_ok=True)
     saved = {"env": env_id, "seeds": seeds, "runs": runs, "table": table}
+    if seed0 != FIRST_SEED:
+        saved["seed0"] = seed0
     write_results(out, saved, text)  # before the goal figure's run: nothing trained is lost if it is stopped
-    maxher.save_figure(plot_maze_curves(runs, env_id), figures + "_curves.png")
+    save_figure(plot_maze_curves(runs, env_id), figures + "_curves.png")
     goals = out + "_goals.npz"  # Max HER's goals in the first seed's run
     if (not args.source or args.record_goals) and "max" in args.strategies and not args.no_goals:
-        records, _ = record_max_her_goals(dataclasses.replace(base, strategy="max", seed=FIRST_SEED))
+        records, _ = record_max_her_goals(dataclasses.replace(base, strategy="max", seed=seed0))
         save_goals(records, goals)
     if os.path.exists(goals) and not args.no_goals:
         records, walls = load_goals(goals), maxher.make_env(Config(env=env_id)).walls()
-        maxher.save_figure(plot_max_her_goals(records, walls, env_id), figures + "_goals.png")
+        save_figure(plot_max_her_goals(records, walls, env_id), figures + "_goals.png")
         write_results(out, saved, text + "\n" + goal_summary(records) + "\n")
 
 

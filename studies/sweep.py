@@ -1,7 +1,8 @@
 """Beyond the paper: do Bellman-error goal variants beat `future`?  Measured over many seeds.
 
-    python sweep.py --seeds 20                    # train, then write results/sweep.json and results/sweep.md
-    python sweep.py --from results/sweep.json     # recompute the tables from saved per-run numbers
+    python -m studies.sweep --seeds 20         # train, then write studies/results/sweep.json and sweep.md
+    python -m studies.sweep --from studies/results/sweep.json   # recompute the tables from the saved per-run numbers
+    python -m studies.sweep --seed0 7000       # the same study on fresh seeds 7000, 7001, ...
 
 Tasks: the paper's 1D and 2D tasks, and "2D-hard": the 2D task with the goal
 tolerance cut from 0.05 to 0.02 (``--hard-tolerance``), so that the robot must
@@ -31,8 +32,9 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import Config, run_many
+from maxher import Config
 from tooling import atomic_write_text
+from tooling.runs import run_many
 
 VARIANTS = ("future", "episode", "max", "max-soft", "max-future", "future+max")  # episode: max-soft at alpha = 0
 
@@ -209,13 +211,14 @@ def markdown(table, seeds):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description="Bellman-error goal variants against future, over many seeds.")
-    p.add_argument("--seeds", type=int, default=20, help="seeds per strategy and task (from 1000 up)")
+    p.add_argument("--seeds", type=int, default=20, help="seeds per strategy and task")
+    p.add_argument("--seed0", type=int, default=1000, help="the first seed (the saved study: 1000, 1001, ...)")
     p.add_argument("--strategies", nargs="+", default=list(VARIANTS), help="must include future")
     p.add_argument("--tasks", nargs="+", default=["1D", "2D", "2D-hard"], choices=["1D", "2D", "2D-hard"])
     p.add_argument("--hard-tolerance", type=float, default=0.02, help="goal tolerance of 2D-hard")
     p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: Config's, per dim)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", default="results/sweep", help="writes OUT.json and OUT.md")
+    p.add_argument("--out", default="studies/results/sweep", help="writes OUT.json and OUT.md")
     p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables, train nothing")
     args = p.parse_args(argv)
     if "future" not in args.strategies:
@@ -223,16 +226,19 @@ def main(argv=None):
     if args.source:
         saved = load_saved(args.source)
         runs, seeds, args.hard_tolerance = saved["runs"], saved["seeds"], saved["hard_tolerance"]
+        args.seed0 = saved.get("seed0", 1000)
     else:
         seeds = args.seeds
         groups = {task: study_configs(dataclasses.replace(base, episodes=args.episodes), args.strategies,
-                                      range(1000, 1000 + seeds))
+                                      range(args.seed0, args.seed0 + seeds))
                   for task, base in task_configs(args).items() if task in args.tasks}
         runs = train_groups(groups, args.jobs, run_numbers)
     table = analyse(runs, np.random.default_rng(0))
     out = os.path.splitext(args.source)[0] if args.source else args.out
-    write_results(out, {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table},
-                  markdown(table, seeds))
+    saved = {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table}
+    if args.seed0 != 1000:  # not the default: say where the seeds start
+        saved["seed0"] = args.seed0
+    write_results(out, saved, markdown(table, seeds))
 
 if __name__ == "__main__":
     main()

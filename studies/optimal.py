@@ -1,6 +1,6 @@
 """The right answer for the point tasks: the optimal Q*(s, a, g), computed two independent ways.
 
-    q_star(env, s, a, g)            closed form, vectorised: (B, dim) each -> (B,)
+    q_star(env, s, a, g, gamma)     closed form, vectorised: (B, dim) each -> (B,)
     min_steps(env, s, g)            the fewest steps from s to within the tolerance of g
     value_iteration(env, n)         V* and the fewest steps on a grid, by dynamic programming
     evaluation_grid(env, ...)       a fixed grid of (s, a, g) points to measure a critic on
@@ -10,6 +10,8 @@ The tasks are deterministic: s' = clip(s + clip(a, -1, 1) dt) to the box, -1 per
 coordinate by at most dt, so from s the fewest steps to the goal disc is
 
     m(s, g) = ceil(d(s, g) / dt),  d = the L-infinity distance from s to the disc ||x - g|| <= tol
+(at a tie, where d / dt is a whole number, the rim is reached in real numbers, and the env's
+float steps decide whether it is reached in floats: min_steps)
 
 (the walls never help: the box is convex and holds g).  Reaching in m steps is worth
 V*(s) = 100 gamma^(m-1) - (1 - gamma^(m-1)) / (1 - gamma), which falls as m grows, so the
@@ -42,13 +44,39 @@ def linf_distance_to_disc(s, g, tol):
     return np.where(reached, 0.0, hi)
 
 
-def min_steps(env, s, g):
+def min_steps(env, s, g, floats=True):
     """The fewest steps from each s (B, dim) to within the tolerance of g (B, dim): (B,) integers >= 1.
 
-    A start already within the tolerance still needs one step (the episode only ends on a step).
+    In real numbers m = ceil(d / dt), and where d / dt is a whole number n the n-th step lands on
+    the rim of the disc, which counts as reached (``floats=False``: value_iteration's answer).  In
+    the env's float arithmetic that landing is decided by rounding, so by default (``floats=True``,
+    what the env does) a tie -- d / dt within float noise of n -- takes the n steps as the env
+    takes them and asks the env whether they reach.  A start already within the tolerance still
+    needs one step (the episode only ends on a step).
     """
+    s, g = np.asarray(s, dtype=np.float64), np.asarray(g, dtype=np.float64)
     d = linf_distance_to_disc(s, g, env.tolerance)
-    return np.maximum(1, np.ceil(d / env.dt - 1e-9)).astype(int)  # 1e-9: d / dt = 3.0000000001 is 3 steps
+    ratio = d / env.dt
+    n = np.round(ratio)
+    tie = (np.abs(ratio - n) <= 1e-9 * np.maximum(1.0, n)) & (n >= 1)
+    m = np.where(tie, n, np.ceil(ratio))
+    if floats and tie.any():  # n steps reach the rim in real numbers: do the env's float steps?
+        m[tie] = np.where(reaches_in(env, s[tie], g[tie], d[tie], n[tie].astype(int)), n[tie], n[tie] + 1)
+    return np.maximum(1, m).astype(int)
+
+
+def reaches_in(env, s, g, d, n):
+    """Whether n steps of s' = clip(s + a dt) from s, straight at the point of the disc nearest in the
+    L-inf sense (p = s + clip(g - s, -d, d)), end within the tolerance, in the env's float arithmetic."""
+    gap = g - s
+    p = s + np.clip(gap, -d[:, None], d[:, None])
+    binding = np.abs(gap) >= d[:, None]  # these coordinates must move at full speed every step
+    a = np.where(binding, np.sign(gap), (p - s) / (n[:, None] * env.dt))
+    pos = s.copy()
+    for step in range(int(n.max())):
+        moving = step < n
+        pos[moving] = next_state(env, pos[moving], a[moving])
+    return env.compute_terminated(pos, g, {})
 
 
 def value_of_steps(m, gamma, goal_reward=100.0, step_reward=-1.0):
@@ -63,12 +91,13 @@ def next_state(env, s, a):
     return np.clip(s + np.clip(a, -1.0, 1.0) * env.dt, box.low, box.high)
 
 
-def q_star(env, s, a, g, gamma):
-    """Q*(s, a, g) in closed form for (B, dim) arrays: (B,)."""
+def q_star(env, s, a, g, gamma, floats=True):
+    """Q*(s, a, g) in closed form for (B, dim) arrays: (B,).  ``floats``: as in min_steps."""
     s2 = next_state(env, np.asarray(s, dtype=np.float64), np.asarray(a, dtype=np.float64))
     reached = env.compute_terminated(s2, g, {})
-    later = env.step_reward + gamma * value_of_steps(min_steps(env, s2, g), gamma, env.goal_reward, env.step_reward)
-    return np.where(reached, env.goal_reward, later)
+    m = min_steps(env, s2, g, floats)
+    later = env.step_reward + gamma * value_of_steps(m, gamma, env.goal_reward, env.step_reward)  # Eq. (1) for Q*
+    return np.where(reached, env.goal_reward, later)  # Q*(s, a) = r + gamma max_a' Q*(s', a'), Eq. (1)
 
 
 def value_iteration(env, n, gamma, goal=None, sweeps=None):

@@ -1,10 +1,19 @@
-"""Plumbing shared by the command line, the benchmark and the sweep: nothing here is the algorithm.
+"""The support code of maxher: everything that runs, records, saves, plots or checks, none of it the algorithm.
+
+    cli.py       the command line of maxher.py (flags from Config, run folders, --eval, --resume)
+    runs.py      many runs in worker processes, stopping on a signal, run folders saved and loaded
+    record.py    train()'s recording hook: metrics by name, the paper's evaluation, Q snapshots
+    checks.py    pre-flight checks before train() allocates: the env's contract, the memory estimate
+    plots.py     the paper's Fig. 1-4 over seeds, trajectories
+    gymgoal.py   Gymnasium goal envs such as PointMaze (the optional extra)
+
+and here, imported by all of them:
 
     one_blas_thread()            call before NumPy is imported, in a script's __main__
     atomic_write(path, write)    write a file so that no reader ever sees it half-written
     atomic_write_text(path, s)
 
-This module imports no NumPy, so that a script can call ``one_blas_thread`` first.
+This file imports no NumPy, so that a script can call ``one_blas_thread`` first.
 """
 
 import os

@@ -6,7 +6,7 @@
 The core of the project never imports this file's dependencies: ``make`` imports
 them when it is called, and without them raises MissingExtra, which says what to
 install.  ``GoalEnvAdapter`` turns such an env into what train() reads
-(maxher.check_env), the way HER implementations for these envs do it:
+(tooling.checks.check_env), the way HER implementations for these envs do it:
 
   * the observation is not the goal: ``observation`` (PointMaze: position and
     velocity) is what the networks see, ``achieved_goal`` (position) is what HER

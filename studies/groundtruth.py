@@ -1,9 +1,11 @@
 """The paper's critic claims against ground truth: how far is each critic from Q*, and each policy from optimal?
 
-    python groundtruth.py --seeds 20                     # train, then write results/groundtruth.{json,md}
-    python groundtruth.py --from results/groundtruth.json  # the tables and figure from the saved numbers
-    python groundtruth.py --collapse RUN_DIR             # why 1D runs collapse: their final networks
-    python groundtruth.py --remedies                     # the field's remedies, on the tuning seeds
+    python -m studies.groundtruth --seeds 20       # train, then write studies/results/groundtruth.{json,md}
+    python -m studies.groundtruth --from studies/results/groundtruth.json   # tables and figure from the saved numbers
+    python -m studies.groundtruth --collapse RUN_DIR   # why 1D runs collapse: their final networks
+    python -m studies.groundtruth --remedies       # the field's remedies, on the tuning seeds 100-105
+
+Each run turns on Config.ground_truth, the opt-in measurement of the critic against Q*.
 
 For every strategy, on the 1D and 2D tasks, over seeds 2000, 2001, ... (never used for
 tuning), every run records at its Q-snapshot episodes (every 10 and the first and last):
@@ -29,9 +31,10 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import STRATEGIES, Config, run_many
-from sweep import bootstrap_ci, bootstrap_diff_ci, load_saved, study_configs, train_groups, write_results
+from maxher import STRATEGIES, Config
+from studies.sweep import bootstrap_ci, bootstrap_diff_ci, load_saved, study_configs, train_groups, write_results
 from tooling import atomic_write
+from tooling.runs import run_many
 
 MEASURES = (("critic_rms_grid", "RMS of Q - Q* over a fixed (s, a, g) grid"),
             ("critic_rms_visited", "RMS of Q - Q* over the states the policy visits"),
@@ -159,9 +162,10 @@ def collapse_report(folder):
     critic's dQ/da at that action points towards the goal, and the critic's RMS error against Q*.
     """
     from envs import PointGoalEnv
-    from maxher import load_history, policy, q_value
+    from maxher import policy, q_value
     from nets import MLP
-    from optimal import q_star
+    from studies.optimal import q_star
+    from tooling.runs import load_history
 
     env = PointGoalEnv(dim=1)
     s, g = np.linspace(-5, 5, 101)[:, None], np.linspace(-4, 4, 33)[:, None]
@@ -224,36 +228,43 @@ def remedies_report(seeds, jobs):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=20, help="seeds per strategy and task (from 2000 up)")
+    p.add_argument("--seeds", type=int, default=20, help="seeds per strategy and task")
+    p.add_argument("--seed0", type=int, default=None, help="the first seed (the saved study: 2000; --remedies: 100)")
     p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=list(STRATEGIES))
     p.add_argument("--tasks", nargs="+", default=["1D", "2D"], choices=["1D", "2D"])
     p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: Config's, per dim)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", default="results/groundtruth", help="writes OUT.json and OUT.md")
+    p.add_argument("--out", default="studies/results/groundtruth", help="writes OUT.json and OUT.md")
     p.add_argument("--figure", default="docs/groundtruth.png")
     p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables and figure, train nothing")
     p.add_argument("--collapse", metavar="RUN_DIR", help="report what the final networks of a 1D run folder do")
-    p.add_argument("--remedies", action="store_true", help="try the field's remedies on the 1D tuning seeds 100-105")
+    p.add_argument("--remedies", action="store_true", help="try the field's remedies on 6 1D seeds (the tuning seeds "
+                   "100-105 unless --seed0)")
     args = p.parse_args(argv)
     if args.collapse:
         print(collapse_report(args.collapse))
         return
     if args.remedies:
-        print("final evaluation success (mean over seeds 100-105), runs that sustain 90%")
-        remedies_report(range(100, 106), args.jobs)
+        first = 100 if args.seed0 is None else args.seed0
+        print(f"final evaluation success (mean over seeds {first}-{first + 5}), runs that sustain 90%")
+        remedies_report(range(first, first + 6), args.jobs)
         return
     if args.source:
         saved = load_saved(args.source)
-        runs, seeds = saved["runs"], saved["seeds"]
+        runs, seeds, first = saved["runs"], saved["seeds"], saved.get("seed0", 2000)
     else:
         seeds = args.seeds
-        groups = {task: study_configs(Config(dim=1 if task == "1D" else 2, episodes=args.episodes), args.strategies,
-                                      range(2000, 2000 + seeds)) for task in args.tasks}
+        first = 2000 if args.seed0 is None else args.seed0
+        base = {task: Config(dim=1 if task == "1D" else 2, episodes=args.episodes, ground_truth=True) for task in args.tasks}
+        groups = {task: study_configs(base[task], args.strategies, range(first, first + seeds)) for task in args.tasks}
         runs = train_groups(groups, args.jobs, run_numbers)
     at = {task: [e for e in AT[task] if e in runs[task][0]["episode"]] for task in runs}
     table = analyse(runs, at, np.random.default_rng(0))
     out = os.path.splitext(args.source)[0] if args.source else args.out
-    write_results(out, {"seeds": seeds, "runs": runs, "table": table}, markdown(table, at, seeds))
+    saved = {"seeds": seeds, "runs": runs, "table": table}
+    if first != 2000:  # not the default: say where the seeds start
+        saved["seed0"] = first
+    write_results(out, saved, markdown(table, at, seeds))
     if args.figure:
         import matplotlib
 

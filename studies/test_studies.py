@@ -1,0 +1,253 @@
+"""Tests for the studies (studies/): Q* two independent ways, the statistics against values worked
+out by hand, and the study commands against their own saved numbers.
+
+Run:  python -m pytest -q      (from the repository's top folder, as CI does)
+"""
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import maxher
+from envs import PointGoalEnv
+from maxher import Config, train
+from studies import optimal, sweep
+from test_maxher import TINY, TinyGoalEnv, adapted_stand_in
+
+HERE = Path(__file__).resolve().parent.parent  # the repository
+
+
+# ----------------------------------------------------------------------------
+# optimal.py: Q* two independent ways
+# ----------------------------------------------------------------------------
+def test_q_star_by_hand_in_1d():
+    """Catches a closed form that miscounts the steps to the goal or mis-discounts the return."""
+    env, gamma = PointGoalEnv(dim=1), 0.98
+    # from s = 0 with g = 1: a = +1 moves to 0.1, then |0.1 - 1| - 0.05 = 0.85 needs 9 more steps of 0.1
+    m = 9
+    expected = -1 + gamma * (100 * gamma ** (m - 1) - (1 - gamma ** (m - 1)) / (1 - gamma))
+    got = optimal.q_star(env, np.array([[0.0]]), np.array([[1.0]]), np.array([[1.0]]), gamma)
+    assert got[0] == pytest.approx(expected, rel=1e-12)
+    assert optimal.q_star(env, np.array([[0.96]]), np.array([[0.5]]), np.array([[1.0]]), gamma)[0] == 100.0
+    assert optimal.min_steps(env, np.array([[0.0], [0.05], [5.0]]), np.array([[1.0], [0.0], [-5.0]])).tolist() == \
+        [10, 1, 100]  # 0.95 / 0.1 -> 10; already within: still one step; across the line: 9.95 / 0.1 -> 100
+
+
+@pytest.mark.parametrize("dim, n", [(1, 10), (2, 5)])
+def test_q_star_closed_form_equals_value_iteration(dim, n):
+    """Catches a closed form that disagrees with dynamic programming on the task's own dynamics."""
+    env, gamma = PointGoalEnv(dim=dim), 0.98
+    axis, V, steps, goal = optimal.value_iteration(env, n, gamma)
+    mesh = np.stack(np.meshgrid(*[axis] * dim, indexing="ij"), axis=-1).reshape(-1, dim)
+    goals = np.broadcast_to(goal, mesh.shape)
+    assert np.array_equal(steps.reshape(-1), optimal.min_steps(env, mesh, goals, floats=False))  # real numbers
+    assert np.allclose(V.reshape(-1), optimal.value_of_steps(steps.reshape(-1), gamma), rtol=1e-12)
+    rng = np.random.default_rng(dim)
+    pick = rng.choice(len(mesh), 300)
+    a = rng.integers(-n, n + 1, size=(300, dim)) / n  # grid actions: s' is a grid point
+    s2 = optimal.next_state(env, mesh[pick], a)
+    k = np.rint((s2 - axis[0]) / (axis[1] - axis[0])).astype(int)
+    by_vi = np.where(env.compute_terminated(s2, goals[pick], {}), 100.0, -1 + gamma * V[tuple(k.T)])
+    assert np.allclose(optimal.q_star(env, mesh[pick], a, goals[pick], gamma, floats=False), by_vi, rtol=1e-12)
+    floats = optimal.min_steps(env, mesh, goals)  # the env's float arithmetic: one more step at some ties, never fewer
+    assert np.all((floats == steps.reshape(-1)) | (floats == steps.reshape(-1) + 1))
+
+
+def env_steps_to_goal(start, goal, dt=0.1, tolerance=0.05):
+    """Steps the real 1D env takes from ``start`` until it reports the goal reached, moving at full speed
+    (a = +-1) while the goal is a step or more away and then straight onto it."""
+    env = PointGoalEnv(dim=1, dt=dt, tolerance=tolerance, max_steps=10_000)
+    env.reset(seed=0)
+    env._pos, env._goal = np.array([start]), np.array([goal])  # the env's own state, set by hand
+    for k in range(1, 10_000):
+        _, _, terminated, _, _ = env.step(np.clip((env._goal - env._pos) / dt, -1.0, 1.0))
+        if terminated:
+            return k
+    raise AssertionError("never reached")
+
+
+@pytest.mark.parametrize("goal", [0.0, 0.3, -1.7, 2.0])
+def test_min_steps_matches_the_env_at_exact_step_boundaries(goal):
+    """Catches a tie rule with slack (ceil(d/dt - 1e-9) counted 3.0000000001 as 3 steps) or none: at starts whose
+    distance to the disc is a whole number of steps, give or take a few ulps, the count must be the env's own."""
+    env = PointGoalEnv(dim=1)
+    starts = []
+    for n in (1, 2, 3, 7, 10, 49):
+        rim = goal - env.tolerance - n * env.dt  # exactly n steps in real numbers
+        starts += [np.nextafter(rim, -np.inf), rim, np.nextafter(rim, np.inf), rim + 1e-12, rim - 1e-12]
+        rim = goal + env.tolerance + n * env.dt  # from the other side
+        starts += [np.nextafter(rim, -np.inf), rim, np.nextafter(rim, np.inf)]
+    starts = np.clip(starts, -5.0, 5.0)
+    got = optimal.min_steps(env, starts[:, None], np.full((len(starts), 1), goal))
+    assert got.tolist() == [env_steps_to_goal(s, goal) for s in starts]
+
+
+def test_training_records_the_critic_against_q_star_and_the_optimality_gap():
+    """Catches ground-truth measures that are missing, constant, or computed on the wrong episodes."""
+    hist = train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3, ground_truth=True))
+    snaps = hist["q_snapshots"]
+    plain = train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3))  # opt-in: off by default
+    assert np.all(np.isnan(plain["q_snapshots"]["critic_rms_grid"])) and len(plain["q_snapshots"]["critic_rms_grid"]) == 4
+    for key in ("eval_success", "critic_loss", "train_return", "relabel_time"):  # measuring changes nothing else
+        assert np.array_equal(plain[key], hist[key], equal_nan=True), key
+    assert snaps["episode"].tolist() == [1, 10, 20, 21]
+    assert np.all(np.isfinite(snaps["critic_rms_grid"])) and np.all(np.isfinite(snaps["critic_rms_visited"]))
+    assert snaps["critic_rms_grid"][-1] < snaps["critic_rms_grid"][0]  # the critic learns towards Q*
+    gap = snaps["optimality_gap"][np.isfinite(snaps["optimality_gap"])]
+    assert len(gap) and np.all(gap >= 0)  # never fewer steps than the minimum
+    tiny = train(Config(strategy="max", ground_truth=True, **TINY), env_factory=TinyGoalEnv)  # no Q* for another env
+    assert np.all(np.isnan(tiny["q_snapshots"]["critic_rms_grid"]))
+
+
+def test_maze_goal_recorder_only_reads_and_the_study_tables_recompute(tmp_path):
+    """Catches the goal figure's recorder changing the run it records (it must be the study's own run of that
+    seed, bit for bit), recording the wrong goal, or maze.py --from failing on its own saved numbers."""
+    from studies import maze
+
+    make = adapted_stand_in
+    cfg = Config(strategy="max", hidden=8, episodes=5, batch_size=8, n_eval=1, eval_every=2)
+    records, recorded = maze.record_max_her_goals(cfg, env_factory=make)
+    plain = train(cfg, env_factory=make)
+    assert np.array_equal(recorded["critic_loss"], plain["critic_loss"], equal_nan=True)
+    assert len(records) == 5 and all(np.any(np.all(r["ag"][1:] == r["chosen"], axis=1)) for r in records)
+    assert all(np.array_equal(r["chosen"], r["ag"][1 + np.argmax(r["delta"])]) for r in records)
+    records[1] = {k: (v[:-3] if k in ("ag", "delta") else v) for k, v in records[1].items()}  # a shorter episode
+    maze.save_goals(records, tmp_path / "goals.npz")
+    back = maze.load_goals(tmp_path / "goals.npz")
+    assert all(np.array_equal(a[k], b[k]) for a, b in zip(records, back) for k in ("ag", "delta", "goal", "chosen"))
+    runs = [dict(maze.numbers(train(dataclasses.replace(cfg, strategy=s, seed=k), env_factory=make)))
+            for s in ("future", "max") for k in range(2)]
+    saved = tmp_path / "m.json"
+    saved.write_text(json.dumps({"env": "stand-in", "seeds": 2, "runs": runs, "table": {}}))
+    maze.main(["--from", str(saved), "--figures", str(tmp_path / "fig")])
+    text = (tmp_path / "m.md").read_text()
+    assert "| max |" in text and "wall time per run" in text and (tmp_path / "fig_curves.png").exists()
+
+
+
+def test_maze_add_trains_only_the_missing_strategy_on_the_saved_seeds_and_merges_it(tmp_path, monkeypatch):
+    """Catches --add retraining what is saved, using other seeds or episodes, or leaving max-soft's control
+    comparison out of the merged table."""
+    from studies import maze
+
+    def fake_run(strategy, seed, auc):
+        curve = [auc] * 5
+        return {"strategy": strategy, "seed": seed, "episodes": 5, "episodes_to_90": 6, "reached_90": False,
+                "final_success": auc, "auc": auc, "diverged": None, "wall_time": 1.0, "eval_success": curve}
+
+    asked = []
+
+    def fake_train_groups(groups, jobs, numbers):
+        (configs,) = groups.values()
+        asked.extend(configs)
+        return {k: [fake_run(c.strategy, c.seed, 0.5) for c in configs] for k in groups}
+
+    monkeypatch.setattr(maze, "train_groups", fake_train_groups)
+    monkeypatch.setattr(maze.maxher, "make_env", lambda cfg: None)
+    runs = [fake_run(s, maze.FIRST_SEED + k, 0.2 + 0.1 * k) for s in ("future", "max-soft") for k in range(2)]
+    saved = tmp_path / "m.json"
+    saved.write_text(json.dumps({"env": "stand-in", "seeds": 2, "runs": runs, "table": {}}))
+    maze.main(["--from", str(saved), "--add", "episode", "max-soft", "--figures", str(tmp_path / "fig")])
+    assert [(c.strategy, c.seed, c.episodes) for c in asked] == [("episode", 3000, 5), ("episode", 3001, 5)]
+    merged = json.loads(saved.read_text())["runs"]
+    assert [r["strategy"] for r in merged] == ["future"] * 2 + ["episode"] * 2 + ["max-soft"] * 2
+    assert "max-soft against `episode`" in (tmp_path / "m.md").read_text()
+
+
+# ----------------------------------------------------------------------------
+# sweep.py: the statistics, against values worked out by hand
+# ----------------------------------------------------------------------------
+def test_mann_whitney_without_ties_by_hand():
+    """Catches a Mann-Whitney U or p-value that differs from the hand computation."""
+    # x all below y: U_x = 0, mean n1 n2 / 2 = 4.5, variance n1 n2 (n + 1) / 12 = 5.25,
+    # z = (4.5 - 0.5) / sqrt(5.25), two-sided p = erfc(z / sqrt 2) = 0.0808556
+    u, p = sweep.mann_whitney_u([1, 2, 3], [4, 5, 6])
+    assert u == 0.0
+    assert p == pytest.approx(math.erfc(4 / math.sqrt(5.25) / math.sqrt(2)), rel=1e-12)
+    assert p == pytest.approx(0.0808556, abs=1e-7)
+    assert sweep.mann_whitney_u([4, 5, 6], [1, 2, 3])[0] == 9.0
+
+
+def test_mann_whitney_with_ties_by_hand():
+    """Catches a tie correction that is missing or wrong."""
+    # pooled 1,1,1 -> rank 2; 2,2,2 -> 5; 3,3 -> 7.5; 5 -> 9.  R_x = 2+2+5+9 = 18, U_x = 18 - 10 = 8.
+    # tie term sum(t^3 - t) = 24 + 24 + 6 = 54; var = 20/12 * (10 - 54/72) = 15.41667
+    u, p = sweep.mann_whitney_u([1, 1, 2, 5], [1, 2, 2, 3, 3])
+    assert u == 8.0
+    assert p == pytest.approx(math.erfc((2 - 0.5) / math.sqrt(20 / 12 * 9.25) / math.sqrt(2)), rel=1e-12)
+    assert sweep.mann_whitney_u([3, 3], [3, 3, 3]) == (3.0, 1.0)  # all tied: no evidence
+    assert sweep.average_ranks([3, 1, 3, 2]).tolist() == [3.5, 1.0, 3.5, 2.0]
+
+
+def test_bootstrap_intervals():
+    """Catches bootstrap intervals that do not approach the normal-theory interval."""
+    rng = np.random.default_rng(0)
+    assert sweep.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
+    x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
+    lo, hi = sweep.bootstrap_ci(x, np.mean, rng)
+    half = 1.96 * x.std() / math.sqrt(len(x))  # the normal-theory interval it should approach
+    assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
+    lo, hi = sweep.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
+    assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)
+
+
+def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
+    """Catches a sweep whose tables cannot be regenerated from the saved numbers."""
+    out = tmp_path / "s"
+    sweep.main(["--seeds", "2", "--tasks", "1D", "--strategies", "future", "max", "--episodes", "3",
+                "--jobs", "1", "--out", str(out)])
+    saved = json.loads((tmp_path / "s.json").read_text())
+    assert [r["strategy"] for r in saved["runs"]["1D"]] == ["future", "future", "max", "max"]
+    assert set(saved["table"]["1D"]) == {"future", "max"} and "p_vs_future" in saved["table"]["1D"]["max"]
+    text = (tmp_path / "s.md").read_text()
+    assert "| max |" in text and "Mann-Whitney" in text
+    sweep.main(["--from", str(tmp_path / "s.json")])
+    assert (tmp_path / "s.md").read_text() == text  # the same tables from the saved numbers
+
+
+def test_spearman_by_hand():
+    """Catches a rank correlation that differs from the hand computation."""
+    assert sweep.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert sweep.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks (1, 2, 3) against (1, 3, 2): 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 24 = 0.5
+    assert sweep.spearman([1, 2, 3], [5, 9, 7]) == pytest.approx(0.5)
+    assert np.isnan(sweep.spearman([1, 1, 1], [1, 2, 3]))
+
+
+def test_single_run_ordering_probability_by_hand():
+    """Catches a wrong count of the one-seed-per-method comparisons that show the paper's ordering."""
+    from studies import ablation
+
+    # final < future < max holds for (1, 2, 3), (1, 2, 4), (1, 3, 4), (2, 3, 4) out of 2 * 2 * 2 = 8 combinations
+    e90 = {"final": [1, 2], "future": [2, 3], "max": [3, 4]}
+    assert ablation.single_run_ordering(e90) == pytest.approx(4 / 8)
+    assert ablation.single_run_ordering({"final": [5], "future": [5], "max": [6]}) == 0.0  # a tie is no ordering
+    assert set(ablation.SETTINGS["paper (all of them)"]) == set(maxher.PAPER)
+    for change in ablation.SETTINGS.values():
+        Config(dim=2, **change)
+
+
+
+
+@pytest.mark.parametrize("study, name, extra", [
+    ("sweep", "sweep", []), ("ablation", "ablation", []), ("groundtruth", "groundtruth", ["--figure", "{tmp}/g.png"]),
+    ("maze", "maze", ["--no-goals", "--figures", "{tmp}/m"]), ("maze", "maze_medium", ["--no-goals", "--figures", "{tmp}/m"])])
+def test_every_study_rebuilds_its_saved_tables_from_its_saved_numbers(study, name, extra, tmp_path):
+    """Catches a study whose committed tables no longer follow from its committed per-run numbers (a table edited
+    by hand, or analysis code changed without regenerating): --from on a copy of the numbers, without training."""
+    import importlib
+    import shutil
+
+    module = importlib.import_module(f"studies.{study}")
+    saved = HERE / "studies" / "results" / f"{name}.json"
+    shutil.copy(saved, tmp_path / saved.name)
+    module.main(["--from", str(tmp_path / saved.name), *(x.format(tmp=tmp_path) for x in extra)])
+    committed = saved.with_suffix(".md").read_text()
+    rebuilt = (tmp_path / f"{name}.md").read_text()
+    if "--no-goals" in extra:  # the goal figure's summary line needs the real maze (the optional extras)
+        committed = committed.split("\nMax HER's goals over")[0].rstrip("\n") + "\n"
+    assert rebuilt == committed

@@ -1,0 +1,204 @@
+"""Checks made before anything runs: Config's fields, the env's contract and the memory.
+
+    check_config(cfg)                    every field's type and range (Config calls it): ValueError naming the field
+    preflight(cfg, env)                  before train() allocates anything: returns (obs_dim, act_dim, goal_dim)
+    check_env(env)                       Gymnasium's goal-env API, probed once: ValueError naming what is off
+    episode_limit(env, cfg)              the most steps an episode can last
+    memory_estimate(cfg, dims, steps)    bytes one run allocates, by part, from the strategy's registry entry
+    check_memory(parts, copies, extra)   ValueError unless that fits in the memory available
+"""
+
+import dataclasses
+
+import numpy as np
+
+from envs import PointGoalEnv, is_finite_number, is_integer
+from maxher import EPS_SCHEDULES, STRATEGIES, TASK_FIELDS, Strategy
+from tooling.record import METRICS
+
+
+KINDS = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string"}
+
+
+def is_kind(value, kind):
+    """Whether ``value`` is a ``kind`` in Config's sense: booleans are not integers, nan is not a number."""
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is int:
+        return is_integer(value)
+    if kind is float:
+        return is_finite_number(value)
+    return isinstance(value, str)
+
+
+def check_config(cfg):
+    """ValueError naming the first field of ``cfg`` whose type or value is out of range."""
+    for f in dataclasses.fields(cfg):  # types first: booleans are booleans, counts are integers
+        value = getattr(cfg, f.name)
+        if value is None and f.name in TASK_FIELDS:
+            continue
+        if not is_kind(value, f.type):
+            raise ValueError(f"{f.name} must be {KINDS[f.type]}, got {value!r}")
+        if isinstance(value, np.generic):  # a NumPy scalar: keep the Python number (JSON, repr)
+            object.__setattr__(cfg, f.name, value.item())
+    if cfg.dim not in (1, 2):
+        raise ValueError(f"dim must be 1 or 2, got {cfg.dim!r}")
+    if not (cfg.env == "point" or cfg.env.strip() == cfg.env != ""):
+        raise ValueError(f"env must be 'point' or a Gymnasium env id, got {cfg.env!r}")
+    if cfg.strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)}, got {cfg.strategy!r}")
+    if not isinstance(STRATEGIES[cfg.strategy], Strategy):
+        raise ValueError(f"STRATEGIES[{cfg.strategy!r}] must be a Strategy(relabel, goals=..., ...), got "
+                         f"{STRATEGIES[cfg.strategy]!r}")
+    for f in dataclasses.fields(cfg):  # the counts that None leaves to the task
+        if f.name in TASK_FIELDS and f.type is int and getattr(cfg, f.name) is not None and getattr(cfg, f.name) < 1:
+            raise ValueError(f"{f.name} must be positive")
+    if cfg.seed < 0:
+        raise ValueError(f"seed must be non-negative, got {cfg.seed}")
+    if not 0 < cfg.gamma < 1:
+        raise ValueError("gamma must lie in (0, 1)")
+    if not 0 < cfg.tau <= 1:
+        raise ValueError("tau must lie in (0, 1]")
+    if not (cfg.lr_actor > 0 and (cfg.lr_critic is None or cfg.lr_critic > 0)):
+        raise ValueError("learning rates must be positive")
+    if cfg.buffer_size < (cfg.batch_size or 1):
+        raise ValueError("buffer_size must be at least batch_size")
+    if cfg.k < 1:
+        raise ValueError("k must be positive")
+    if cfg.alpha < 0:
+        raise ValueError("alpha must be non-negative")
+    if cfg.action_l2 < 0:
+        raise ValueError("action_l2 must be non-negative")
+    if not 0 <= (cfg.eps_start if cfg.eps_min is None else cfg.eps_min) <= cfg.eps_start <= 1:
+        raise ValueError("need 0 <= eps_min <= eps_start <= 1")
+    if not 0 < cfg.eps_decay <= 1:
+        raise ValueError("eps_decay must lie in (0, 1]")
+    if cfg.eps_schedule not in EPS_SCHEDULES:
+        raise ValueError("eps_schedule must be 'step' or 'episode'")
+    if cfg.max_her_critic not in ("target", "online"):
+        raise ValueError("max_her_critic must be 'target' or 'online'")
+    if cfg.n_eval < 0:
+        raise ValueError("n_eval must be non-negative")
+    if cfg.snapshot_every < 0:
+        raise ValueError("snapshot_every must be non-negative")
+    if cfg.env == "point":
+        PointGoalEnv(cfg.dim, dt=cfg.dt, tolerance=cfg.tolerance)  # checks dt and tolerance
+
+
+def preflight(cfg, env):
+    """check_env, then check_memory for one run of ``cfg`` on ``env``: (obs_dim, act_dim, goal_dim)."""
+    dims = check_env(env)
+    check_memory(memory_estimate(cfg, dims, episode_limit(env, cfg)))
+    return dims
+
+
+def check_env(env):
+    """Probe a goal env once, before training: returns (obs_dim, act_dim, goal_dim).
+
+    Checks what train() relies on -- Gymnasium's goal-env API: a dict observation
+    space with 1-D "observation", "achieved_goal" and "desired_goal" boxes, an
+    action box of [-1, 1] (the actor's tanh), and compute_reward /
+    compute_terminated vectorised over a batch -- and raises ValueError naming
+    the method or space and the shapes it got against those expected.
+    """
+    try:
+        spaces = {key: env.observation_space[key] for key in ("observation", "achieved_goal", "desired_goal")}
+    except (KeyError, TypeError, AttributeError) as err:
+        raise ValueError("observation_space must map 'observation', 'achieved_goal' and 'desired_goal' "
+                         f"to boxes (a goal env), got {getattr(env, 'observation_space', None)!r} ({err!r})") from None
+    for key, space in spaces.items():
+        if len(getattr(space, "shape", ())) != 1:
+            raise ValueError(f"observation_space[{key!r}] must have a 1-D shape, got {getattr(space, 'shape', None)}")
+    if spaces["achieved_goal"].shape != spaces["desired_goal"].shape:
+        raise ValueError(f"achieved_goal and desired_goal must have the same shape, got "
+                         f"{spaces['achieved_goal'].shape} and {spaces['desired_goal'].shape}")
+    act = env.action_space
+    low, high = np.asarray(act.low, dtype=np.float64), np.asarray(act.high, dtype=np.float64)
+    if low.ndim != 1 or not (np.all(low == -1.0) and np.all(high == 1.0)):
+        raise ValueError(f"action_space must be a 1-D box [-1, 1] (the actor's tanh output), got low {low.tolist()} "
+                         f"and high {high.tolist()}: rescale the env's actions")
+    goal_dim = spaces["desired_goal"].shape[0]
+    batch = 3
+    achieved = np.linspace(0.0, 0.5, batch * goal_dim).reshape(batch, goal_dim)  # (3, goal_dim)
+    desired = np.zeros((batch, goal_dim))
+    for method in ("compute_reward", "compute_terminated"):
+        try:
+            out = np.asarray(getattr(env, method)(achieved, desired, {}))
+        except AttributeError:
+            raise ValueError(f"the env has no {method}(achieved_goal, desired_goal, info)") from None
+        except Exception as err:  # a method that cannot take a batch at all
+            raise ValueError(f"{method} failed on a batch of {batch} goals of shape ({batch}, {goal_dim}): "
+                             f"{type(err).__name__}: {err}") from None
+        if out.shape != (batch,):
+            raise ValueError(f"{method}(achieved_goal, desired_goal, info) on ({batch}, {goal_dim}) goals must "
+                             f"return shape ({batch},), got {out.shape}: it must be vectorised")
+    return spaces["observation"].shape[0], act.shape[0], goal_dim
+
+
+def episode_limit(env, cfg):
+    """The most steps an episode of ``env`` can last: its ``max_steps``, Gymnasium's TimeLimit, or the config's."""
+    spec_limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    limit = getattr(env, "max_steps", None) or spec_limit or cfg.resolved().max_steps
+    if limit is None:
+        raise ValueError("the env has no time limit (no max_steps, no spec.max_episode_steps): give --max-steps")
+    return int(limit)
+
+
+def memory_estimate(cfg, dims, max_steps):
+    """Bytes one run allocates, by part ({part: bytes}): an estimate that errs on the high side."""
+    cfg = cfg.resolved()
+    obs, act, goal = dims
+    f, h, deep = 8, cfg.hidden, cfg.depth - 1  # float64
+    row = 2 * obs + act + goal + 2  # one transition (s, a, r, s', g, done)
+    params = (obs + goal + 1) * h + (h + 1) * act + (obs + act + goal + 1) * h + (h + 1) + 2 * deep * (h + 1) * h
+    strategy = STRATEGIES[cfg.strategy]
+    per_transition = strategy.goals(cfg.k)  # relabelled goals per transition, from the registry
+    parts = {
+        "replay buffer": cfg.buffer_size * (row + goal) * f,  # R and the archive of achieved goals
+        "networks": 8 * params * f,  # online and target, Adam's m and v, gradients, temporaries
+        "minibatch": 12 * cfg.batch_size * (row + 2 * cfg.depth * h) * f,
+        "relabelled transitions": 4 * max_steps * per_transition * (row + goal + 2) * f,
+        "evaluation envs": cfg.n_eval * 4096 + 8 * cfg.n_eval * (obs + goal) * f,
+        "history": history_bytes(cfg),
+    }
+    if strategy.reads_critic:  # (transition, goal) pairs through the networks at once
+        pairs = strategy.scored_pairs(max_steps, cfg.k)
+        parts["scored (transition, goal) pairs"] = 6 * pairs * (row + goal + 2 * cfg.depth * h) * f
+    return parts
+
+
+def history_bytes(cfg):
+    """Memory of one run's history (per-episode metrics and Q snapshots), as kept until it is saved."""
+    cfg = cfg.resolved()
+    snapshots = cfg.episodes // cfg.snapshot_every + 2 if cfg.snapshot_every else 0
+    return 40 * cfg.episodes * (len(METRICS) + 4) + snapshots * 41 * 41 * 8 + 64 * 1024
+
+
+def available_memory():
+    """Bytes of memory available to a new allocation (MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            fields = dict(line.split(":", 1) for line in f)
+        return int(fields["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def gib(n):
+    """Bytes as a short human number: 512 kB, 41.2 MB, 2.5 GB, 23.2 TB, ..."""
+    for unit, size in (("PB", 2 ** 50), ("TB", 2 ** 40), ("GB", 2 ** 30), ("MB", 2 ** 20)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 2 ** 10:.3g} kB"
+
+
+def check_memory(parts, copies=1, extra=0):
+    """ValueError (with the estimate) unless ``copies`` runs of ``parts`` plus ``extra`` bytes fit in memory."""
+    need = copies * sum(parts.values()) + extra
+    have = available_memory()
+    if have is not None and need > have:
+        largest = sorted(parts.items(), key=lambda kv: -kv[1])[:2]
+        detail = ", ".join(f"{name} {gib(n)}" for name, n in largest)
+        runs = f" for {copies} runs at once" if copies > 1 else ""
+        raise ValueError(f"this needs about {gib(need)} of memory{runs} ({detail} per run"
+                         + (f", histories {gib(extra)}" if extra else "") + f"), but {gib(have)} are available")

@@ -1,0 +1,359 @@
+"""The command line of maxher.py: flags generated from Config, run folders, --eval and --resume.
+
+    python maxher.py --dim 1 --strategy max            one run, saved under runs/
+    python maxher.py --dim 2 --strategy all --seeds 10 a sweep, in parallel
+    python maxher.py --resume RUN_DIR                  finish an interrupted sweep
+    python maxher.py --eval RUN_DIR                    a trained agent, noise-free
+
+Every mistake is one line, ``maxher.py: error: ...``, and exit status 2 (docs/reference.md).
+"""
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+
+from maxher import EPS_SCHEDULES, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env, train
+from tooling import atomic_write_text, gymgoal
+from tooling.checks import check_env, check_memory, episode_limit, history_bytes, memory_estimate
+from tooling.plots import plot_curves, plot_trajectories, save_figure, task_label
+from tooling.record import evaluate
+from tooling.runs import (by_strategy, finished_run, json_text, load_saved, run_folder, run_many, run_notes,
+                          save_run, stop_on_signals, summarize, workers_for)
+
+
+class UsageError(Exception):
+    """A mistake on the command line, or a file that cannot be read or written: one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        """One line, exit status 2: ``maxher.py: error: ...`` (no usage block, no traceback)."""
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def task_defaults_help(name):
+    """'; None: 100 for dim 1, 300 for dim 2, 300 for --env' for a field of TASK_FIELDS, else ''."""
+    if name not in TASK_FIELDS:
+        return ""
+    where = {1: "dim 1", 2: "dim 2", "gym": "--env"}
+    values = [f"{'its own' if d[name] is None else format(d[name], 'g')} for {where[t]}" for t, d in TASK_DEFAULTS.items()]
+    return "; None: " + ", ".join(values)
+
+
+def build_parser():
+    """Flags: one per Config field (generated from it), plus how to run and report."""
+    p = Parser(prog="maxher.py", description="DDPG + HER with Max HER goal selection on the paper's "
+               "1D and 2D point-robot tasks, or on a Gymnasium goal env such as PointMaze (--env).",
+               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        kind = _positive_int if f.name in TASK_FIELDS and f.type is int else f.type  # counts that None may leave open
+        if f.name == "eps_schedule":
+            p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
+        elif f.name == "strategy":
+            p.add_argument(flag, choices=[*STRATEGIES, "all"], default=f.default, help=f.metadata["help"] +
+                           "; 'all' trains every one")
+        elif f.name == "dim":
+            p.add_argument(flag, type=int, choices=(1, 2), default=f.default, help=f.metadata["help"])
+        elif kind is bool:
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                           help=f.metadata["help"])
+        else:
+            p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"] + task_defaults_help(f.name))
+    p.add_argument("--preset", choices=["paper"], help="the paper's algorithm as printed: " + ", ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in PAPER.items()) + " (flags given explicitly still win)")
+    p.add_argument("--seeds", type=_positive_int, default=1, help="repeat over seeds seed, seed+1, ...")
+    p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+                   help="worker processes for several runs (never more than the runs or the cores)")
+    p.add_argument("--out", default="runs", help="folder in which the run folder is made")
+    p.add_argument("--no-plot", action="store_true", help="write no PNG")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--eval", metavar="RUN_DIR", help="evaluate a trained run instead of training")
+    p.add_argument("--eval-episodes", type=_positive_int, default=20, help="episodes for --eval")
+    p.add_argument("--resume", metavar="RUN_DIR", help="finish an interrupted sweep, skipping its finished runs")
+    return p
+
+
+UNSET = object()  # the value of a flag that was not given, while parsing
+
+
+def parse_flags(parser, argv):
+    """(args, the set of flags given explicitly): argparse fills defaults only where a name is missing."""
+    blank = argparse.Namespace(**{a.dest: UNSET for a in parser._actions if a.dest != "help"})
+    args = parser.parse_args(argv, namespace=blank)
+    given = {dest for dest, value in vars(args).items() if value is not UNSET}
+    for a in parser._actions:
+        if getattr(args, a.dest, None) is UNSET:
+            setattr(args, a.dest, a.default)
+    return args, given
+
+
+def flag(dest):
+    return "--" + dest.replace("_", "-")
+
+
+def check_modes(args, given):
+    """UsageError for a flag that does nothing in the chosen mode (train, --eval or --resume)."""
+    if args.eval and args.resume:
+        raise UsageError("--eval and --resume are two different modes: give one")
+    if args.eval:
+        idle = sorted(given - {"eval", "eval_episodes", "seed", "no_plot", "quiet"})
+        if idle:
+            raise UsageError(f"{flag(idle[0])} does nothing with --eval, which uses the saved run's own config")
+    elif args.resume:
+        idle = sorted(given - {"resume", "jobs", "no_plot", "quiet"})
+        if idle:
+            raise UsageError(f"{flag(idle[0])} does nothing with --resume, which uses the sweep's saved plan")
+    else:
+        strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
+        point_only = ("dim", "dt", "tolerance", "snapshot_every", "ground_truth")  # the paper's task, its Q landscapes, Q*
+        if args.env != "point" and given & set(point_only):
+            raise UsageError(f"{flag(sorted(given & set(point_only))[0])} does nothing with --env {args.env}, "
+                             "which has its own dynamics and goal radius")
+        if "continuing" in given and not gymgoal.is_maze(args.env):
+            where = "the paper's tasks" if args.env == "point" else f"--env {args.env}"
+            raise UsageError(f"{flag('continuing')} does nothing with {where} (only maze envs have it)")
+        if "eval_episodes" in given:
+            raise UsageError("--eval-episodes does nothing without --eval")
+        uses_k = [name for name, s in STRATEGIES.items() if s.uses_k]
+        uses_alpha = [name for name, s in STRATEGIES.items() if s.uses_alpha]
+        if "k" in given and not set(strategies) & set(uses_k):
+            raise UsageError(f"--k does nothing with --strategy {args.strategy} (only {', '.join(uses_k)} use it)")
+        if "alpha" in given and not set(strategies) & set(uses_alpha):
+            raise UsageError(f"--alpha does nothing with --strategy {args.strategy} (only {', '.join(uses_alpha)} "
+                             "uses it)")
+
+
+def new_run_folder(out, name):
+    """``out/name``, or ``out/name-2``, ... if that exists."""
+    try:
+        os.makedirs(out, exist_ok=True)
+        path, i = os.path.join(out, name), 1
+        while True:
+            try:
+                os.mkdir(path)
+                return path
+            except FileExistsError:
+                i += 1
+                path = os.path.join(out, f"{name}-{i}")
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot make a run folder there ({err.strerror or err})") from None
+
+
+def plan_sweep(args, given):
+    """The configs a training command asks for, checked (values, then memory) before any is built."""
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    if args.preset == "paper":
+        fields.update({k: v for k, v in PAPER.items() if k not in given})
+    strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
+    try:
+        firsts = [Config(**{**fields, "strategy": s}) for s in strategies]
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    n_runs = len(strategies) * args.seeds
+    try:
+        env = make_env(firsts[0])  # for a Gymnasium env: are the extras installed, is the id known
+        dims, steps = check_env(env), episode_limit(env, firsts[0].resolved())
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    largest = max((memory_estimate(c, dims, steps) for c in firsts), key=lambda p: sum(p.values()))
+    try:
+        check_memory(largest, copies=workers_for(args.jobs, n_runs), extra=n_runs * history_bytes(firsts[0]))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return [dataclasses.replace(c, seed=args.seed + i) for c in firsts for i in range(args.seeds)]
+
+
+def load_plan(folder):
+    """--resume: the configs that a sweep's plan.json lists."""
+    path = os.path.join(folder, "plan.json")
+    try:
+        with open(path) as f:
+            plan = json.load(f)
+        return plan, [Config(**c) for c in plan["configs"]]
+    except FileNotFoundError:
+        raise UsageError(f"--resume {folder}: no plan.json there (not a run folder of maxher.py)") from None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise UsageError(f"--resume {folder}: {path} is not a readable plan ({err})") from None
+
+
+def summary_table(groups):
+    """Per strategy: median and range of episodes to the first 90% (both protocols) and to 90%
+    sustained to the end (evaluation), and the final success."""
+    width = max(len("strategy"), *map(len, groups))
+    runs = {s: f"{len(h)} ({run_notes(h)})" if run_notes(h) else f"{len(h)}" for s, h in groups.items()}
+    rw = max(4, *map(len, runs.values()))
+    keys = ("episodes_to_90_eval", "episodes_to_sustained_90_eval", "episodes_to_90_train")
+    heads = ("first 90% (eval) median [min-max]", "sustained 90% (eval)", "first 90% (last 10 train)")
+    cols = [max(len(h), 24) for h in heads]
+    lines = [f"{'strategy':{width}s} {'runs':>{rw}s}  " + "  ".join(f"{h:>{c}s}" for h, c in zip(heads, cols))
+             + f"  {'final eval':>10s}  {'final train':>11s}"]
+    for strategy, hists in groups.items():
+        cells = []
+        for key in keys:
+            hits = [h[key] for h in hists if h[key] is not None]
+            missed = len(hists) - len(hits)
+            cell = (f"{np.median(hits):g} [{min(hits)}-{max(hits)}]" if hits else "never")
+            cells.append(cell + (f", {missed} never" if hits and missed else ""))
+        done = [h for h in hists if len(h["episode"])]
+        fe = np.mean([np.mean(h["eval_success"][-10:]) for h in done]) if done else np.nan
+        ft = np.mean([np.mean(h["train_success"][-10:]) for h in done]) if done else np.nan
+        lines.append(f"{strategy:{width}s} {runs[strategy]:>{rw}s}  " + "  ".join(f"{x:>{c}s}" for x, c in zip(cells, cols))
+                     + f"  {fe:10.2f}  {ft:11.2f}")
+    return "\n".join(lines)
+
+
+def find_trained_run(folder):
+    """The folder holding actor.npz and config.json: ``folder`` itself or its only run."""
+    if all(os.path.isfile(os.path.join(folder, name)) for name in ("config.json", "actor.npz")):
+        return folder
+    leaves = sorted(os.path.dirname(os.path.join(root, "config.json")) for root, _, files in
+                    os.walk(folder) if "config.json" in files and "actor.npz" in files)
+    if len(leaves) == 1:
+        return leaves[0]
+    if not leaves:
+        raise FileNotFoundError(f"{folder} holds no trained run (no config.json with actor.npz)")
+    raise FileNotFoundError(f"{folder} holds {len(leaves)} runs; pass one of them, e.g. {leaves[0]}")
+
+
+def evaluate_run(folder, episodes, seed):
+    """--eval: load a run's actor and critic, run noise-free episodes, plot them."""
+    folder = find_trained_run(folder)
+    with open(os.path.join(folder, "config.json")) as f:
+        cfg = Config(**json.load(f)).resolved()
+    env = make_env(cfg)
+    dims = check_env(env)  # (obs_dim, act_dim, goal_dim)
+    check_memory({"evaluation envs": episodes * 4096 + 8 * episode_limit(env, cfg) * episodes * 2 * dims[2]})
+    agent = Agent(*dims, cfg, np.random.default_rng(0))
+    for name, net in (("actor.npz", agent.actor), ("critic.npz", agent.critic)):
+        net.load(os.path.join(folder, name))
+    seeds = np.random.default_rng(seed).integers(2 ** 63, size=episodes)
+    result = evaluate(agent.actor, [make_env(cfg) for _ in range(episodes)], seeds, record=True)
+    result["walls"] = env.walls() if hasattr(env, "walls") else None
+    return folder, cfg, result
+
+
+def eval_main(args):
+    """--eval RUN_DIR: a trained agent's success rate and return over noise-free episodes."""
+    try:
+        folder, cfg, result = evaluate_run(args.eval, args.eval_episodes, args.seed)
+    except (OSError, ValueError, TypeError) as err:  # a missing, corrupt or mismatched file
+        raise UsageError(f"--eval {args.eval}: {err}") from None
+    print(f"{folder}: success rate {result['success'].mean():.2f} over {len(result['success'])} "
+          f"noise-free episodes, average return {result['return'].mean():.1f}")
+    if not args.no_plot:
+        path = os.path.join(folder, "eval_trajectories.png")
+        save_figure(plot_trajectories(result, cfg.dim if cfg.env == "point" else 2, result["walls"]), path)
+        print(f"trajectories: {path}")
+    return 0
+
+
+def train_main(args, given):
+    """Train what the flags ask for (or what --resume's plan lists), save as it goes, report."""
+    if args.resume:
+        folder = args.resume
+        plan, configs = load_plan(folder)
+    else:
+        configs = plan_sweep(args, given)
+        task = task_label(configs[0]).lower().replace("/", "-")
+        tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{task}_{args.strategy}_seed{args.seed}"
+        folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
+        plan = {"dim": args.dim, "env": args.env, "strategy": args.strategy,
+                "configs": [dataclasses.asdict(c) for c in configs]}
+        atomic_write_text(os.path.join(folder, "plan.json"), json_text(plan))
+    kept = {i: h for i, cfg in enumerate(configs)
+            if (h := finished_run(run_folder(folder, cfg.strategy, cfg.seed))) is not None}
+    todo = [cfg for i, cfg in enumerate(configs) if i not in kept]
+    show = not args.quiet
+    in_place = sys.stderr.isatty()  # a terminal: one line updated in place; a log: every 10%
+    start, end = ("\r", "") if in_place else ("", "\n")
+    write_error = []
+
+    def progress(episode, row):
+        total = todo[0].resolved().episodes
+        if show and (in_place or episode % max(1, total // 10) == 0):
+            print(f"{start}{task_label(todo[0])} {todo[0].strategy} seed {todo[0].seed}:"
+                  f" episode {episode}/{total}  eval success {row['eval_success']:.2f}"
+                  f"  return {row['train_return']:7.1f}  eps {row['epsilon']:.3f}",
+                  end=end, file=sys.stderr, flush=True)
+
+    def run_done(n, hist):
+        try:
+            save_run(hist, run_folder(folder, hist["config"]["strategy"], hist["config"]["seed"]))
+        except OSError as err:
+            write_error.append(err)
+        if show and len(todo) > 1:
+            print(f"{start}runs saved: {len(kept) + n}/{len(configs)}", end=end, file=sys.stderr, flush=True)
+
+    with stop_on_signals() as stop:
+        def should_stop():
+            return stop.is_set() or bool(write_error)
+
+        if len(todo) == 1:
+            run_done(1, train(todo[0], callback=progress, should_stop=should_stop))
+        elif todo:
+            run_many(todo, workers_for(args.jobs, len(todo)), on_done=run_done, should_stop=should_stop)
+        if show and in_place:
+            print(file=sys.stderr)
+        if write_error:
+            raise write_error[0]
+        histories = [h for cfg in configs
+                     if (h := load_saved(run_folder(folder, cfg.strategy, cfg.seed))) is not None]
+        groups = by_strategy(histories)
+        table = summary_table(groups) if groups else "no run finished an episode"
+        atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
+        atomic_write_text(os.path.join(folder, "summary.json"), json_text([summarize(h) for h in histories]))
+        if not args.no_plot and groups and not stop.is_set():  # a stop must be quick: --resume draws it
+            point = configs[0].env == "point"
+            title = task_label(configs[0]) + (" task" if point else "")
+            save_figure(plot_curves(groups, title, configs[0].dim if point else None), os.path.join(folder, "curves.png"))
+        print(table)
+        print(f"results: {folder}")
+        for h in histories:
+            if h["diverged"]:
+                where = run_folder(folder, h["config"]["strategy"], h["config"]["seed"])
+                print(f"maxher.py: {h['config']['strategy']} seed {h['config']['seed']} stopped: {h['diverged']}; "
+                      f"its results so far are in {where}", file=sys.stderr)
+        if stop.is_set():
+            partial = sum(bool(h["interrupted"]) for h in histories)
+            print(f"maxher.py: stopped by {signal.Signals(stop.signum).name}: {len(histories) - partial} of "
+                  f"{len(configs)} runs finished and {partial} saved up to the last finished episode, in {folder}; "
+                  f"to finish: python maxher.py --resume {folder}", file=sys.stderr)
+            return 128 + stop.signum
+        return 1 if any(h["diverged"] for h in histories) else 0
+
+
+
+def main(argv=None):
+    parser = build_parser()
+    args, given = parse_flags(parser, argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    try:
+        check_modes(args, given)
+        return eval_main(args) if args.eval else train_main(args, given)
+    except UsageError as err:
+        parser.error(str(err))
+    except OSError as err:  # a file that could not be written (reads are UsageErrors): a full disk, say
+        parser.error(f"cannot write {err.filename}: {err.strerror or err}")
+    except KeyboardInterrupt:  # before training started: nothing to keep
+        print("maxher.py: interrupted before any run started", file=sys.stderr)
+        return 130
+

@@ -1,0 +1,470 @@
+"""Tests for the support code (tooling/): the command line, run folders, signals and --resume,
+workers, the memory estimate, file writing and the figures.
+
+Run:  python -m pytest -q      (from the repository's top folder, as CI does)
+"""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import maxher
+import nets
+from maxher import STRATEGIES, Agent, Batch, Config, bellman_target
+from nets import MLP
+from tooling import checks, cli, plots, runs
+from tooling.runs import run_many
+
+HERE = Path(__file__).resolve().parent.parent  # the repository
+
+
+# ----------------------------------------------------------------------------
+# tooling.py
+# ----------------------------------------------------------------------------
+def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure(tmp_path):
+    """Catches a failed write (a full disk) that leaves a half-written file, a temp file, or an error naming neither."""
+    import errno
+    import tooling
+
+    path = tmp_path / "out.txt"
+    tooling.atomic_write_text(path, "old")
+
+    def fails(f):
+        f.write(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError, match="No space left on device") as info:
+        tooling.atomic_write(path, fails)
+    assert info.value.filename == str(path) and info.value.errno == errno.ENOSPC
+    assert path.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # the usual mode of a new file, not mkstemp's 0600
+
+
+def test_memory_is_estimated_before_anything_is_allocated():
+    """Catches a run that cannot fit (Max HER's T x T batch, the buffer) starting anyway and dying of MemoryError."""
+    parts = checks.memory_estimate(Config(dim=2, strategy="future", buffer_size=10 ** 12), (2, 2, 2), 100)
+    assert parts["replay buffer"] > 10 ** 13
+    with pytest.raises(ValueError, match=r"needs about \d+(\.\d+)? TB of memory \(replay buffer \d+(\.\d+)? TB"):
+        checks.check_memory(parts)
+    maze = checks.memory_estimate(Config(env="PointMaze_UMaze-v3", strategy="max"), (4, 2, 2), 300)
+    long = checks.memory_estimate(Config(dim=2, strategy="max", max_steps=10 ** 5), (2, 2, 2), 10 ** 5)
+    pairs = "scored (transition, goal) pairs"
+    assert maze[pairs] < 2 ** 28 > long[pairs]  # scored in batches of MAX_HER_ROWS
+    small = checks.memory_estimate(Config(dim=1, strategy="future"), (1, 1, 1), 100)
+    assert pairs not in small and 10 ** 6 < sum(small.values()) < 10 ** 9
+    checks.check_memory(small)  # a default run fits
+
+
+def test_memory_estimate_reads_what_a_strategy_adds_from_its_registry_entry():
+    """Catches the estimate keeping its own list of strategies: a strategy registered as exercise 8 does, with
+    3k goals per transition, must be estimated at 3k goals, not at a default; and a bare function is refused."""
+    def relabelled(cfg):
+        return checks.memory_estimate(cfg, (1, 1, 1), 100)["relabelled transitions"]
+
+    STRATEGIES["triple"] = maxher.Strategy(maxher.relabel_future, goals=lambda k: 3 * k, uses_k=True)
+    try:
+        triple, future = relabelled(Config(strategy="triple", k=5)), relabelled(Config(strategy="future", k=5))
+        assert triple == 3 * future > 0
+        assert relabelled(Config(strategy="final")) == future / 5 and relabelled(Config(strategy="none")) == 0
+        assert "scored (transition, goal) pairs" not in checks.memory_estimate(Config(strategy="triple"), (1, 1, 1), 100)
+        STRATEGIES["bare"] = maxher.relabel_future
+        with pytest.raises(ValueError, match=r"STRATEGIES\['bare'\] must be a Strategy"):
+            Config(strategy="bare")
+    finally:
+        STRATEGIES.pop("triple")
+        STRATEGIES.pop("bare", None)
+    for name, entry in STRATEGIES.items():  # the registry's own facts, against what each relabel returns
+        ep = maxher.Episode(np.arange(9.0)[:, None], np.arange(9.0)[:, None], np.ones((8, 1)), np.array([20.0]))
+        agent = Agent(1, 1, 1, Config(hidden=3).resolved(), np.random.default_rng(0))
+        ctx = maxher.RelabelContext(rng=np.random.default_rng(0), k=3, agent=agent, env=maxher.PointGoalEnv(1),
+                                    gamma=0.98, seen=np.zeros((5, 1)), alpha=1.0)
+        t, _ = entry.relabel(ep, ctx)
+        assert len(t) == 8 * entry.goals(3), name
+
+
+def test_workers_never_outnumber_runs_or_cores(monkeypatch):
+    """Catches --jobs 100000 --seeds 2 forking thousands of processes."""
+    assert runs.workers_for(100_000, 2) == min(2, os.cpu_count())
+    assert runs.workers_for(6, 100) == min(6, os.cpu_count()) and runs.workers_for(3, 1) == 1
+    seen = []
+
+    class Pool(runs.ProcessPoolExecutor):
+        def __init__(self, max_workers, **kwargs):
+            seen.append(max_workers)
+            super().__init__(max_workers=max_workers, **kwargs)
+
+    monkeypatch.setattr(runs, "ProcessPoolExecutor", Pool)
+    run_many([Config(episodes=1, n_eval=0, seed=s) for s in range(2)], jobs=6)
+    assert seen == [2]
+
+
+def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
+    """Catches a run diverged in episode 1 crashing plot_curves, and one short seed cutting every curve short."""
+    def fake(n, diverged=None):
+        h = {panel[0]: np.linspace(0, 1, n) for panel in plots.PANELS}
+        h.update(episode=np.arange(1, n + 1), eval_success=np.full(n, 1.0), train_success=np.full(n, 1.0),
+                 config={"strategy": "future"}, diverged=diverged, interrupted=False,
+                 episodes_to_90_eval=1 if n else None, episodes_to_90_train=None,
+                 episodes_to_sustained_90_eval=1 if n else None)
+        return h
+
+    groups = {"future": [fake(20), fake(5, "non-finite loss"), fake(0, "non-finite loss")]}
+    fig = plots.plot_curves(groups, dim=2)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert "Fig. 1" not in titles[0] and "not in the paper" in titles[0] and "Fig. 3" in titles[2]
+    (line,) = [ln for ln in fig.axes[0].lines if ln.get_label().startswith("future")]
+    assert len(line.get_xdata()) == 20  # the longest run, not the shortest
+    assert "2 diverged" in line.get_label()
+    assert "3 (2 diverged)" in cli.summary_table(groups)
+
+
+def robotics_or_skip():
+    pytest.importorskip("mujoco", reason="the optional extras are not installed: pip install -r requirements-extra.txt")
+    pytest.importorskip("gymnasium_robotics", reason="the optional extras are not installed: "
+                        "pip install -r requirements-extra.txt")
+
+
+def test_smoke_real_point_maze_trains_from_the_command_line(tmp_path):
+    """Runs a few episodes of `python maxher.py --env PointMaze_UMaze-v3` on the real MuJoCo maze
+    (skipped, with its reason, without the extras): catches the adapter missing what the real env does."""
+    robotics_or_skip()
+    proc = run_cli("--env", "PointMaze_UMaze-v3", "--strategy", "max", "--episodes", "2", "--n-eval", "1",
+                   "--out", tmp_path, "--quiet", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (run,) = tmp_path.iterdir()
+    hist = runs.load_history(run / "max" / "seed0")
+    assert hist["train_length"].tolist() == [300, 300] and hist["config"]["depth"] == 2
+    assert hist["config"]["env"] == "PointMaze_UMaze-v3" and (run / "curves.png").exists()
+    assert_one_line_error(run_cli("--env", "PointMaze_Nope-v3", "--out", tmp_path), "PointMaze_Nope")
+
+
+# ----------------------------------------------------------------------------
+def run_cli(*args, timeout=120, **kwargs):
+    return subprocess.run([sys.executable, str(HERE / "maxher.py"), *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, **kwargs)
+
+
+def assert_one_line_error(proc, fragment):
+    """Exit status 2, no traceback, and one line that says what is wrong."""
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("maxher.py: error: "), proc.stderr
+    assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A run folder of one tiny 1D run, made once for the tests that read one."""
+    out = tmp_path_factory.mktemp("trained")
+    assert maxher.main(["--episodes", "2", "--out", str(out), "--quiet", "--no-plot"]) == 0
+    (run,) = out.iterdir()
+    return run / "max" / "seed0"
+
+
+BAD_FLAGS = [  # (flags, what the one line must say)
+    (["--strategy", "maxx"], "invalid choice: 'maxx'"), (["--dim", "3"], "invalid choice: 3"),
+    (["--episodes", "0"], "expected a positive integer"), (["--seeds", "0"], "expected a positive integer"),
+    (["--episodes", "ten"], "expected a positive integer, got 'ten'"), (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
+    (["--bogus"], "unrecognized arguments: --bogus"), (["--seed", "-1"], "seed must be non-negative"),
+    (["--seed", "1.5"], "invalid int value: '1.5'"), (["--gamma", "nan"], "gamma must be a finite number"),
+    (["--dt", "inf"], "dt must be a finite number"), (["--dt", "50"], "dt must be a finite number in (0, 10]"),
+    (["--tolerance", "inf"], "tolerance must be a finite number"),
+    (["--tolerance", "5"], "most episodes would start solved"),
+    (["--dim", "2", "--tolerance", "3"], "tolerance must lie in [1e-06, 1.5)"),
+    (["--tolerance", "1e-9"], "tolerance must lie in [1e-06, 5)"),
+    (["--lr-critic", "-1"], "learning rates must be positive"),
+    (["--eval-episodes", "3"], "--eval-episodes does nothing without --eval"),
+    (["--strategy", "max", "--k", "3"], "--k does nothing with --strategy max"),
+    (["--strategy", "future", "--alpha", "2"], "--alpha does nothing with --strategy future"),
+    (["--buffer-size", str(10 ** 12)], "needs about"), (["--hidden", str(10 ** 9)], "needs about"),
+    (["--n-eval", str(10 ** 9)], "needs about"), (["--seeds", str(10 ** 9)], "needs about"),
+    (["--strategy", "future", "--k", str(10 ** 6)], "needs about"),
+    (["--max-steps", str(10 ** 9)], "needs about"),
+    (["--env", "PointMaze_UMaze-v3", "--dim", "2"], "--dim does nothing with --env PointMaze_UMaze-v3"),
+    (["--env", "PointMaze_UMaze-v3", "--tolerance", "0.1"], "--tolerance does nothing with --env"),
+    (["--continuing"], "--continuing does nothing with the paper's tasks"),
+    (["--env", ""], "env must be 'point' or a Gymnasium env id"),
+    (["--depth", "0"], "expected a positive integer"), (["--eval-every", "0"], "expected a positive integer"),
+    (["--eval", "/nonexistent/run"], "holds no trained run"), (["--resume", "/nonexistent/run"], "no plan.json"),
+    (["--eval", "RUN", "--strategy", "max"], "--strategy does nothing with --eval"),
+    (["--eval", "RUN", "--resume", "RUN"], "two different modes"),
+    (["--resume", "RUN", "--episodes", "5"], "--episodes does nothing with --resume"),
+]
+
+
+@pytest.mark.parametrize("flags, fragment", BAD_FLAGS, ids=[" ".join(f)[:40] for f, _ in BAD_FLAGS])
+def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(flags, fragment, tmp_path, trained_run):
+    """Catches a CLI mistake that prints a traceback, exits with another status, hangs, or starts a run folder."""
+    flags = [str(trained_run) if f == "RUN" else f for f in flags]
+    out = [] if "--eval" in flags or "--resume" in flags else ["--out", tmp_path]
+    start = time.perf_counter()
+    assert_one_line_error(run_cli(*flags, *out, timeout=60), fragment)
+    assert time.perf_counter() - start < 30  # refused up front, not after allocating or training
+    assert not any(tmp_path.iterdir())  # nothing was started
+
+
+@pytest.mark.parametrize("where, fragment", [("file", "cannot make a run folder there (File exists)"),
+                                              ("/dev/null", "cannot make a run folder there"),
+                                              ("/dev/null/sub", "Not a directory"),
+                                              ("/proc/maxher-runs", "cannot make a run folder there")])
+def test_cli_unusable_out_folder_is_one_line(where, fragment, tmp_path):
+    """Catches a traceback when --out names a file, /dev/null or a place nobody can write."""
+    if where == "file":
+        where = tmp_path / "a-file"
+        where.write_text("not a folder")
+    assert_one_line_error(run_cli("--episodes", "1", "--out", where), fragment)
+
+
+def test_cli_corrupt_or_mismatched_parameter_file_is_one_line(trained_run, tmp_path):
+    """Catches BadZipFile/EOFError tracebacks from a truncated actor.npz, and a mismatched one accepted."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    whole = (run / "actor.npz").read_bytes()
+    (run / "actor.npz").write_bytes(whole[:len(whole) // 2])
+    assert_one_line_error(run_cli("--eval", run), "actor.npz is not a readable .npz parameter file")
+    MLP([3, 7, 1]).save(run / "actor.npz")
+    assert_one_line_error(run_cli("--eval", run), "needs {'W1': (2, 4)")
+
+
+def test_cli_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
+    """Catches a full disk turning into chained tracebacks instead of one line naming the file."""
+    import errno
+    import tooling
+
+    def full(path, write):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(tooling, "atomic_write", full)
+    for module in (cli, runs):
+        monkeypatch.setattr(module, "atomic_write_text", lambda path, text: full(path, None))
+    for module in (runs, plots, nets):
+        monkeypatch.setattr(module, "atomic_write", full)
+    with pytest.raises(SystemExit, match="^2$"):
+        maxher.main(["--episodes", "1", "--out", str(tmp_path), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("maxher.py: error: cannot write ")
+    assert err[0].endswith("plan.json: No space left on device (see --help)")
+
+
+def test_cli_help_lists_the_registry():
+    """Catches --strategy choices that are not exactly the registry's (plus 'all')."""
+    proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), "--help"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0
+    assert "--strategy {" + ",".join([*STRATEGIES, "all"]) + "}" in proc.stdout.replace("\n", "")
+    assert "--eval RUN_DIR" in proc.stdout
+
+
+def test_cli_run_folder_and_eval(tmp_path, capsys):
+    """Catches a run folder missing a file, half-written files, and --eval failing on a real run."""
+    assert maxher.main(["--dim", "2", "--strategy", "future", "--episodes", "3", "--out", str(tmp_path),
+                        "--quiet"]) == 0
+    (run,) = tmp_path.iterdir()
+    leaf = run / "future" / "seed0"
+    for name in ("config.json", "metrics.csv", "history.npz", "actor.npz", "critic.npz", "summary.json"):
+        assert (leaf / name).is_file(), name
+    assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    lines = (leaf / "metrics.csv").read_text().splitlines()
+    assert lines[0].startswith("episode,train_return") and len(lines) == 4
+    assert json.loads((leaf / "config.json").read_text())["hidden"] == 20
+    hist = runs.load_history(leaf)
+    assert hist["eval_success"].shape == (3,) and hist["q_snapshots"]["q"].shape == (2, 41, 41)
+    assert not [p for p in tmp_path.rglob(".tmp-*")]  # no half-written files
+    capsys.readouterr()
+    assert maxher.main(["--eval", str(run), "--eval-episodes", "4"]) == 0
+    assert "success rate" in capsys.readouterr().out
+    assert (leaf / "eval_trajectories.png").is_file()
+    # a critic of the wrong shape is a clear error, exit status 2
+    MLP([3, 7, 1]).save(leaf / "critic.npz")
+    with pytest.raises(SystemExit, match="^2$"):
+        maxher.main(["--eval", str(leaf)])
+    assert "needs" in capsys.readouterr().err
+
+
+def test_config_json_records_only_the_fields_that_apply_to_the_task(tmp_path):
+    """Catches a maze run recording the point task's dim, dt and tolerance (or a point run the maze's continuing),
+    and a recorded config that does not load back into the config that ran."""
+    from test_maxher import adapted_stand_in
+
+    point = maxher.train(Config(dim=2, episodes=2, n_eval=1))
+    maze = maxher.train(Config(env="stand-in maze", hidden=4, episodes=2, n_eval=1, batch_size=8), adapted_stand_in)
+    for hist, absent in ((point, {"continuing"}), (maze, {"dim", "dt", "tolerance", "ground_truth"})):
+        folder = tmp_path / hist["config"]["env"]
+        runs.save_run(hist, folder)
+        recorded = json.loads((folder / "config.json").read_text())
+        assert absent.isdisjoint(recorded) and set(recorded) | absent == set(hist["config"])
+        assert Config(**recorded) == Config(**hist["config"])  # what is left out is what the task never reads
+
+
+def test_cli_several_strategies_and_seeds(tmp_path, capsys):
+    """Catches --strategy all / --seeds losing runs or writing them to the wrong folders."""
+    assert maxher.main(["--strategy", "all", "--seeds", "2", "--episodes", "2", "--jobs", "2",
+                        "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    (run,) = tmp_path.iterdir()
+    assert sorted(p.name for p in run.iterdir() if p.is_dir()) == sorted(STRATEGIES)
+    assert (run / "max" / "seed1" / "actor.npz").is_file()
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(summary) == 2 * len(STRATEGIES)
+    out = capsys.readouterr().out
+    assert all(s in out for s in STRATEGIES)
+
+
+def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
+    """Catches a diverged run that exits 0, hides where it diverged, or writes nothing."""
+    code = maxher.main(["--episodes", "3", "--lr-critic", "1e200", "--no-clip-target",
+                        "--out", str(tmp_path), "--quiet"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "max seed 0 stopped: non-finite loss at episode 1, step" in err  # diverges in its first episode
+    (run,) = tmp_path.iterdir()
+    assert json.loads((run / "max" / "seed0" / "summary.json").read_text())["diverged"]
+    assert "1 (1 diverged)" in (run / "summary.txt").read_text()
+    assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"  # a run with no finished episode still plots
+
+
+# -- Ctrl-C, SIGTERM and --resume ---------------------------------------------------
+def session_processes(sid):
+    """Pids of the live processes in session ``sid`` (a CLI started with start_new_session=True and its workers)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == sid and fields[0] != "Z":  # field 6 of stat: the session id
+                pids.append(int(entry))
+    return pids
+
+
+def interrupted_cli(tmp_path, flags, sig, to_group, after_saved):
+    """Start the CLI in its own session, wait until ``after_saved`` runs are saved, send ``sig`` (to the
+    whole process group, as a terminal's Ctrl-C does, or to the main process only); return what it did."""
+    proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while len(list(tmp_path.glob("*/*/seed*/summary.json"))) < after_saved or not list(tmp_path.glob("*/plan.json")):
+        assert proc.poll() is None and time.time() < deadline, "the run ended before it could be interrupted"
+        time.sleep(0.05)
+    time.sleep(1.0)  # well inside a run
+    sent = time.time()
+    (os.killpg if to_group else os.kill)(proc.pid, sig)
+    out, err = proc.communicate(timeout=60)
+    took = time.time() - sent
+    time.sleep(0.2)
+    return proc.returncode, out, err, took, session_processes(proc.pid)
+
+
+def metrics(run_dir):
+    """{run: its saved arrays, wall time aside} for every run of a run folder."""
+    out = {}
+    for npz in sorted(run_dir.glob("*/seed*/history.npz")):
+        with np.load(npz) as data:
+            out[str(npz.parent.relative_to(run_dir))] = {k: data[k] for k in data.files if k != "wall_time"}
+    return out
+
+
+def test_ctrl_c_on_a_single_run_keeps_every_finished_episode(tmp_path):
+    """Catches Ctrl-C losing every finished episode, leaving an empty folder, a traceback or a half-written file."""
+    code, out, err, took, left = interrupted_cli(tmp_path, ["--dim", "2", "--episodes", "300", "--quiet"],
+                                                 signal.SIGINT, to_group=True, after_saved=0)
+    assert code == 130 and took < 5 and not left
+    assert "Traceback" not in err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("maxher.py: stopped by SIGINT: 0 of 1 runs finished and 1 saved up to the last "
+                           "finished episode")
+    (run,) = tmp_path.iterdir()
+    summary = json.loads((run / "max" / "seed0" / "summary.json").read_text())
+    assert summary["interrupted"] is True and 0 < summary["episodes"] < 300
+    assert len((run / "max" / "seed0" / "metrics.csv").read_text().splitlines()) == summary["episodes"] + 1
+    assert not list(tmp_path.rglob(".tmp-*"))
+
+
+@pytest.mark.parametrize("sig, to_group", [(signal.SIGINT, True), (signal.SIGTERM, False)])
+def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_bit(tmp_path, sig, to_group):
+    """Catches a sweep that runs its queue after Ctrl-C, discards finished runs, leaves orphan workers on
+    SIGTERM, or resumes into numbers that differ from an uninterrupted sweep."""
+    flags = ["--dim", "2", "--strategy", "future", "--seeds", "4", "--episodes", "100", "--jobs", "2", "--quiet"]
+    code, out, err, took, left = interrupted_cli(tmp_path / "cut", flags, sig, to_group, after_saved=1)
+    assert code == 128 + sig and took < 5 and not left, (code, took, left)
+    (run,) = (tmp_path / "cut").iterdir()
+    assert f"maxher.py: stopped by {signal.Signals(sig).name}: " in err and f"--resume {run}" in err
+    saved = [json.loads(p.read_text()) for p in run.glob("future/seed*/summary.json")]
+    assert 1 <= sum(not s["interrupted"] for s in saved) < 4  # the finished runs, not the queue
+    assert all(0 <= s["episodes"] < 100 for s in saved if s["interrupted"])  # 0: stopped in its first episode
+    assert "interrupted" in (run / "summary.txt").read_text()
+    resumed = run_cli("--resume", run, "--quiet")
+    assert resumed.returncode == 0, resumed.stderr
+    whole = run_cli(*flags, "--out", tmp_path / "whole")
+    assert whole.returncode == 0, whole.stderr
+    (reference,) = (tmp_path / "whole").iterdir()
+    a, b = metrics(run), metrics(reference)
+    assert sorted(a) == [f"future/seed{s}" for s in range(4)] and sorted(a) == sorted(b)
+    for name in a:
+        assert sorted(a[name]) == sorted(b[name])
+        for key in a[name]:
+            assert np.array_equal(a[name][key], b[name][key], equal_nan=True), (name, key)
+    assert (run / "summary.txt").read_text() == (reference / "summary.txt").read_text()
+    assert (run / "curves.png").is_file()
+
+
+def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
+    """Catches --resume retraining runs that were already complete."""
+    assert maxher.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    (run,) = tmp_path.iterdir()
+    before = {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")}
+    assert maxher.main(["--resume", str(run), "--quiet", "--no-plot"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")} == before
+
+
+def test_collapse_report_reads_a_run_folder(trained_run):
+    """Catches the 1D collapse analysis breaking on a real run folder, or a remedy that is not a valid Config."""
+    from studies import groundtruth
+
+    text = groundtruth.collapse_report(str(trained_run.parent.parent))
+    lines = text.splitlines()
+    assert lines[0].startswith("strategy") and lines[1].split()[:2] == ["max", "0"]
+    for change in groundtruth.REMEDIES.values():
+        Config(dim=1, **change)
+
+
+def test_paper_preset_runs_the_printed_algorithm(tmp_path):
+    """Catches --preset paper that does not apply the printed choices, or overrides a flag given explicitly."""
+    assert maxher.main(["--preset", "paper", "--eps-schedule", "step", "--episodes", "2", "--out", str(tmp_path),
+                        "--quiet", "--no-plot"]) == 0
+    (run,) = tmp_path.iterdir()
+    cfg = json.loads((run / "max" / "seed0" / "config.json").read_text())
+    assert cfg["eps_schedule"] == "step"  # given explicitly: it wins
+    assert all(cfg[k] == v for k, v in maxher.PAPER.items() if k != "eps_schedule")
+    agent = Agent(1, 1, 1, Config(hidden=3).resolved(), np.random.default_rng(0))
+    batch = Batch(np.zeros((4, 1)), np.zeros((4, 1)), np.full(4, 100.0), np.zeros((4, 1)), np.zeros((4, 1)), np.ones(4))
+    with_done = bellman_target(agent, batch.r, batch.o2, batch.g, batch.done, 0.5, (-np.inf, np.inf))
+    assert np.array_equal(with_done, batch.r)  # terminal: no bootstrap
+    printed = dataclasses.replace(Config(hidden=3), terminal_in_target=False, printed_target_update=True).resolved()
+    before = agent.critic.params.flat.copy()
+    maxher.optimise(agent, batch, printed, (-np.inf, np.inf))
+    assert np.array_equal(agent.critic_targ.params.flat, agent.critic.params.flat)  # erratum 1 as printed
+    assert not np.array_equal(agent.critic.params.flat, before)
+
+
+def test_missing_extras_are_one_line_saying_what_to_install():
+    """Catches `--env PointMaze_UMaze-v3` without Gymnasium-Robotics ending in an ImportError traceback."""
+    code = ("import sys; sys.modules['gymnasium_robotics'] = None; sys.argv[0] = 'maxher.py'; import maxher; "
+            "sys.exit(maxher.main(['--env', 'PointMaze_UMaze-v3', '--episodes', '1']))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=HERE)
+    assert_one_line_error(proc, "env PointMaze_UMaze-v3 needs the optional extras: pip install -r requirements-extra.txt")
+    assert (HERE / "requirements-extra.txt").read_text().count("==") == 3  # gymnasium, -robotics, mujoco pinned
