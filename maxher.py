@@ -22,16 +22,17 @@ Where the paper is wrong or silent, a comment says so and points to the
 README's "Errata" and "Choices the paper leaves open".
 """
 
+import tooling
+
+if __name__ == "__main__":
+    tooling.quiet_interrupts("maxher.py")  # Ctrl-C while the imports run: one line, no traceback
+    tooling.one_blas_thread()  # before NumPy is imported
+
 import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
-
-import tooling
-
-if __name__ == "__main__":
-    tooling.one_blas_thread()  # before NumPy is imported
 
 import numpy as np
 
@@ -622,9 +623,11 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     """
     from tooling import checks, record  # not Alg. 1; imported here because both import this file
 
+    if not isinstance(cfg, Config):
+        raise ValueError(f"train() takes a Config, got {cfg!r}")
     cfg = cfg.resolved()
     rng = RunGenerators.from_seed(cfg.seed)
-    make = env_factory or functools.partial(make_env, cfg)
+    make = checks.guarded(env_factory or functools.partial(make_env, cfg), cfg)  # every reset and step checked
     env = make()
     obs_dim, act_dim, goal_dim = checks.preflight(cfg, env)  # the env's contract and the memory, up front
     relabel = STRATEGIES[cfg.strategy].relabel

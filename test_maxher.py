@@ -827,6 +827,81 @@ def test_train_checks_the_env_contract_up_front():
     assert checks.check_env(TinyGoalEnv()) == (2, 1, 1)
 
 
+class Broken(TinyGoalEnv):
+    """TinyGoalEnv with one method broken as a real env might break it (``how``), from its ``after``-th call on."""
+
+    def __init__(self, how, after=1):
+        super().__init__()
+        self.how, self.after, self.steps = how, after, 0
+
+    def reset(self, seed=None):
+        obs, info = super().reset(seed)
+        if self.how == "reset returns the observation only":
+            return obs
+        if self.how == "an observation whose shape differs from its space":
+            obs = {**obs, "observation": np.zeros(3)}
+        return obs, info
+
+    def step(self, a):
+        obs, r, terminated, truncated, info = super().step(a)
+        self.steps += 1
+        if self.steps < self.after:
+            return obs, r, terminated, truncated, info
+        broken = {"step returns a 4-tuple (the old Gym API)": lambda: (obs, r, terminated or truncated, info),
+                  "a reward of [r]": lambda: (obs, [r], terminated, truncated, info),
+                  "a reward that is a str": lambda: (obs, "-1", terminated, truncated, info),
+                  "a reward of None": lambda: (obs, None, terminated, truncated, info),
+                  "achieved_goal changing shape mid-episode":
+                      lambda: ({**obs, "achieved_goal": np.zeros(2)}, r, terminated, truncated, info),
+                  "an episode that runs past its declared limit": lambda: (obs, r, False, False, info)}
+        return broken.get(self.how, lambda: (obs, r, terminated, truncated, info))()
+
+    def compute_terminated(self, ag, g, info):
+        out = super().compute_terminated(ag, g, info)
+        return out.tolist() if self.how == "compute_terminated returning a list" else out
+
+
+@pytest.mark.parametrize("how, fragment", [
+    ("reset returns the observation only", "reset() must return (observation, info)"),
+    ("an observation whose shape differs from its space", "reset() returned observation of shape (3,); its "
+     "observation_space says (2,)"),
+    ("step returns a 4-tuple (the old Gym API)", "step() must return (observation, reward, terminated, truncated, "
+     "info) as Gymnasium's API does, got a tuple of length 4"),
+    ("a reward of [r]", "step() must return a number as its reward, got a list of length 1"),
+    ("a reward that is a str", "step() must return a number as its reward, got '-1' (str)"),
+    ("a reward of None", "step() must return a number as its reward, got None (NoneType)"),
+    ("achieved_goal changing shape mid-episode", "step() returned achieved_goal of shape (2,); its observation_space "
+     "says (1,)"),
+    ("compute_terminated returning a list", None),  # of the right length: taken as the array it means
+    ("an episode that runs past its declared limit", "has run 7 steps without ending, past the 6 it declares"),
+])
+def test_a_broken_env_is_a_value_error_naming_the_method_and_what_it_returned(how, fragment):
+    """Catches an env that breaks Gymnasium's API (at any step, not only the first) surfacing as a KeyError, an
+    unpack error or a broadcast error from inside train(), or looping forever past its declared time limit."""
+    after = 3 if how == "achieved_goal changing shape mid-episode" else 1
+
+    class Declared(Broken):
+        max_steps = 6  # what the memory estimate reads; TinyGoalEnv's episodes end by then unless broken
+
+        def step(self, a):
+            if self.how == "an episode that runs past its declared limit":
+                self.t = 0  # never lets its own time limit end the episode
+            return super().step(a)
+
+    if fragment is None:
+        hist = train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
+        assert len(hist["episode"]) == TINY["episodes"] and np.all(np.isfinite(hist["relabel_success"]))
+        return
+    with pytest.raises(ValueError, match=re.escape(fragment)):
+        train(Config(strategy="none", **TINY), env_factory=lambda: Declared(how, after))
+
+
+def test_train_takes_a_config():
+    """Catches train({}) failing with an AttributeError instead of saying what it needs."""
+    with pytest.raises(ValueError, match=r"train\(\) takes a Config, got \{\}"):
+        train({})
+
+
 # -- Gymnasium's goal-env API, without Gymnasium -------------------------------
 class GymLikeBox:
     """A faithful copy of what train() may touch on gymnasium.spaces.Box: float32 bounds, and a
@@ -1015,6 +1090,8 @@ def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
         def make(cls, env_id, **kwargs):
             if "Nope" in env_id:
                 raise cls.error.Error(f"Environment `{env_id}` doesn't exist.")
+            if "Push" in env_id:  # what FetchReach did under MuJoCo 4: an assertion inside Gymnasium-Robotics
+                raise AssertionError("")
             made.append((env_id, kwargs))
             env = StandInPointMaze(continuing_task=kwargs.get("continuing_task", False))
             env.reward_type = "dense" if "Dense" in env_id else "sparse"
@@ -1029,6 +1106,8 @@ def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
     assert gymgoal.make("FetchReach-v4").reward_range is None and made[-1][1] == {}
     with pytest.raises(ValueError, match="env 'PointMaze_Nope-v3': Environment `PointMaze_Nope-v3` doesn't exist"):
         gymgoal.make("PointMaze_Nope-v3")
+    with pytest.raises(ValueError, match=r"env 'FetchPush-v4' could not be built: AssertionError: .*requirements-extra"):
+        gymgoal.make("FetchPush-v4")
 
 
 @pytest.mark.parametrize("continuing", [True, False])
@@ -1082,7 +1161,7 @@ def test_max_her_in_batches_equals_one_batch_and_leaves_t_100_whole():
 def test_maze_defaults_are_documented_and_used():
     """Catches the maze defaults drifting from the README's table, or leaking into the paper's tasks."""
     maze = Config(env="PointMaze_UMaze-v3").resolved()
-    readme = (HERE / "README.md").read_text()
+    readme = (HERE / "studies" / "README.md").read_text()
     for name, value in maxher.TASK_DEFAULTS["gym"].items():
         assert getattr(maze, name) == value
         if value is not None:

@@ -27,7 +27,6 @@ table reports medians.  What is measured:
 """
 
 import argparse
-import json
 import multiprocessing
 import os
 import platform
@@ -44,7 +43,7 @@ import numpy as np
 
 import maxher
 from maxher import Agent, Config, Episode, max_her_scores, q_value, train
-from tooling import atomic_write_text
+from tooling import atomic_write_text, json_text
 from tooling.record import evaluate
 from tooling.runs import run_many
 
@@ -352,7 +351,7 @@ def main(argv=None):
     result["max_her_at_maze_T"] = maze_scoring(reps)
     result["maze_costs"] = maze_costs(reps)
     print_table(result)
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    atomic_write_text(args.out, json_text(result))
     print(f"\nwritten: {args.out}")
 
 

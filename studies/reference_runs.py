@@ -76,7 +76,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     now = current()
     if args.write:
-        tooling.atomic_write_text(PATH, json.dumps({"platform": platform_id(), "runs": now}, indent=1) + "\n")
+        tooling.atomic_write_text(PATH, tooling.json_text({"platform": platform_id(), "runs": now}, indent=1))
         print(f"written: {PATH}")
         return 0
     with open(PATH) as f:

@@ -33,7 +33,7 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import Config
-from tooling import atomic_write_text
+from tooling import atomic_write_text, finite_or_none
 from tooling.runs import run_many
 
 VARIANTS = ("future", "episode", "max", "max-soft", "max-future", "future+max")  # episode: max-soft at alpha = 0
@@ -127,7 +127,7 @@ def load_saved(path):
 def write_results(out, saved, text):
     """OUT.json (the per-run numbers and the tables) and OUT.md (the tables), atomically; prints the tables."""
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    atomic_write_text(out + ".json", json.dumps(saved, indent=1))
+    atomic_write_text(out + ".json", json.dumps(finite_or_none(saved), indent=1, allow_nan=False))  # strict JSON
     atomic_write_text(out + ".md", text)
     print(text)
 

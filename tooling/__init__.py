@@ -10,12 +10,16 @@
 and here, imported by all of them:
 
     one_blas_thread()            call before NumPy is imported, in a script's __main__
+    quiet_interrupts(prog)       and this: Ctrl-C while the imports run ends with one line, not a traceback
     atomic_write(path, write)    write a file so that no reader ever sees it half-written
     atomic_write_text(path, s)
+    json_text(obj, indent=2)     strict JSON: a NaN or infinity is written as null, never as NaN
 
 This file imports no NumPy, so that a script can call ``one_blas_thread`` first.
 """
 
+import json
+import math
 import os
 import tempfile
 
@@ -32,6 +36,19 @@ def one_blas_thread():
         os.environ.setdefault(name, "1")
 
 
+def quiet_interrupts(prog):
+    """Until the program installs its own handlers, SIGINT ends it with one line and status 130, not with a
+    KeyboardInterrupt traceback from inside an import (nothing has been written yet)."""
+    import signal
+    import sys
+
+    def leave(signum, frame):
+        sys.stderr.write(f"{prog}: interrupted before any run started\n")
+        os._exit(128 + signum)
+
+    signal.signal(signal.SIGINT, leave)
+
+
 def atomic_write(path, write):
     """Call ``write(file)`` on a temporary file beside ``path``, then rename it over ``path``.
 
@@ -41,7 +58,10 @@ def atomic_write(path, write):
     """
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    except OSError as err:  # an unwritable folder: name the file being written, not the temporary one
+        raise OSError(err.errno, err.strerror, path) from None
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -60,3 +80,19 @@ def atomic_write(path, write):
 def atomic_write_text(path, text):
     """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`atomic_write`."""
     atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def finite_or_none(obj):
+    """``obj`` with every float that is NaN or infinite replaced by None, through dicts, lists and tuples."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_none(v) for v in obj]
+    return obj
+
+
+def json_text(obj, indent=2):
+    """``obj`` as strict JSON text (NaN and infinities as null, which every JSON reader accepts), with a newline."""
+    return json.dumps(finite_or_none(obj), indent=indent, allow_nan=False) + "\n"

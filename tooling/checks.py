@@ -101,6 +101,7 @@ def check_env(env):
     compute_terminated vectorised over a batch -- and raises ValueError naming
     the method or space and the shapes it got against those expected.
     """
+    env = env.env if isinstance(env, Guard) else env  # the env itself: the Guard checks calls, not this probe
     try:
         spaces = {key: env.observation_space[key] for key in ("observation", "achieved_goal", "desired_goal")}
     except (KeyError, TypeError, AttributeError) as err:
@@ -158,13 +159,20 @@ def memory_estimate(cfg, dims, max_steps):
         "networks": 8 * params * f,  # online and target, Adam's m and v, gradients, temporaries
         "minibatch": 12 * cfg.batch_size * (row + 2 * cfg.depth * h) * f,
         "relabelled transitions": 4 * max_steps * per_transition * (row + goal + 2) * f,
-        "evaluation envs": cfg.n_eval * 4096 + 8 * cfg.n_eval * (obs + goal) * f,
+        "evaluation envs": cfg.n_eval * 4096 + 8 * cfg.n_eval * (obs + goal) * f
+                           + (recorded_paths(cfg.n_eval, max_steps, goal) if cfg.ground_truth else 0),
         "history": history_bytes(cfg),
     }
     if strategy.reads_critic:  # (transition, goal) pairs through the networks at once
         pairs = strategy.scored_pairs(max_steps, cfg.k)
         parts["scored (transition, goal) pairs"] = 6 * pairs * (row + goal + 2 * cfg.depth * h) * f
     return parts
+
+
+def recorded_paths(episodes, max_steps, goal_dim):
+    """Bytes of the achieved goals that evaluate(record=True) keeps: one small array per step of each episode
+    (about 112 bytes of NumPy header each, measured with tracemalloc), then one array per episode of them all."""
+    return episodes * (max_steps + 1) * (144 + 16 * goal_dim) + episodes * 4096
 
 
 def history_bytes(cfg):
@@ -175,13 +183,26 @@ def history_bytes(cfg):
 
 
 def available_memory():
-    """Bytes of memory available to a new allocation (MemAvailable), or None if unknown."""
+    """Bytes a new allocation can get: the machine's MemAvailable, and no more than this process's address-space
+    limit (RLIMIT_AS, `ulimit -v`) leaves beyond what it already maps; None if neither is known."""
+    limits = []
     try:
         with open("/proc/meminfo") as f:
             fields = dict(line.split(":", 1) for line in f)
-        return int(fields["MemAvailable"].split()[0]) * 1024
+        limits.append(int(fields["MemAvailable"].split()[0]) * 1024)
     except (OSError, KeyError, ValueError):
-        return None
+        pass
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+        if soft != resource.RLIM_INFINITY:
+            with open("/proc/self/status") as f:
+                mapped = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmSize:"))
+            limits.append(max(0, soft - mapped))
+    except (ImportError, OSError, StopIteration, ValueError):
+        pass
+    return min(limits) if limits else None
 
 
 def gib(n):
@@ -202,3 +223,97 @@ def check_memory(parts, copies=1, extra=0):
         runs = f" for {copies} runs at once" if copies > 1 else ""
         raise ValueError(f"this needs about {gib(need)} of memory{runs} ({detail} per run"
                          + (f", histories {gib(extra)}" if extra else "") + f"), but {gib(have)} are available")
+
+
+# ----------------------------------------------------------------------------
+# Every reset and step of an env that is not the paper's own, checked as it happens
+# ----------------------------------------------------------------------------
+OBS_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+def guarded(make, cfg):
+    """A factory like ``make`` whose envs check every reset, step and reward computation (the Guard); the
+    paper's own env, PointGoalEnv, is tested and comes unwrapped."""
+    def make_guarded():
+        env = make()
+        return env if isinstance(env, PointGoalEnv) else Guard(env, cfg)
+    return make_guarded
+
+
+def describe(value):
+    """A short description of a value for an error message: its type, and its shape or length."""
+    shape = getattr(value, "shape", None)
+    if shape is not None:
+        return f"{type(value).__name__} of shape {tuple(shape)}"
+    if isinstance(value, (tuple, list, dict)):
+        return f"a {type(value).__name__} of length {len(value)}"
+    return f"{value!r} ({type(value).__name__})"
+
+
+class Guard:
+    """A goal env whose reset, step, compute_reward and compute_terminated are checked at every call against
+    what train() relies on (Gymnasium's goal-env API), so that a broken env raises a ValueError naming the
+    method and what it returned, not a KeyError or a broadcast error deep in NumPy.  It also enforces the
+    episode limit that the memory estimate assumed.  Everything else is the env's own."""
+
+    def __init__(self, env, cfg):
+        self.env, self.cfg, self.steps, self.limit = env, cfg, 0, None
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def _observation(self, obs, method):
+        try:
+            arrays = {key: np.asarray(obs[key]) for key in OBS_KEYS}
+        except (KeyError, TypeError, IndexError):
+            raise ValueError(f"{method} must return an observation dict with {', '.join(OBS_KEYS)}, got "
+                             f"{describe(obs)}") from None
+        for key, value in arrays.items():
+            expected = tuple(self.env.observation_space[key].shape)
+            if value.shape != expected:
+                raise ValueError(f"{method} returned {key} of shape {value.shape}; its observation_space says "
+                                 f"{expected}")
+        return obs
+
+    def reset(self, seed=None, **kwargs):
+        out = self.env.reset(seed=seed, **kwargs)
+        if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[1], dict)):
+            raise ValueError(f"reset() must return (observation, info) as Gymnasium's API does, got {describe(out)}")
+        if self.limit is None:
+            self.limit = episode_limit(self.env, self.cfg)
+        self.steps = 0
+        return self._observation(out[0], "reset()"), out[1]
+
+    def step(self, action):
+        out = self.env.step(action)
+        if not (isinstance(out, tuple) and len(out) == 5):
+            raise ValueError(f"step() must return (observation, reward, terminated, truncated, info) as "
+                             f"Gymnasium's API does, got {describe(out)}")
+        obs, reward, terminated, truncated, info = out
+        self._observation(obs, "step()")
+        if isinstance(reward, (bool, np.bool_)) or not isinstance(reward, (int, float, np.integer, np.floating)):
+            raise ValueError(f"step() must return a number as its reward, got {describe(reward)}")
+        for name, flag in (("terminated", terminated), ("truncated", truncated)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise ValueError(f"step() must return {name} as a bool, got {describe(flag)}")
+        if not isinstance(info, dict):
+            raise ValueError(f"step() must return info as a dict, got {describe(info)}")
+        self.steps += 1
+        if self.steps > self.limit and not (terminated or truncated):
+            raise ValueError(f"the env's episode has run {self.steps} steps without ending, past the {self.limit} "
+                             "it declares (max_steps or spec.max_episode_steps), which the memory estimate assumed")
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def _vectorised(self, method, achieved_goal, desired_goal, info):
+        out = np.asarray(getattr(self.env, method)(achieved_goal, desired_goal, info))
+        expected = np.shape(achieved_goal)[:-1]
+        if out.shape != expected:
+            raise ValueError(f"{method} on goals of shape {np.shape(achieved_goal)} must return shape {expected}, "
+                             f"got {describe(out)}")
+        return out
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return self._vectorised("compute_reward", achieved_goal, desired_goal, info)
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        return self._vectorised("compute_terminated", achieved_goal, desired_goal, info)

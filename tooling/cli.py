@@ -9,6 +9,7 @@ Every mistake is one line, ``maxher.py: error: ...``, and exit status 2 (docs/re
 """
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -19,11 +20,11 @@ import time
 import numpy as np
 
 from maxher import EPS_SCHEDULES, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env, train
-from tooling import atomic_write_text, gymgoal
-from tooling.checks import check_env, check_memory, episode_limit, history_bytes, memory_estimate
+from tooling import atomic_write_text, gymgoal, json_text
+from tooling.checks import check_env, check_memory, episode_limit, history_bytes, memory_estimate, recorded_paths
 from tooling.plots import plot_curves, plot_trajectories, save_figure, task_label
 from tooling.record import evaluate
-from tooling.runs import (by_strategy, finished_run, json_text, load_saved, run_folder, run_many, run_notes,
+from tooling.runs import (by_strategy, load_saved, mismatch, run_folder, run_many, run_notes,
                           save_run, stop_on_signals, summarize, workers_for)
 
 
@@ -157,7 +158,7 @@ def new_run_folder(out, name):
 
 
 def plan_sweep(args, given):
-    """The configs a training command asks for, checked (values, then memory) before any is built."""
+    """The configs a training command asks for, checked (values, env, memory) before any is built."""
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
     if args.preset == "paper":
         fields.update({k: v for k, v in PAPER.items() if k not in given})
@@ -166,31 +167,89 @@ def plan_sweep(args, given):
         firsts = [Config(**{**fields, "strategy": s}) for s in strategies]
     except ValueError as err:
         raise UsageError(str(err)) from None
-    n_runs = len(strategies) * args.seeds
+    dims = check_sweep(firsts, len(firsts) * args.seeds, args.jobs)  # before a list of a billion configs is made
+    return [dataclasses.replace(c, seed=args.seed + i) for c in firsts for i in range(args.seeds)], dims
+
+
+def task_of(cfg):
+    """What decides a run's env and so its networks' shapes."""
+    return cfg.env, cfg.dim
+
+
+def check_sweep(configs, n_runs, jobs):
+    """UsageError unless a sweep of ``n_runs`` runs of the ``configs``' kinds can start: each of their envs
+    builds and keeps Gymnasium's goal-env contract, and the runs fit in memory, as many at once as there are
+    workers.  Returns {task_of(config): (obs_dim, act_dim, goal_dim)}."""
+    dims, limits, largest = {}, {}, {}
     try:
-        env = make_env(firsts[0])  # for a Gymnasium env: are the extras installed, is the id known
-        dims, steps = check_env(env), episode_limit(env, firsts[0].resolved())
+        for cfg in configs:
+            made = dataclasses.replace(cfg.resolved(), strategy="none", seed=0)  # what make_env reads of it
+            if made not in limits:
+                env = make_env(made)  # for a Gymnasium env: are the extras installed, is the id known
+                dims[task_of(cfg)], limits[made] = check_env(env), episode_limit(env, made)
+            parts = memory_estimate(cfg, dims[task_of(cfg)], limits[made])
+            largest = max(largest, parts, key=lambda p: sum(p.values()))
+        check_memory(largest, copies=workers_for(jobs, n_runs), extra=n_runs * history_bytes(configs[0]))
     except ValueError as err:
         raise UsageError(str(err)) from None
-    largest = max((memory_estimate(c, dims, steps) for c in firsts), key=lambda p: sum(p.values()))
-    try:
-        check_memory(largest, copies=workers_for(args.jobs, n_runs), extra=n_runs * history_bytes(firsts[0]))
-    except ValueError as err:
-        raise UsageError(str(err)) from None
-    return [dataclasses.replace(c, seed=args.seed + i) for c in firsts for i in range(args.seeds)]
+    return dims
 
 
 def load_plan(folder):
-    """--resume: the configs that a sweep's plan.json lists."""
+    """--resume: the configs that a sweep's plan.json lists (at least one, each a valid Config)."""
     path = os.path.join(folder, "plan.json")
     try:
         with open(path) as f:
             plan = json.load(f)
-        return plan, [Config(**c) for c in plan["configs"]]
+        configs = [Config(**c) for c in plan["configs"]]
     except FileNotFoundError:
         raise UsageError(f"--resume {folder}: no plan.json there (not a run folder of maxher.py)") from None
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise UsageError(f"--resume {folder}: {path} is not a readable plan ({err})") from None
+    if not configs:
+        raise UsageError(f"--resume {folder}: {path} lists no runs")
+    return plan, configs
+
+
+@contextlib.contextmanager
+def locked(folder):
+    """Within the block, hold an exclusive lock on a run folder: a second command on it is a UsageError.
+
+    The lock (flock on ``folder/.lock``) goes with the process however it ends, and is shared with
+    the workers it starts, which die with it."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield
+        return
+    try:
+        fd = os.open(os.path.join(folder, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise UsageError(f"{folder}: cannot lock it ({err.strerror or err})") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UsageError(f"{folder} is in use by another maxher.py command: wait for it to end, "
+                             "or stop it") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def probe_writable(folder):
+    """UsageError now, before any training, if a run's files cannot be written into ``folder`` (which is left
+    as it was: a folder made for the probe is removed again)."""
+    made = not os.path.exists(folder)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        atomic_write_text(os.path.join(folder, ".probe"), "")
+        os.unlink(os.path.join(folder, ".probe"))
+    except OSError as err:
+        raise UsageError(f"cannot write the run's files into {folder}: {err.strerror or err}") from None
+    if made:
+        with contextlib.suppress(OSError):
+            os.removedirs(folder)  # and its parents while they are empty: never the run folder, which has plan.json
 
 
 def summary_table(groups):
@@ -239,7 +298,7 @@ def evaluate_run(folder, episodes, seed):
         cfg = Config(**json.load(f)).resolved()
     env = make_env(cfg)
     dims = check_env(env)  # (obs_dim, act_dim, goal_dim)
-    check_memory({"evaluation envs": episodes * 4096 + 8 * episode_limit(env, cfg) * episodes * 2 * dims[2]})
+    check_memory({"recorded evaluation episodes": recorded_paths(episodes, episode_limit(env, cfg), dims[2])})
     agent = Agent(*dims, cfg, np.random.default_rng(0))
     for name, net in (("actor.npz", agent.actor), ("critic.npz", agent.critic)):
         net.load(os.path.join(folder, name))
@@ -264,26 +323,53 @@ def eval_main(args):
     return 0
 
 
-def train_main(args, given):
-    """Train what the flags ask for (or what --resume's plan lists), save as it goes, report."""
+def open_sweep(args, given, hold):
+    """(folder, configs, dims) of a training command: a new run folder with its plan, or --resume's; locked
+    for as long as the ExitStack ``hold`` lasts."""
     if args.resume:
         folder = args.resume
+        if not os.path.isdir(folder):
+            raise UsageError(f"--resume {folder}: no plan.json there (no such folder)")
+        hold.enter_context(locked(folder))
         plan, configs = load_plan(folder)
-    else:
-        configs = plan_sweep(args, given)
-        task = task_label(configs[0]).lower().replace("/", "-")
-        tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{task}_{args.strategy}_seed{args.seed}"
-        folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
-        plan = {"dim": args.dim, "env": args.env, "strategy": args.strategy,
-                "configs": [dataclasses.asdict(c) for c in configs]}
-        atomic_write_text(os.path.join(folder, "plan.json"), json_text(plan))
-    kept = {i: h for i, cfg in enumerate(configs)
-            if (h := finished_run(run_folder(folder, cfg.strategy, cfg.seed))) is not None}
-    todo = [cfg for i, cfg in enumerate(configs) if i not in kept]
+        return folder, configs, check_sweep(configs, len(configs), args.jobs)  # the same checks as a new sweep
+    configs, dims = plan_sweep(args, given)
+    task = task_label(configs[0]).lower().replace("/", "-")
+    tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{task}_{args.strategy}_seed{args.seed}"
+    folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
+    hold.enter_context(locked(folder))
+    plan = {"dim": args.dim, "env": args.env, "strategy": args.strategy,
+            "configs": [dataclasses.asdict(c) for c in configs]}
+    atomic_write_text(os.path.join(folder, "plan.json"), json_text(plan))
+    return folder, configs, dims
+
+
+def run_name(cfg):
+    return f"{cfg['strategy'] if isinstance(cfg, dict) else cfg.strategy} seed " \
+           f"{cfg['seed'] if isinstance(cfg, dict) else cfg.seed}"
+
+
+def train_main(args, given):
+    """Train what the flags ask for (or what --resume's plan lists), save as it goes, report."""
+    with contextlib.ExitStack() as hold:
+        return train_locked(args, *open_sweep(args, given, hold))
+
+
+def train_locked(args, folder, configs, dims):
+    """train_main's work, with the run folder locked."""
+    todo = []
+    for cfg in configs:  # --resume keeps a run only if it is whole and is the plan's; a new folder has none
+        where = run_folder(folder, cfg.strategy, cfg.seed)
+        why = mismatch(where, cfg, dims[task_of(cfg)]) if os.path.exists(os.path.join(where, "summary.json")) else "not run"
+        if why:
+            if why not in ("not run", "it was interrupted"):
+                print(f"maxher.py: {run_name(cfg)} in {where}: {why}; training it again", file=sys.stderr)
+            probe_writable(where)
+            todo.append(cfg)
     show = not args.quiet
     in_place = sys.stderr.isatty()  # a terminal: one line updated in place; a log: every 10%
     start, end = ("\r", "") if in_place else ("", "\n")
-    write_error = []
+    write_error, failed = [], []
 
     def progress(episode, row):
         total = todo[0].resolved().episodes
@@ -299,54 +385,80 @@ def train_main(args, given):
         except OSError as err:
             write_error.append(err)
         if show and len(todo) > 1:
-            print(f"{start}runs saved: {len(kept) + n}/{len(configs)}", end=end, file=sys.stderr, flush=True)
+            print(f"{start}runs saved: {len(configs) - len(todo) + n}/{len(configs)}", end=end, file=sys.stderr,
+                  flush=True)
+
+    def run_failed(cfg, why):
+        failed.append(f"maxher.py: {run_name(cfg)} failed: {why}; nothing of it was saved")
 
     with stop_on_signals() as stop:
         def should_stop():
             return stop.is_set() or bool(write_error)
 
         if len(todo) == 1:
-            run_done(1, train(todo[0], callback=progress, should_stop=should_stop))
+            try:
+                run_done(1, train(todo[0], callback=progress, should_stop=should_stop))
+            except (ValueError, RuntimeError) as err:  # a broken env, say: the run fails, the command reports it
+                run_failed(todo[0], f"{type(err).__name__}: {err}")
         elif todo:
-            run_many(todo, workers_for(args.jobs, len(todo)), on_done=run_done, should_stop=should_stop)
+            run_many(todo, workers_for(args.jobs, len(todo)), on_done=run_done, should_stop=should_stop,
+                     on_fail=run_failed)
         if show and in_place:
             print(file=sys.stderr)
         if write_error:
             raise write_error[0]
-        histories = [h for cfg in configs
-                     if (h := load_saved(run_folder(folder, cfg.strategy, cfg.seed))) is not None]
-        groups = by_strategy(histories)
-        table = summary_table(groups) if groups else "no run finished an episode"
-        atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
-        atomic_write_text(os.path.join(folder, "summary.json"), json_text([summarize(h) for h in histories]))
-        if not args.no_plot and groups and not stop.is_set():  # a stop must be quick: --resume draws it
-            point = configs[0].env == "point"
-            title = task_label(configs[0]) + (" task" if point else "")
-            save_figure(plot_curves(groups, title, configs[0].dim if point else None), os.path.join(folder, "curves.png"))
-        print(table)
-        print(f"results: {folder}")
-        for h in histories:
-            if h["diverged"]:
-                where = run_folder(folder, h["config"]["strategy"], h["config"]["seed"])
-                print(f"maxher.py: {h['config']['strategy']} seed {h['config']['seed']} stopped: {h['diverged']}; "
-                      f"its results so far are in {where}", file=sys.stderr)
-        if stop.is_set():
-            partial = sum(bool(h["interrupted"]) for h in histories)
-            print(f"maxher.py: stopped by {signal.Signals(stop.signum).name}: {len(histories) - partial} of "
-                  f"{len(configs)} runs finished and {partial} saved up to the last finished episode, in {folder}; "
-                  f"to finish: python maxher.py --resume {folder}", file=sys.stderr)
-            return 128 + stop.signum
-        return 1 if any(h["diverged"] for h in histories) else 0
+        return report(folder, configs, failed, stop, args.no_plot)
 
+
+def report(folder, configs, failed, stop, no_plot):
+    """Write the sweep's summary and figure, print its table and one line for each run that failed, diverged,
+    collapsed or was cut short; returns the exit status (0 only if every run finished and learned as it should)."""
+    histories = [h for cfg in configs if (h := load_saved(run_folder(folder, cfg.strategy, cfg.seed))) is not None]
+    groups = by_strategy(histories)
+    table = summary_table(groups) if groups else "no run finished an episode"
+    atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
+    atomic_write_text(os.path.join(folder, "summary.json"), json_text([summarize(h) for h in histories]))
+    if not no_plot and groups and not stop.is_set():  # a stop must be quick: --resume draws it
+        point = configs[0].env == "point"
+        title = task_label(configs[0]) + (" task" if point else "")
+        save_figure(plot_curves(groups, title, configs[0].dim if point else None), os.path.join(folder, "curves.png"))
+    print(table)
+    print(f"results: {folder}")
+    problems = list(failed)
+    for h in histories:
+        where = run_folder(folder, h["config"]["strategy"], h["config"]["seed"])
+        if h["diverged"]:
+            problems.append(f"maxher.py: {run_name(h['config'])} diverged: {h['diverged']}; its results so far are "
+                            f"in {where} (README, errata; studies/README.md, 'Why the paper saw no advantage')")
+        elif h.get("collapsed"):
+            problems.append(f"maxher.py: {run_name(h['config'])} collapsed: {h['collapsed']} "
+                            "(studies/README.md, 'Why 1D runs collapse')")
+    cut = [h for h in histories if h["interrupted"]]
+    for line in problems:
+        print(line, file=sys.stderr)
+    if stop.is_set():
+        print(f"maxher.py: stopped by {signal.Signals(stop.signum).name}: {len(histories) - len(cut)} of "
+              f"{len(configs)} runs finished and {len(cut)} saved up to the last finished episode, in {folder}; "
+              f"to finish: python maxher.py --resume {folder}", file=sys.stderr)
+        return 128 + stop.signum
+    if cut:
+        print(f"maxher.py: {len(cut)} of {len(configs)} runs were stopped by a signal to their worker and end early "
+              f"({', '.join(run_name(h['config']) for h in cut)}); to finish them: python maxher.py --resume {folder}",
+              file=sys.stderr)
+    if failed:
+        print(f"maxher.py: {len(failed)} of {len(configs)} runs failed; to run them again: "
+              f"python maxher.py --resume {folder}", file=sys.stderr)
+    return 1 if problems or cut else 0
 
 
 def main(argv=None):
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt, below
     parser = build_parser()
-    args, given = parse_flags(parser, argv)
-    import matplotlib
-
-    matplotlib.use("Agg")
     try:
+        args, given = parse_flags(parser, argv)
+        import matplotlib
+
+        matplotlib.use("Agg")
         check_modes(args, given)
         return eval_main(args) if args.eval else train_main(args, given)
     except UsageError as err:

@@ -65,6 +65,9 @@ def make(env_id, max_steps=None, continuing=True):
         env = gymnasium.make(env_id, **kwargs)
     except gymnasium.error.Error as err:  # an unknown id or version
         raise ValueError(f"env {env_id!r}: {err}") from None
+    except Exception as err:  # the env's own code failed: e.g. an AssertionError under another MuJoCo
+        raise ValueError(f"env {env_id!r} could not be built: {type(err).__name__}: {err} (the versions in "
+                         f"requirements-extra.txt are the ones it was tested with)") from None
     family = next((name for name in SPARSE_REWARDS if env_id.startswith(name)), None)
     sparse = getattr(env.unwrapped, "reward_type", None) == "sparse"
     return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None)

@@ -17,7 +17,13 @@ import time
 import numpy as np
 
 from envs import PointGoalEnv
-from maxher import policy, q_value
+from maxher import policy, q_value, target_bounds
+
+# A critic whose mean squared Bellman error stays above (DIVERGED_SPAN x the width of Q's attainable
+# range)^2 for DIVERGED_EPISODES episodes has diverged, though its numbers are finite (the paper's
+# algorithm as printed: |Q| near 1e8).  A run that reached 0.9 evaluation success and ends below
+# COLLAPSED_BELOW has collapsed (studies/README.md, "Why 1D runs collapse").
+DIVERGED_SPAN, DIVERGED_EPISODES, COLLAPSED_BELOW = 100.0, 5, 0.6
 
 METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
            "actor_loss", "eval_success", "eval_return", "relabel_success", "relabel_time",
@@ -39,6 +45,14 @@ class Recorder:
         self.grid = None  # the fixed (s, a, g) points of against_q_star, made on first use
         self.diverged = None
         self.interrupted = False
+        self.above = 0  # consecutive episodes with the critic loss beyond what Q's range allows
+        reward_range = getattr(env, "reward_range", None)
+        if reward_range is None:
+            self.loss_limit = np.inf  # no range to judge by
+        else:
+            lo, hi = target_bounds(dataclasses.replace(cfg, clip_target=True), reward_range,
+                                   getattr(env, "continuing", False))
+            self.loss_limit = (DIVERGED_SPAN * (hi - lo)) ** 2
         self.start = time.perf_counter()
 
     def record(self, episode, E, ep, relabelled, agent, eps):
@@ -59,6 +73,7 @@ class Recorder:
         (row["relabel_success"], row["relabel_time"], row["relabel_distance"],
          row["relabel_spread"]) = relabel_stats(ep, relabelled.g, relabelled.done)
         row["wall_time"] = time.perf_counter() - self.start
+        self.watch_divergence(episode, row["critic_loss"])
         for m in METRICS:
             self.rows[m].append(row[m])
         if snapshot:
@@ -69,6 +84,14 @@ class Recorder:
                 self.snapshots["axes"] = land[1:]
                 self.snapshots["truth"].append(self.against_q_star(agent, ev))
         return row
+
+    def watch_divergence(self, episode, critic_loss):
+        """Mark the run diverged once its critic loss has stayed beyond loss_limit for DIVERGED_EPISODES."""
+        self.above = self.above + 1 if critic_loss > self.loss_limit else 0
+        if self.above == DIVERGED_EPISODES and self.diverged is None:
+            self.diverged = (f"the critic diverged though its numbers stay finite: its loss has been above "
+                             f"{self.loss_limit:.3g}, a Bellman error {DIVERGED_SPAN:g} times the width of Q's "
+                             f"attainable range, since episode {episode - DIVERGED_EPISODES + 1}")
 
     def against_q_star(self, agent, ev):
         """(RMS of Q - Q* over a fixed (s, a, g) grid, RMS over the (s, mu(s), g) the evaluation
@@ -103,6 +126,7 @@ class Recorder:
         out["episodes_to_90_eval"] = first_reach(out["eval_success"])
         out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
         out["episodes_to_sustained_90_eval"] = sustained_from(out["eval_success"])
+        out["collapsed"] = collapse(out["eval_success"], out["episodes_to_90_eval"])
         truth = np.array(self.snapshots["truth"], dtype=np.float64).reshape(-1, 3)
         out["q_snapshots"] = {"episode": np.array(self.snapshots["episode"]),
                               "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"],
@@ -110,6 +134,17 @@ class Recorder:
                               "optimality_gap": truth[:, 2]}
         out["agent"] = agent
         return out
+
+
+def collapse(eval_success, reached):
+    """'reached 0.9 ... ended at 0.29' if a run that reached 0.9 evaluation success ends below COLLAPSED_BELOW
+    (the mean of its last 10 episodes), else None."""
+    if reached is None or len(eval_success) == 0:
+        return None
+    final = float(np.mean(eval_success[-10:]))
+    if not final < COLLAPSED_BELOW:
+        return None
+    return f"it reached 0.9 evaluation success at episode {reached} but ended at {final:.2f}"
 
 
 def first_reach(curve, level=0.9):

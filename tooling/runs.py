@@ -7,19 +7,21 @@
     by_strategy, run_notes, summarize    grouping and describing runs
 """
 
-import concurrent.futures
 import contextlib
 import csv
+import dataclasses
 import io
 import json
+import multiprocessing
+import multiprocessing.connection
 import os
 import signal
-from concurrent.futures import ProcessPoolExecutor
+import zipfile
 
 import numpy as np
 
-from maxher import STRATEGIES, never, train
-from tooling import atomic_write, atomic_write_text
+from maxher import STRATEGIES, Agent, never, train
+from tooling import atomic_write, atomic_write_text, json_text
 from tooling.record import METRICS, sustained_from
 
 # Fields that only the paper's point tasks read, and only the maze envs (README, reference).
@@ -52,42 +54,69 @@ def stop_on_signals():
             signal.signal(s, handler)
 
 
-def _worker_start():
-    """Each worker process: die with its parent (Linux), and never be killed by Ctrl-C while idle."""
+class RunFailed(RuntimeError):
+    """A run ended without a history: its worker died (killed, out of memory) or its training raised."""
+
+
+def _die_with_parent():
+    """Linux: a worker is killed when its parent dies, so that no orphan outlives a killed sweep."""
     try:
         import ctypes
 
-        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: no orphans if the parent is killed
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, StopFlag().set)  # a run's own flag replaces this while it trains
 
 
-def _worker_train(cfg):
-    """train(cfg) in a worker: SIGINT/SIGTERM (from the terminal or the parent) stop it gracefully."""
+def _run_in_worker(cfg, conn, stop):
+    """A worker process's whole life: train ``cfg``, send ("ok", history) or ("failed", why), exit.
+
+    The parent's ``stop`` event, SIGINT and SIGTERM (from the terminal, or anyone) stop the run at
+    its last finished episode (the history is then marked "interrupted").  The event also covers a
+    stop that came before this process had its own signal handlers.
+    """
+    _die_with_parent()
     flag = StopFlag()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, flag.set)
-    return train(cfg, should_stop=flag.is_set)
+    try:
+        result = ("ok", train(cfg, should_stop=lambda: flag.is_set() or stop.is_set()))
+    except Exception as err:  # a broken env, say: one line back to the parent, not a worker's traceback
+        result = ("failed", f"{type(err).__name__}: {err}")
+    conn.send(result)
+    conn.close()
 
 
-def run_many(configs, jobs=1, on_done=None, should_stop=never):
-    """Train every config, in up to ``jobs`` worker processes; histories in input order.
+def death(exitcode):
+    """Why a worker that sent nothing ended: 'killed by SIGKILL' or 'exited with status 1'."""
+    if exitcode is not None and exitcode < 0:
+        return f"its worker was killed by {signal.Signals(-exitcode).name}"
+    return f"its worker exited with status {exitcode} before sending its history"
 
-    Never more workers than runs.  Each run seeds its own generators from its
-    config, so the result does not depend on ``jobs`` or on the order in which
-    workers finish.  ``on_done(n, hist)`` is called as each run ends.  Once
+
+def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None):
+    """Train every config, in up to ``jobs`` worker processes (one process per run); histories in input order.
+
+    Never more workers than runs or usable CPUs.  Each run seeds its own generators
+    from its config, so the result does not depend on ``jobs`` or on the order in
+    which workers finish.  ``on_done(n, hist)`` is called as each run ends.  Once
     ``should_stop()`` is true, no new run starts, the running ones stop at their
-    last finished episode (marked "interrupted"), and what ran is returned.
+    last finished episode (marked "interrupted"), and what ran is returned.  A run
+    whose worker dies or raises is a failed run: ``on_fail(config, why)`` is called,
+    the others go on, and without ``on_fail`` RunFailed is raised once they have.
     """
-    workers = max(1, min(jobs, len(configs)))
-    out = {}
+    workers = workers_for(jobs, len(configs))
+    out, failed = {}, []
 
     def finished(i, hist):
         out[i] = hist
         if on_done:
             on_done(len(out), hist)
+
+    def lost(cfg, why):
+        failed.append(f"{cfg.strategy} seed {cfg.seed}: {why}")
+        if on_fail:
+            on_fail(cfg, why)
 
     if workers == 1:
         for i, cfg in enumerate(configs):
@@ -95,29 +124,58 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never):
                 break
             finished(i, train(cfg, should_stop=should_stop))
         return [out[i] for i in sorted(out)]
-    with ProcessPoolExecutor(max_workers=workers, initializer=_worker_start) as pool:
-        pending = {pool.submit(_worker_train, cfg): i for i, cfg in enumerate(configs)}
-        stopping = False
-        while pending:
-            done, _ = concurrent.futures.wait(pending, timeout=0.1, return_when=concurrent.futures.FIRST_COMPLETED)
-            for fut in done:
-                i = pending.pop(fut)
-                if not fut.cancelled():
-                    finished(i, fut.result())
-            if should_stop() and not stopping:
-                stopping = True
-                for fut in list(pending):
-                    if fut.cancel():  # not started yet: never will be
-                        pending.pop(fut)
-                for process in list(pool._processes.values()):  # the running ones: stop at their last episode
-                    with contextlib.suppress(ProcessLookupError):
-                        os.kill(process.pid, signal.SIGTERM)
+    ctx = multiprocessing.get_context()
+    stop = ctx.Event()  # set once: every running worker stops at its last finished episode
+    queue, running = list(enumerate(configs)), {}  # running: i -> (process, the end its history arrives on)
+    try:
+        while queue or running:
+            if should_stop() and not stop.is_set():  # nothing starts after a stop
+                stop.set()
+                queue.clear()
+            while queue and len(running) < workers:
+                i, cfg = queue.pop(0)
+                receive, send = ctx.Pipe(duplex=False)
+                process = ctx.Process(target=_run_in_worker, args=(cfg, send, stop), daemon=True)
+                process.start()
+                send.close()  # the worker holds the only write end: its death is an EOF here
+                running[i] = (process, receive)
+            ends = [end for pair in running.values() for end in (pair[0].sentinel, pair[1])]
+            ready = set(multiprocessing.connection.wait(ends, timeout=0.1))
+            for i, (process, receive) in list(running.items()):
+                if process.sentinel not in ready and receive not in ready:
+                    continue
+                try:
+                    status, result = receive.recv()  # blocks only while the history is still arriving
+                except (EOFError, OSError):  # it died before sending anything
+                    status, result = "failed", None
+                process.join()
+                receive.close()
+                del running[i]
+                if status == "ok":
+                    finished(i, result)
+                else:
+                    lost(configs[i], result or death(process.exitcode))
+    finally:
+        for process, receive in running.values():  # the parent is going (an exception): take the workers along
+            process.kill()
+            process.join()
+            receive.close()
+    if failed and on_fail is None:
+        raise RunFailed(f"{len(failed)} of {len(configs)} runs failed: " + "; ".join(failed))
     return [out[i] for i in sorted(out)]
 
 
+def usable_cpus():
+    """The CPUs this process may run on (its affinity: `taskset -c 0` gives 1), else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
 def workers_for(jobs, n_runs):
-    """Worker processes for n_runs runs: never more than asked, than runs, or than cores."""
-    return max(1, min(jobs, n_runs, os.cpu_count() or 1))
+    """Worker processes for n_runs runs: never more than asked, than runs, or than usable CPUs."""
+    return max(1, min(jobs, n_runs, usable_cpus()))
 
 
 def recorded_config(cfg):
@@ -140,12 +198,9 @@ def summarize(hist):
         "final_train_success": float(np.mean(hist["train_success"][tail])) if ran else None,
         "wall_time": float(hist["wall_time"][-1]) if ran else 0.0,
         "diverged": hist["diverged"],
+        "collapsed": hist.get("collapsed"),
         "interrupted": hist["interrupted"],
     }
-
-
-def json_text(obj):
-    return json.dumps(obj, indent=2) + "\n"
 
 
 def run_folder(root, strategy, seed):
@@ -179,6 +234,43 @@ def save_run(hist, folder):
     atomic_write_text(os.path.join(folder, "summary.json"), json_text(summarize(hist)))
 
 
+RUN_FILES = ("config.json", "metrics.csv", "history.npz", "actor.npz", "critic.npz", "summary.json")
+
+
+def mismatch(folder, cfg, dims):
+    """'' if ``folder`` holds a whole, readable, finished run of ``cfg``; else why not, in a few words.
+
+    Checked: every file of a run is there; the metrics and both networks load (the networks with
+    the shapes of an agent of ``cfg`` on an env of ``dims`` = (obs_dim, act_dim, goal_dim)); the
+    run was not interrupted; its config.json is the plan's config; it has the plan's episodes
+    (fewer only if it diverged).
+    """
+    missing = [name for name in RUN_FILES if not os.path.isfile(os.path.join(folder, name))]
+    if missing:
+        return f"{missing[0]} is missing"
+    hist = load_saved(folder)
+    if hist is None:
+        return "its history.npz, config.json or summary.json cannot be read"
+    if hist["interrupted"]:
+        return "it was interrupted"
+    cfg = cfg.resolved()
+    planned = recorded_config(dataclasses.asdict(cfg))
+    for key in sorted(set(planned) | set(hist["config"])):
+        if planned.get(key, "(absent)") != hist["config"].get(key, "(absent)"):
+            return f"its config.json has {key} = {hist['config'].get(key, '(absent)')!r}, the plan " \
+                   f"{planned.get(key, '(absent)')!r}"
+    episodes = len(hist["episode"])
+    if episodes != cfg.episodes and not (hist["diverged"] and episodes < cfg.episodes):
+        return f"it has {episodes} episodes, the plan {cfg.episodes}"
+    agent = Agent(*dims, cfg, np.random.default_rng(0))
+    try:
+        agent.actor.load(os.path.join(folder, "actor.npz"))
+        agent.critic.load(os.path.join(folder, "critic.npz"))
+    except ValueError as err:
+        return str(err)
+    return ""
+
+
 def load_history(folder):
     """Read back what :func:`save_run` wrote (without the networks)."""
     with open(os.path.join(folder, "config.json")) as f:
@@ -195,6 +287,7 @@ def load_history(folder):
     hist.update({k: v for k, v in summary.items() if k.startswith("episodes_to")})
     hist["episodes_to_sustained_90_eval"] = sustained_from(hist["eval_success"])  # also for older folders
     hist["diverged"], hist["interrupted"] = summary.get("diverged"), summary.get("interrupted", False)
+    hist["collapsed"] = summary.get("collapsed")
     return hist
 
 
@@ -206,10 +299,10 @@ def finished_run(folder):
 
 
 def load_saved(folder):
-    """The history saved in ``folder`` (whole or interrupted), or None if nothing was saved there."""
+    """The history saved in ``folder`` (whole or interrupted), or None if nothing readable was saved there."""
     try:
         return load_history(folder)
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile):  # missing, truncated, corrupt
         return None
 
 
@@ -225,6 +318,7 @@ def by_strategy(histories):
 def run_notes(hists):
     """'' or '1 diverged, 2 interrupted' for a group of runs."""
     counts = (("diverged", sum(bool(h["diverged"]) for h in hists)),
+              ("collapsed", sum(bool(h.get("collapsed")) for h in hists)),
               ("interrupted", sum(bool(h["interrupted"]) for h in hists)))
     return ", ".join(f"{n} {what}" for what, n in counts if n)
 

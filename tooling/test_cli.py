@@ -4,6 +4,7 @@ workers, the memory estimate, file writing and the figures.
 Run:  python -m pytest -q      (from the repository's top folder, as CI does)
 """
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -92,20 +93,30 @@ def test_memory_estimate_reads_what_a_strategy_adds_from_its_registry_entry():
         assert len(t) == 8 * entry.goals(3), name
 
 
-def test_workers_never_outnumber_runs_or_cores(monkeypatch):
-    """Catches --jobs 100000 --seeds 2 forking thousands of processes."""
-    assert runs.workers_for(100_000, 2) == min(2, os.cpu_count())
-    assert runs.workers_for(6, 100) == min(6, os.cpu_count()) and runs.workers_for(3, 1) == 1
-    seen = []
+def test_workers_never_outnumber_runs_or_usable_cpus(monkeypatch):
+    """Catches --jobs 100000 --seeds 2 forking thousands of processes, `taskset -c 0` getting two workers, and a
+    sweep with more runs in flight than workers (a run per worker at a time: a stop reaches every queued run)."""
+    cpus = len(os.sched_getaffinity(0))
+    assert runs.workers_for(100_000, 2) == min(2, cpus)
+    assert runs.workers_for(6, 100) == min(6, cpus) and runs.workers_for(3, 1) == 1
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})  # as under taskset -c 0
+    assert runs.workers_for(6, 100) == 1
+    monkeypatch.undo()
+    real, started, alive_at_start = runs.multiprocessing.get_context(), [], []
 
-    class Pool(runs.ProcessPoolExecutor):
-        def __init__(self, max_workers, **kwargs):
-            seen.append(max_workers)
-            super().__init__(max_workers=max_workers, **kwargs)
+    class Counting:  # the real context, counting the workers alive whenever one starts
+        Pipe, Event = real.Pipe, real.Event
 
-    monkeypatch.setattr(runs, "ProcessPoolExecutor", Pool)
-    run_many([Config(episodes=1, n_eval=0, seed=s) for s in range(2)], jobs=6)
-    assert seen == [2]
+        def Process(self, *args, **kwargs):
+            alive_at_start.append(sum(p.is_alive() for p in started))
+            started.append(real.Process(*args, **kwargs))
+            return started[-1]
+
+    monkeypatch.setattr(runs.multiprocessing, "get_context", Counting)
+    monkeypatch.setattr(runs, "usable_cpus", lambda: 2)
+    hists = run_many([Config(episodes=1, n_eval=0, seed=s) for s in range(5)], jobs=6)
+    assert [h["config"]["seed"] for h in hists] == list(range(5)) and len(started) == 5
+    assert max(alive_at_start) <= 1  # two workers: at most one other alive when one starts
 
 
 def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
@@ -328,7 +339,7 @@ def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
                         "--out", str(tmp_path), "--quiet"])
     assert code == 1
     err = capsys.readouterr().err
-    assert "max seed 0 stopped: non-finite loss at episode 1, step" in err  # diverges in its first episode
+    assert "max seed 0 diverged: non-finite loss at episode 1, step" in err  # diverges in its first episode
     (run,) = tmp_path.iterdir()
     assert json.loads((run / "max" / "seed0" / "summary.json").read_text())["diverged"]
     assert "1 (1 diverged)" in (run / "summary.txt").read_text()
@@ -468,3 +479,241 @@ def test_missing_extras_are_one_line_saying_what_to_install():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=HERE)
     assert_one_line_error(proc, "env PointMaze_UMaze-v3 needs the optional extras: pip install -r requirements-extra.txt")
     assert (HERE / "requirements-extra.txt").read_text().count("==") == 3  # gymnasium, -robotics, mujoco pinned
+
+
+# -- Reliability: dead workers, folders that do not match their plan, locks, signals to one worker ----------
+def workers_of(pid):
+    """Pids of the live child processes of ``pid``."""
+    kids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                kids.append(int(entry))
+    return kids
+
+
+def started_sweep(tmp_path, flags, workers=2):
+    """A CLI sweep in its own session, once ``workers`` workers run and plan.json is written."""
+    proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while len(workers_of(proc.pid)) < workers or not list(tmp_path.glob("*/plan.json")):
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()
+        time.sleep(0.05)
+    return proc
+
+
+def test_a_killed_worker_is_a_failed_run_the_others_finish_and_resume_reruns_it(tmp_path):
+    """Catches a worker killed by the OOM killer (SIGKILL) hanging the whole command, losing the finished runs,
+    or ending with status 0; and --resume not rerunning the lost run."""
+    flags = ["--dim", "1", "--strategy", "future", "--seeds", "4", "--episodes", "40", "--jobs", "2", "--quiet",
+             "--no-plot"]
+    proc = started_sweep(tmp_path, flags)
+    time.sleep(0.5)
+    victim = workers_of(proc.pid)[0]
+    os.kill(victim, signal.SIGKILL)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    assert "Traceback" not in err
+    assert "failed: its worker was killed by SIGKILL; nothing of it was saved" in err
+    assert "1 of 4 runs failed; to run them again: python maxher.py --resume" in err
+    (run,) = tmp_path.iterdir()
+    assert len(list(run.glob("future/seed*/summary.json"))) == 3  # the other three finished and were saved
+    assert not session_processes(proc.pid)
+    resumed = run_cli("--resume", run, "--quiet", "--no-plot")
+    assert resumed.returncode == 0, resumed.stderr
+    assert len(list(run.glob("future/seed*/summary.json"))) == 4
+
+
+def test_a_stop_reaches_every_queued_run_at_once(tmp_path):
+    """Catches a stop that lets queued runs start afterwards (the executor had handed them out already) or that
+    takes more than a few seconds: after SIGTERM, no run that had not started may start."""
+    flags = ["--dim", "2", "--strategy", "future", "--seeds", "3", "--episodes", "300", "--jobs", "2", "--quiet"]
+    proc = started_sweep(tmp_path, flags)
+    time.sleep(1.0)
+    sent = time.time()
+    os.kill(proc.pid, signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and time.time() - sent < 5, err
+    (run,) = tmp_path.iterdir()
+    assert not (run / "future" / "seed2").exists()  # queued at the signal: never started
+    assert all(json.loads(p.read_text())["interrupted"] for p in run.glob("future/seed*/summary.json"))
+    assert not session_processes(proc.pid)
+
+
+def test_sigterm_to_one_worker_is_a_run_cut_short_and_a_non_zero_status(tmp_path):
+    """Catches a sweep that exits 0 and averages a run truncated by a signal to its worker as if it were whole."""
+    flags = ["--dim", "2", "--strategy", "future", "--seeds", "2", "--episodes", "300", "--jobs", "2", "--quiet",
+             "--no-plot"]
+    proc = started_sweep(tmp_path, flags)
+    time.sleep(1.0)
+    os.kill(workers_of(proc.pid)[0], signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    assert "1 of 2 runs were stopped by a signal to their worker and end early" in err
+    assert "1 interrupted" in out
+
+
+@pytest.fixture
+def small_sweep(tmp_path):
+    """A finished sweep of 3 short 1D runs: (its folder, the command that made it)."""
+    flags = ["--seeds", "3", "--episodes", "3", "--quiet", "--no-plot", "--out", tmp_path / "base"]
+    assert run_cli(*flags).returncode == 0
+    (run,) = (tmp_path / "base").iterdir()
+    return run, flags
+
+
+def reran(proc):
+    """The runs a --resume trained again, from its one line each."""
+    return [line for line in proc.stderr.splitlines() if line.endswith("training it again")]
+
+
+@pytest.mark.parametrize("damage, why", [
+    ("plan 5 episodes", "its config.json has episodes = 3, the plan 5"),
+    ("config strategy", "its config.json has strategy = 'future', the plan 'max'"),
+    ("config gamma", "its config.json has gamma = 0.5, the plan 0.98"),
+    ("config extra field", "its config.json has zeta = 1, the plan '(absent)'"),
+    ("delete metrics.csv", "metrics.csv is missing"),
+    ("delete actor.npz", "actor.npz is missing"),
+    ("truncate history.npz", "cannot be read"),
+    ("truncate critic.npz", "critic.npz is not a readable .npz parameter file"),
+])
+def test_resume_verifies_every_finished_run_against_the_plan_and_reruns_what_does_not_match(small_sweep, damage,
+                                                                                            why):
+    """Catches --resume keeping a run whose files are missing, unreadable or of another config than plan.json's
+    (it exited 0 with a wrong table), or failing on them with a traceback."""
+    run, flags = small_sweep
+    leaf = run / "max" / "seed1"
+    if damage == "plan 5 episodes":
+        plan = json.loads((run / "plan.json").read_text())
+        for c in plan["configs"]:
+            c["episodes"] = 5
+        (run / "plan.json").write_text(json.dumps(plan))
+    elif damage.startswith("config"):
+        cfg = json.loads((leaf / "config.json").read_text())
+        cfg.update({"config strategy": {"strategy": "future"}, "config gamma": {"gamma": 0.5},
+                    "config extra field": {"zeta": 1}}[damage])
+        (leaf / "config.json").write_text(json.dumps(cfg))
+    elif damage.startswith("delete"):
+        (leaf / damage.split()[1]).unlink()
+    else:
+        name = damage.split()[1]
+        (leaf / name).write_bytes((leaf / name).read_bytes()[:100])
+    proc = run_cli("--resume", run, "--quiet", "--no-plot")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    expected = 3 if damage == "plan 5 episodes" else 1
+    assert len(reran(proc)) == expected and all(why in line for line in reran(proc)), proc.stderr
+    for seed in range(3):
+        hist = runs.load_history(run / "max" / f"seed{seed}")
+        assert len(hist["episode"]) == (5 if damage == "plan 5 episodes" else 3)
+        assert hist["config"]["strategy"] == "max" and hist["config"]["gamma"] == 0.98
+    again = run_cli("--resume", run, "--quiet", "--no-plot")  # now whole: nothing to train
+    assert again.returncode == 0 and not reran(again)
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    ({"buffer_size": 10 ** 11}, "of memory"),
+    ({"env": "CartPole-v1"}, "CartPole-v1"),
+    ({"buffer_size": 1e11}, "buffer_size must be an integer"),
+])
+def test_resume_makes_the_checks_a_new_sweep_makes(small_sweep, edit, fragment):
+    """Catches --resume skipping the memory and env checks of a new sweep (a raw ValueError or MissingExtra)."""
+    run, _ = small_sweep
+    plan = json.loads((run / "plan.json").read_text())
+    plan["configs"][2].update(edit)
+    (run / "max" / "seed2" / "summary.json").unlink()  # one run left to do
+    (run / "plan.json").write_text(json.dumps(plan))
+    assert_one_line_error(run_cli("--resume", run), fragment)
+
+
+def test_resume_of_a_plan_with_no_runs_or_a_folder_in_use_is_one_line(small_sweep):
+    """Catches an empty plan exiting 0, and two commands on one run folder at once (one overwrote the other's
+    finished run with an interrupted copy)."""
+    import fcntl
+
+    run, _ = small_sweep
+    with open(run / ".lock", "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert_one_line_error(run_cli("--resume", run), "is in use by another maxher.py command")
+    plan = json.loads((run / "plan.json").read_text())
+    (run / "plan.json").write_text(json.dumps({**plan, "configs": []}))
+    assert_one_line_error(run_cli("--resume", run), "lists no runs")
+
+
+def test_an_unwritable_run_folder_is_one_line_before_any_training(small_sweep):
+    """Catches a run folder that cannot be written being found out only after the whole run has trained, and
+    then named by a temporary file's name."""
+    run, _ = small_sweep
+    leaf = run / "max" / "seed1"
+    for f in leaf.iterdir():
+        f.unlink()
+    leaf.rmdir()
+    leaf.write_text("not a folder")
+    proc = run_cli("--resume", run)
+    assert_one_line_error(proc, f"cannot write the run's files into {leaf}")
+    assert ".tmp-" not in proc.stderr
+
+
+def test_memory_check_honours_the_address_space_limit(tmp_path):
+    """Catches `ulimit -v` being ignored: a buffer that fits in the machine's memory but not under RLIMIT_AS
+    must be refused up front, not die of MemoryError with a traceback."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (4 * 10 ** 9, resource.RLIM_INFINITY))
+
+    proc = subprocess.run([sys.executable, str(HERE / "maxher.py"), "--buffer-size", "100000000", "--out", tmp_path],
+                          capture_output=True, text=True, timeout=120, preexec_fn=limit)
+    assert_one_line_error(proc, "of memory")
+
+
+def test_eval_estimates_the_episodes_it_records(trained_run):
+    """Catches --eval's estimate leaving out the paths it records (6.4 MB estimated, 74 MB used)."""
+    parts = {"recorded evaluation episodes": checks.recorded_paths(20, 200_000, 1)}
+    assert sum(parts.values()) > 74 * 2 ** 20
+    assert checks.memory_estimate(Config(ground_truth=True), (1, 1, 1), 100)["evaluation envs"] > \
+        checks.memory_estimate(Config(), (1, 1, 1), 100)["evaluation envs"]
+
+
+def test_summaries_are_strict_json(tmp_path):
+    """Catches NaN in summary.json (--n-eval 0), which strict JSON readers reject."""
+    assert maxher.main(["--episodes", "2", "--n-eval", "0", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    for path in tmp_path.rglob("*.json"):
+        json.loads(path.read_text(), parse_constant=lambda name: pytest.fail(f"{path} holds {name}"))
+
+
+def test_a_collapsed_run_and_a_finitely_diverged_one_say_so(tmp_path, capsys):
+    """Catches the default 1D Max HER run (seed 0: 0.9 reached, final 0.29) printing its table like any other,
+    and the printed algorithm's critic (|Q| near 1e7, loss near 1e12, finite) passing as a run that learned nothing."""
+    assert maxher.main(["--dim", "1", "--strategy", "max", "--out", str(tmp_path / "a"), "--quiet", "--no-plot"]) == 1
+    err = capsys.readouterr().err
+    assert "max seed 0 collapsed: it reached 0.9 evaluation success at episode" in err and "ended at 0.29" in err
+    assert "Why 1D runs collapse" in err
+    (leaf,) = (tmp_path / "a").glob("*/max/seed0")
+    assert json.loads((leaf / "summary.json").read_text())["collapsed"]
+    hist = maxher.train(Config(dim=2, seed=5000, episodes=40, n_eval=1, **maxher.PAPER))
+    assert "the critic diverged though its numbers stay finite" in hist["diverged"]
+    assert len(hist["episode"]) == 40  # marked, not stopped: the study's numbers keep their length
+
+
+def test_ctrl_c_while_the_imports_run_is_one_line_and_130(tmp_path):
+    """Catches Ctrl-C in the first few tenths of a second (NumPy loading) ending in a KeyboardInterrupt traceback
+    and status 1: the signal is sent as soon as NumPy's core is mapped into the process, before any training."""
+    proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while proc.poll() is None and time.time() < deadline:
+        with contextlib.suppress(OSError), open(f"/proc/{proc.pid}/maps") as f:
+            if "_multiarray_umath" in f.read():
+                break
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines() == ["maxher.py: interrupted before any run started"]
