@@ -1195,16 +1195,20 @@ def test_notebook_executes_cleanly_and_its_saved_outputs_are_current():
 
 
 def test_committed_notebook_carries_its_outputs_and_is_small():
-    """Catches a notebook committed without its outputs, or one too large to review."""
+    """Catches a notebook committed without its outputs, or one too large to review, or a code cell outside the
+    appendix that is a wall of plumbing (more than 25 lines)."""
     import nbformat
 
     path = HERE / "experiments.ipynb"
     nb = nbformat.read(path, as_version=4)
     code_cells = [c for c in nb.cells if c.cell_type == "code"]
     assert all(c.get("execution_count") for c in code_cells), "run the notebook before committing it"
+    appendix = next(i for i, c in enumerate(nb.cells) if c.source.startswith("## Appendix"))
+    walls = [i for i, c in enumerate(nb.cells[:appendix]) if c.cell_type == "code" and len(c.source.splitlines()) > 25]
+    assert not walls, f"cells {walls} are longer than 25 lines: move the plumbing into the project's code"
     pngs = sum("image/png" in o.get("data", {}) for c in code_cells for o in c.get("outputs", []))
     assert pngs >= 6  # delta landscape, Fig. 1-4 for 1D and 2D, Fig. 5, Fig. 6, goal statistics
-    assert path.stat().st_size < 5 * 2 ** 20
+    assert path.stat().st_size <= 2 ** 20  # 1 MB: small enough to review a re-run's diff
 
 
 def test_ci_runs_the_readme_test_command():
@@ -1267,3 +1271,54 @@ def test_default_runs_are_bit_for_bit_the_saved_ones():
         pytest.skip(f"the digests were made with another NumPy, BLAS or processor: {saved['platform']}; "
                     "python -m studies.reference_runs --write records this machine's")
     assert reference_runs.differences(saved["runs"], reference_runs.current()) == []
+
+
+def quoted_numbers(text):
+    """The decimal numbers (0.85, 36.5, −0.036) and percentages (72%) a text quotes, as (value, decimals, percent)."""
+    found = []
+    for m in re.finditer(r"(?<![\w.^])[−-]?\d+\.\d+%?|(?<![\w.^])\d+%", text):
+        s = m.group(0).replace("−", "-")
+        pct = s.endswith("%")
+        s = s.rstrip("%")
+        found.append((float(s), len(s.split(".")[1]) if "." in s else 0, pct))
+    return found
+
+
+def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_cites():
+    """Catches a sentence of the notebook's experiments (sections 5-9 and the summary) quoting a number that
+    neither the outputs of its own section nor the READMEs or saved results it cites hold (a number left
+    behind when the runs moved)."""
+    import nbformat
+
+    nb = nbformat.read(HERE / "experiments.ipynb", as_version=4)
+    sections, current = {}, None
+    for c in nb.cells:
+        if c.cell_type == "markdown" and c.source.startswith("## "):
+            current = c.source.split("\n")[0]
+        sections.setdefault(current, []).append(c)
+    def outputs_of(cells):
+        return " ".join(printed(c) + "".join(o.get("data", {}).get("text/markdown", "") for o in c.get("outputs", []))
+                        for c in cells if c.cell_type == "code")
+
+    by_number = {title.split(".")[0][3:]: cells for title, cells in sections.items() if title}
+    readmes = (HERE / "README.md").read_text() + (HERE / "studies" / "README.md").read_text()
+    constants = repr(Config()) + f" {json.loads((HERE / 'studies' / 'results' / 'sweep.json').read_text())['hard_tolerance']}"
+    results = {p.stem: p.read_text() for p in (HERE / "studies" / "results").glob("*.md")}
+    checked = 0
+    for title, cells in sections.items():
+        if not title or not re.match(r"## ([5-9]|11)\.", title):
+            continue
+        outputs = outputs_of(cells)
+        for c in cells:
+            if c.cell_type != "markdown":
+                continue
+            cited = " ".join(outputs_of(by_number.get(n, [])) for n in re.findall(r"§(\d+)", c.source))
+            named = " ".join(text for stem, text in results.items() if f"results/{stem}." in c.source)
+            evidence = outputs + cited + named + constants + (readmes if "README" in c.source else "")
+            values = quoted_numbers(evidence)
+            for value, decimals, pct in quoted_numbers(c.source):
+                checked += 1
+                assert any(round(v * (100 if p < pct else 1), decimals) == round(value, decimals)
+                           for v, d, p in values), \
+                    f"{value:g}{'%' if pct else ''} in {title!r} ('{c.source[:50]}...') is printed nowhere it cites"
+    assert checked > 50  # the sections still quote their numbers

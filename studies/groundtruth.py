@@ -34,6 +34,7 @@ import numpy as np
 from maxher import STRATEGIES, Config
 from studies.sweep import bootstrap_ci, bootstrap_diff_ci, load_saved, study_configs, train_groups, write_results
 from tooling import atomic_write
+from tooling.plots import COLOURS
 from tooling.runs import run_many
 
 MEASURES = (("critic_rms_grid", "RMS of Q - Q* over a fixed (s, a, g) grid"),
@@ -134,7 +135,7 @@ def figure(runs_by_task, rng, path=None):
                 mean = np.array([np.nanmean(c) if np.isfinite(c).any() else np.nan for c in values.T])
                 band = np.array([bootstrap_ci(c[np.isfinite(c)], np.mean, rng, n_boot=2000)
                                  if np.isfinite(c).sum() > 1 else (np.nan, np.nan) for c in values.T])
-                line, = ax.plot(episodes, mean, label=strategy)
+                line, = ax.plot(episodes, mean, color=COLOURS.get(strategy), label=strategy)
                 ax.fill_between(episodes, band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2, lw=0)
             ax.set(title=f"{task}: {label}", xlabel="training episode",
                    ylabel="steps" if key == "optimality_gap" else "RMS error")

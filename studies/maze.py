@@ -33,7 +33,7 @@ import maxher
 from maxher import Config
 from studies.sweep import analyse, load_saved, markdown, run_numbers, study_configs, train_groups, write_results
 from tooling import atomic_write
-from tooling.plots import draw_walls, save_figure
+from tooling.plots import COLOURS, draw_walls, save_figure
 
 STRATEGIES = ("none", "final", "future", "max", "max-soft")
 FIRST_SEED = 3000
@@ -65,7 +65,7 @@ def plot_maze_curves(runs, title):
         ys = np.array([r["eval_success"] for r in runs if r["strategy"] == s])
         x = np.arange(1, ys.shape[1] + 1)
         mean, std = ys.mean(axis=0), ys.std(axis=0)
-        line, = ax.plot(x, mean, label=f"{s} ({len(ys)} seeds)")
+        line, = ax.plot(x, mean, color=COLOURS.get(s), label=f"{s} ({len(ys)} seeds)")
         ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=line.get_color(),
                         alpha=0.15, lw=0)
     ax.set(xlabel="training episode", ylabel="success rate",

@@ -24,6 +24,10 @@ from maxher import STRATEGIES, Agent, never, train
 from tooling import atomic_write, atomic_write_text, json_text
 from tooling.record import METRICS, sustained_from
 
+# The registry as importing maxher makes it, which is all that a worker started by "spawn" or "forkserver"
+# (macOS, Windows, Linux from Python 3.14) sees: a strategy registered later reaches only forked workers.
+AS_IMPORTED = dict(STRATEGIES)
+
 # Fields that only the paper's point tasks read, and only the maze envs (README, reference).
 POINT_ONLY = ("dim", "dt", "tolerance", "ground_truth")
 GYM_ONLY = ("continuing",)
@@ -106,6 +110,10 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None):
     the others go on, and without ``on_fail`` RunFailed is raised once they have.
     """
     workers = workers_for(jobs, len(configs))
+    ctx = multiprocessing.get_context()
+    if ctx.get_start_method() != "fork" and any(AS_IMPORTED.get(c.strategy) is not STRATEGIES[c.strategy]
+                                                for c in configs):
+        workers = 1  # a strategy registered here (a notebook's) would not exist in a fresh worker: run here
     out, failed = {}, []
 
     def finished(i, hist):
@@ -124,7 +132,6 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None):
                 break
             finished(i, train(cfg, should_stop=should_stop))
         return [out[i] for i in sorted(out)]
-    ctx = multiprocessing.get_context()
     stop = ctx.Event()  # set once: every running worker stops at its last finished episode
     queue, running = list(enumerate(configs)), {}  # running: i -> (process, the end its history arrives on)
     try:

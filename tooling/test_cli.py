@@ -347,8 +347,9 @@ def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
 
 
 # -- Ctrl-C, SIGTERM and --resume ---------------------------------------------------
-def session_processes(sid):
-    """Pids of the live processes in session ``sid`` (a CLI started with start_new_session=True and its workers)."""
+def live_processes(field, value):
+    """Pids of the live processes whose /proc/<pid>/stat has ``value`` in ``field`` (after the name: 1 is the
+    parent's pid, 3 the session id)."""
     pids = []
     for entry in os.listdir("/proc"):
         if entry.isdigit():
@@ -357,9 +358,14 @@ def session_processes(sid):
                     fields = f.read().rsplit(")", 1)[1].split()
             except OSError:
                 continue
-            if int(fields[3]) == sid and fields[0] != "Z":  # field 6 of stat: the session id
+            if int(fields[field]) == value and fields[0] != "Z":
                 pids.append(int(entry))
     return pids
+
+
+def session_processes(sid):
+    """Pids of the live processes in session ``sid`` (a CLI started with start_new_session=True and its workers)."""
+    return live_processes(3, sid)
 
 
 def interrupted_cli(tmp_path, flags, sig, to_group, after_saved):
@@ -484,17 +490,7 @@ def test_missing_extras_are_one_line_saying_what_to_install():
 # -- Reliability: dead workers, folders that do not match their plan, locks, signals to one worker ----------
 def workers_of(pid):
     """Pids of the live child processes of ``pid``."""
-    kids = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid and fields[0] != "Z":
-                kids.append(int(entry))
-    return kids
+    return live_processes(1, pid)
 
 
 def started_sweep(tmp_path, flags, workers=2):
@@ -717,3 +713,48 @@ def test_ctrl_c_while_the_imports_run_is_one_line_and_130(tmp_path):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert err.strip().splitlines() == ["maxher.py: interrupted before any run started"]
+
+
+def test_run_many_with_a_strategy_registered_here_works_under_spawn(monkeypatch):
+    """Catches exercise 9 (a strategy registered in the notebook, then run_many(jobs=2)) depending on the fork start
+    method: under spawn (macOS, Windows, Linux from Python 3.14) the workers would not know the strategy."""
+    spawn = runs.multiprocessing.get_context("spawn")
+    monkeypatch.setattr(runs.multiprocessing, "get_context", lambda: spawn)
+    STRATEGIES["window-test"] = maxher.Strategy(maxher.relabel_episode, goals=lambda k: k, uses_k=True)
+    try:
+        configs = [Config(strategy="window-test", episodes=2, n_eval=1, seed=s) for s in (0, 1)]
+        hists = run_many(configs, jobs=2)
+        alone = [maxher.train(c) for c in configs]
+    finally:
+        STRATEGIES.pop("window-test")
+    assert [h["config"]["seed"] for h in hists] == [0, 1]
+    for h, a in zip(hists, alone):
+        assert np.array_equal(h["eval_success"], a["eval_success"]) and np.array_equal(h["critic_loss"], a["critic_loss"],
+                                                                                         equal_nan=True)
+    built_in = run_many([Config(strategy="future", episodes=1, n_eval=0, seed=s) for s in (0, 1)], jobs=2)
+    assert len(built_in) == 2  # the registry's own strategies still go to spawned workers
+
+
+def test_palette_png_is_the_same_picture_in_a_fraction_of_the_bytes():
+    """Catches the notebook's figure formatter writing something that is not a PNG of the figure, or no smaller."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k in range(5):
+        ax.plot(np.sin(np.linspace(0, 10, 300) + k), color=plots.COLOURS[list(plots.COLOURS)[k]], label=str(k))
+        ax.fill_between(np.arange(300), -0.1 * k, 0.1 * k, alpha=0.2)
+    ax.legend()
+    small = plots.palette_png(fig, dpi=72)
+    full = io.BytesIO()
+    fig.savefig(full, format="png", dpi=72, bbox_inches="tight")
+    plt.close(fig)
+    a, b = Image.open(io.BytesIO(small)), Image.open(io.BytesIO(full.getvalue())).convert("RGB")
+    assert a.mode == "P" and a.size == b.size and len(small) < 0.7 * len(full.getvalue())
+    diff = np.abs(np.asarray(a.convert("RGB"), dtype=float) - np.asarray(b, dtype=float))
+    assert diff.mean() < 2.0  # the same picture, to within the palette's rounding
