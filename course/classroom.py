@@ -365,4 +365,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    if os.path.isfile(os.path.join(ROOT, "maxher.py")):  # python course/classroom.py: the project's code, for tooling
+        sys.path.insert(1, ROOT)
     sys.exit(main())

@@ -105,7 +105,7 @@ def test_workers_never_outnumber_runs_or_usable_cpus(monkeypatch):
     real, started, alive_at_start = runs.multiprocessing.get_context(), [], []
 
     class Counting:  # the real context, counting the workers alive whenever one starts
-        Pipe, Event = real.Pipe, real.Event
+        Pipe, Event, get_start_method = real.Pipe, real.Event, real.get_start_method
 
         def Process(self, *args, **kwargs):
             alive_at_start.append(sum(p.is_alive() for p in started))
