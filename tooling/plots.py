@@ -52,10 +52,10 @@ def plot_curves(groups, title="", dim=None):
                 mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
                 lo, hi = np.nanmin(ys), np.nanmax(ys)  # keep the band within the values the seeds took
             notes = run_notes(hists)
-            line, = ax.plot(x, mean, color=COLOURS.get(strategy),
+            line, = ax.plot(x, mean, color=COLOURS.get(strategy), lw=1.6,
                             label=f"{strategy} ({len(hists)} seeds{', ' + notes if notes else ''})")
             ax.fill_between(x, np.clip(mean - std, lo, hi), np.clip(mean + std, lo, hi),
-                            color=line.get_color(), alpha=0.2, lw=0)
+                            color=line.get_color(), alpha=0.1, lw=0)  # light: overlapping bands stay apart
             for h in hists:
                 if h["diverged"] and len(h[key]):
                     ax.plot(len(h[key]), h[key][-1], "x", color=line.get_color(), ms=8)
