@@ -6,6 +6,7 @@
     checks.py    pre-flight checks before train() allocates: the env's contract, the memory estimate
     plots.py     the paper's Fig. 1-4 over seeds, trajectories
     gymgoal.py   Gymnasium goal envs such as PointMaze (the optional extra)
+    walkthrough.py   what experiments.ipynb calls to watch the code at work (Alg. 1's listing, spies, a probe)
 
 and here, imported by all of them:
 
