@@ -142,10 +142,7 @@ class PointGoalEnv:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
         if not np.isfinite(action).all():
             raise ValueError(f"action must be finite, got {action.tolist()}")
-        action = np.minimum(np.maximum(action, self.action_space.low), self.action_space.high)
-        box = self.observation_space["observation"]
-        pos = self._pos + action * self.dt  # s' = s + a dt
-        self._pos = np.minimum(np.maximum(pos, box.low), box.high)  # stop at the walls
+        self._pos = self.move(self._pos, action)
         self._t += 1
         obs = self._obs()
         terminated = bool(self.compute_terminated(obs["achieved_goal"], self._goal, {}))
@@ -154,6 +151,13 @@ class PointGoalEnv:
         truncated = (self._t >= self.max_steps) and not terminated
         self._done = terminated or truncated
         return obs, reward, terminated, truncated, info
+
+    def move(self, pos, action):
+        """The dynamics of step for one position (dim,) or a batch (B, dim): s' = clip(s + clip(a, -1, 1) dt)."""
+        action = np.minimum(np.maximum(action, self.action_space.low), self.action_space.high)
+        box = self.observation_space["observation"]
+        pos = pos + action * self.dt  # s' = s + a dt
+        return np.minimum(np.maximum(pos, box.low), box.high)  # stop at the walls
 
     def compute_reward(self, achieved_goal, desired_goal, info):
         """+100 within tolerance, else -1.  Shapes (..., dim) -> (...): (B, dim) gives (B,)."""

@@ -669,6 +669,25 @@ def test_recording_is_a_hook_that_train_calls_once_per_episode():
     assert calls == [1, 2, 3, 4, 5, 6] and len(hist["eval_success"]) == 6
 
 
+@pytest.mark.parametrize("dim", [1, 2])
+def test_batched_evaluation_gives_the_numbers_of_stepping_each_env(dim):
+    """Catches the lockstep evaluation of the point tasks (one batch per step) drifting from stepping each env:
+    the same successes, returns and paths, bit for bit, against a subclass that evaluate() steps one by one."""
+    class Stepped(PointGoalEnv):  # not a PointGoalEnv by type: evaluate() steps each of these envs itself
+        pass
+
+    actor = train(Config(dim=dim, strategy="max", episodes=40 if dim == 1 else 80, seed=3, n_eval=0))["agent"].actor
+    seeds = np.random.default_rng(dim).integers(2 ** 63, size=10)
+    batched = record.evaluate(actor, [PointGoalEnv(dim) for _ in seeds], seeds, record=True)
+    stepped = record.evaluate(actor, [Stepped(dim) for _ in seeds], seeds, record=True)
+    assert record.one_point_task([PointGoalEnv(dim)] * 3) and not record.one_point_task([Stepped(dim)])
+    assert 0 < batched["success"].sum() and np.array_equal(batched["success"], stepped["success"])
+    assert np.array_equal(batched["return"], stepped["return"]) and np.array_equal(batched["goals"], stepped["goals"])
+    assert all(np.array_equal(p, q) for p, q in zip(batched["paths"], stepped["paths"]))
+    assert not np.array_equal(batched["return"], record.evaluate(actor, [PointGoalEnv(dim) for _ in seeds],
+                                                                 seeds + 1)["return"])  # the seeds matter
+
+
 def test_time_limit_is_not_terminal_but_reaching_the_goal_is(monkeypatch):
     """Spy on what train stores: the done flag of every real transition."""
     stored = []

@@ -193,6 +193,8 @@ def evaluate(actor, envs, seeds, record=False):
     achieved goals (list of (T_i+1, goal_dim)) and desired goal.
     """
     obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
+    if one_point_task(envs):
+        return evaluate_point(actor, envs[0], obs, record)
     n = len(envs)
     success, ret = np.zeros(n, dtype=bool), np.zeros(n)
     paths = [[o["achieved_goal"]] for o in obs]
@@ -216,6 +218,40 @@ def evaluate(actor, envs, seeds, record=False):
     if record:
         out["paths"] = [np.array(p) for p in paths]
         out["goals"] = np.array(goals)
+    return out
+
+
+def one_point_task(envs):
+    """Whether ``envs`` are PointGoalEnvs of one task (the same dim, dt, tolerance, step limit and rewards)."""
+    task = lambda e: (type(e), e.dim, e.dt, e.tolerance, e.max_steps, e.goal_reward, e.step_reward)  # noqa: E731
+    return all(type(e) is PointGoalEnv for e in envs) and len({task(e) for e in envs}) == 1
+
+
+def evaluate_point(actor, env, obs, record):
+    """evaluate() for PointGoalEnvs of one task, just reset to ``obs``: every episode moved in one batch per step
+    with env.move, compute_terminated and compute_reward, the numbers of stepping each env (tested) at a
+    fraction of the cost (evaluation was about 45% of a default 2D run).  The envs themselves are not stepped."""
+    pos = np.stack([o["observation"] for o in obs])  # (n, dim): the position is the observation here
+    goal = np.stack([o["desired_goal"] for o in obs])
+    n = len(obs)
+    success, ret = np.zeros(n, dtype=bool), np.zeros(n)
+    paths = [[o["achieved_goal"]] for o in obs]
+    active, t = np.arange(n), 0
+    while active.size:
+        a, _ = policy(actor, pos[active], goal[active])  # (n_active, act_dim)
+        pos[active] = env.move(pos[active], a)
+        reached = env.compute_terminated(pos[active], goal[active], {})
+        ret[active] += env.compute_reward(pos[active], goal[active], {})
+        success[active] |= reached
+        t += 1
+        if record:
+            for i in active:
+                paths[i].append(pos[i].copy())
+        active = active[~reached & (t < env.max_steps)]  # terminated, or truncated by the step limit
+    out = {"success": success, "return": ret}
+    if record:
+        out["paths"] = [np.array(p) for p in paths]
+        out["goals"] = goal
     return out
 
 
