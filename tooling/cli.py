@@ -345,8 +345,9 @@ def open_sweep(args, given, hold):
 
 
 def run_name(cfg):
-    return f"{cfg['strategy'] if isinstance(cfg, dict) else cfg.strategy} seed " \
-           f"{cfg['seed'] if isinstance(cfg, dict) else cfg.seed}"
+    """'max seed 2' for a Config or a history's config dict."""
+    fields = cfg if isinstance(cfg, dict) else vars(cfg)
+    return f"{fields['strategy']} seed {fields['seed']}"
 
 
 def train_main(args, given):

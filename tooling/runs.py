@@ -298,13 +298,6 @@ def load_history(folder):
     return hist
 
 
-def finished_run(folder):
-    """The saved history in ``folder`` if it holds a whole run that was not interrupted, else None."""
-    hist = load_saved(folder)
-    return None if hist is None or hist["interrupted"] else hist
-
-
-
 def load_saved(folder):
     """The history saved in ``folder`` (whole or interrupted), or None if nothing readable was saved there."""
     try:

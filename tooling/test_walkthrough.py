@@ -6,7 +6,6 @@ Run:  python -m pytest -q      (from the repository's top folder, as CI does)
 
 import inspect
 
-import numpy as np
 import pytest
 
 import maxher
