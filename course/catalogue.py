@@ -82,16 +82,28 @@ def relabel_window(ep, ctx):
     "ex9_solution": ["""
 STRATEGIES["window"] = Strategy(relabel_window, goals=lambda k: k, uses_k=True)
 seeds = range(100, 104)
-auc = {}
+auc, histories = {}, []
 for strategy in ("future", "window"):
     runs = run_many([Config(dim=1, strategy=strategy, episodes=40, seed=s, snapshot_every=0) for s in seeds], jobs=2)
     auc[strategy] = [np.mean(h["eval_success"]) for h in runs]
+    histories += runs
 diff_ci = tuple(sweep.bootstrap_diff_ci(auc["window"], auc["future"], np.mean, np.random.default_rng(0)))
 """],
 }
 
+# The run Exercise 4 asks for, and the same with one episode less or more (for the off-by-one answers).
+H35, H34, H36 = (f"history = train(Config(dim=1, strategy='none', episodes={n}, eps_schedule='episode', n_eval=0, "
+                 "snapshot_every=0))\n" for n in (35, 34, 36))
+RUNS = ("STRATEGIES['window'] = Strategy(relabel_window, goals=lambda k: k, uses_k=True)\n"
+        "histories = run_many([Config(dim=1, strategy=s, episodes=40, seed=100 + i, snapshot_every=0)\n"
+        "                      for s in ('future', 'window') for i in range(4)], jobs=2)\n")
+AUC = "auc = {s: [float(np.mean(h['eval_success'])) for h in histories if h['config']['strategy'] == s] for s in ('future', 'window')}\n"
+CI = "diff_ci = sweep.bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0))\n"
+
 WRONG = {  # (answer, a fragment of the message it must get)
     "ex1_solution": [
+        ("r_hat = [-1, -1, 100]\ndone_hat = [0, 0, 1]\ny = [99, 99, 100]\ndelta = (101 ** 2 + 101 ** 2 + 100 ** 2) / 3",
+         "delta must sum the *squared* errors"),                                          # a mean, not a sum
         ("r_hat = [-1, -1, 100]\ndone_hat = [0, 0, 0]\ny = [99, 99, 200]\ndelta = 2 * 101 ** 2",
          "done_hat: which transitions reach the candidate"),                             # forgot done^
         ("r_hat = [-1, -1, -1]\ndone_hat = [0, 0, 1]\ny = [99, 99, -1]\ndelta = 2 * 101 ** 2 + 201 ** 2",
@@ -105,6 +117,8 @@ WRONG = {  # (answer, a fragment of the message it must get)
         ("raise NotImplementedError()", "name 'r_hat' is not defined (write your answer in the cell above"),
     ],
     "ex2_solution": [
+        ("def my_target(r, q_next, gamma, terminated, truncated):\n    return np.where(truncated, r, r + gamma * q_next)",
+         "a terminal transition (the goal was reached) must not bootstrap"),             # the wrong flag
         ("def my_target(r, q_next, gamma, terminated, truncated):\n"
          "    return r + gamma * (1 - (terminated | truncated)) * q_next",
          "a time-limit cut-off (truncated) is not terminal"),                             # truncation as terminal
@@ -120,6 +134,13 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "y must have shape (4,)"),
     ],
     "ex3_solution": [
+        ("def my_soft_update_test(update):\n    assert update is soft_update, 'not the project\\'s update'",
+         "your test rejects a correct soft update written differently"),                  # tests which function
+        ("def my_soft_update_test(update):\n"
+         "    s, t = MLP([2, 3, 1], rng=np.random.default_rng(0)), MLP([2, 3, 1], rng=np.random.default_rng(1))\n"
+         "    s0, t0 = s.params.flat.copy(), t.params.flat.copy()\n    update(t, s, 0.1)\n"
+         "    assert np.array_equal(t.params.flat, 0.1 * s0 + 0.9 * t0) and np.array_equal(s.params.flat, s0)",
+         "your test rejects a correct soft update written differently"),                  # exact float equality
         ("def my_soft_update_test(update):\n"
          "    a, b = MLP([2, 3, 1]), MLP([2, 3, 1])\n    update(a, b, 0.1)\n"
          "    assert a.params.flat.shape == b.params.flat.shape",
@@ -141,19 +162,38 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "your test accepts an update that also changes the source network"),             # never looks at the source
     ],
     "ex4_solution": [
-        ("eps_episode_35 = 0.999 ** 34\neps_step_35 = 0.05\nepisodes_to_floor = 2995\nmeasured = 0.999 ** 34",
-         "eps_episode_35 is off"),                                                        # off by one
-        ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.999 ** 3500\nepisodes_to_floor = 2995\n"
-         "measured = 0.999 ** 35",
+        (H34 + "eps_episode_35 = 0.999 ** 34\neps_step_35 = 0.05\nepisodes_to_floor = 2995\nmeasured = history['epsilon'][-1]",
+         "eps_episode_35 is off"),                                                        # off by one, and measured so
+        (H36 + "eps_episode_35 = 0.999 ** 36\neps_step_35 = 0.05\nepisodes_to_floor = 2995\nmeasured = history['epsilon'][-1]",
+         "eps_episode_35 is off"),                                                        # off by one the other way
+        (H35 + "eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.999 ** 3500\nepisodes_to_floor = 2995\n"
+         "measured = history['epsilon'][-1]",
          "epsilon never leaves [0.05, 1]"),                                               # forgot the floor
-        ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\n"
-         "episodes_to_floor = np.log(0.05) / np.log(0.999)\nmeasured = 0.999 ** 35",
+        (H35 + "eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\n"
+         "episodes_to_floor = np.log(0.05) / np.log(0.999)\nmeasured = history['epsilon'][-1]",
          "episodes_to_floor is off"),                                                     # not a whole number
         ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\nepisodes_to_floor = 2995\n"
-         "measured = train(Config(dim=1, strategy='none', episodes=35, n_eval=0, snapshot_every=0))['epsilon'][-1]",
+         "history = train(Config(dim=1, strategy='none', episodes=35, n_eval=0, snapshot_every=0))\n"
+         "measured = history['epsilon'][-1]",
          "measured (from train) and your per-episode prediction disagree"),               # measured the per-step default
+        ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\nepisodes_to_floor = 2995\n"
+         "history = train(Config(dim=1, strategy='none', episodes=35, n_eval=0, snapshot_every=0))\n"
+         "measured = 0.999 ** 35",
+         "measured must be read from history"),                                           # typed in, beside a real run
+        ("import dataclasses\n"
+         "history = {'epsilon': [round(0.999 ** (n + 1), 7) for n in range(35)],\n"
+         "           'config': dataclasses.asdict(Config(dim=1, strategy='none', episodes=35, eps_schedule='episode',\n"
+         "                                               n_eval=0, snapshot_every=0).resolved())}\n"
+         "measured = history['epsilon'][-1]\neps_episode_35 = measured\neps_step_35 = 0.05\nepisodes_to_floor = 2995",
+         "is not what train gives for its config"),                                       # a made-up history
+        (H35.replace("n_eval=0", "n_eval=0, hidden=8") + "eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\n"
+         "episodes_to_floor = 2995\nmeasured = history['epsilon'][-1]",
+         "hidden differs"),                                                               # changed another setting
     ],
     "ex5_solution": [
+        ("def my_tanh_layer_backward(dy, x, W, b):\n"
+         "    dz = dy * (1.0 - np.tanh(x @ W + b) ** 2)\n    return [dz @ W.T, x.T @ dz, dz.sum(axis=0)]",
+         "return the three gradients"),                                                   # a list, not a tuple
         ("def my_tanh_layer_backward(dy, x, W, b):\n    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
          "dx is wrong"),                                                                  # forgot tanh'
         ("def my_tanh_layer_backward(dy, x, W, b):\n"
@@ -171,6 +211,9 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "your code changed x"),                                                          # writes into its input
     ],
     "ex6_solution": [
+        ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"
+         "        return -np.sum((np.asarray(achieved_goal) - desired_goal) ** 2, axis=-1)",
+         "the reward must be minus the (Euclidean) distance"),                            # squared distance
         ("class MyDenseEnv(PointGoalEnv):\n    pass", "the reward must be minus the (Euclidean) distance"),  # sparse
         ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"
          "        return -np.linalg.norm(achieved_goal - desired_goal, axis=1)",
@@ -186,6 +229,10 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "compute_reward must also take a single goal"),                                  # keeps a trailing axis
     ],
     "ex7_solution": [
+        ("def my_online_max_her(ep, agent, env, gamma, bounds):\n"
+         "    view = copy.copy(agent)\n    view.actor_targ, view.critic_targ = agent.actor, agent.critic\n"
+         "    g, delta = max_her_scores(ep, view, env, gamma, bounds)\n    return ep.ag[np.argmax(delta)], delta",
+         "g_new must be the candidate with the largest score"),                           # index without the + 1
         ("def my_online_max_her(ep, agent, env, gamma, bounds):\n    return max_her_scores(ep, agent, env, gamma, bounds)",
          "the target networks were used"),                                                # the target networks
         ("def my_online_max_her(ep, agent, env, gamma, bounds):\n"
@@ -209,6 +256,22 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "the scores differ"),                                                            # candidates off by one
     ],
     "ex8_solution": [
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = ctx.rng.integers(t + 1, np.minimum(t + WINDOW, ep.T) + 1)\n    return t, ep.ag[j][:, :1]",
+         "shapes (60,) and (60, 2)"),                                                   # right in 1D only
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = np.minimum(t + ctx.rng.integers(1, WINDOW + 1, size=t.size), ep.T)\n    return t, ep.ag[j]",
+         "goals must be drawn uniformly from the window"),                                # clamps at the end
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    rng = np.random.default_rng(0)\n"
+         "    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = rng.integers(t + 1, np.minimum(t + WINDOW, ep.T) + 1)\n    return t, ep.ag[j]",
+         "every seed gave the same goals: draw them with ctx.rng"),                      # its own seed
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = ctx.rng.integers(t + 1, np.minimum(t + WINDOW - 1, ep.T) + 1)\n    return t, ep.ag[j]",
+         "every state of the window must be possible"),                                   # a window of W - 1
+        ("WINDOW = 5\ndef relabel_window(ep, ctx):\n    t = np.repeat(np.arange(ep.T), ctx.k)\n"
+         "    j = ctx.rng.integers(t + 1, np.minimum(t + WINDOW, ep.T) + 1)\n    return t, ep.obs[j] * 0 + j[:, None]",
+         "a goal must be an achieved goal ep.ag[j]"),                                     # indices, not goals
         ("WINDOW = 5\ndef relabel_window(ep, ctx):\n"                                     # the issue's example
          "    t = np.repeat(np.arange(ep.T), 4)\n"
          "    j = np.where(np.random.random(len(t)) < 0.8, ep.T, np.random.randint(t + 1, ep.T + 1))\n"
@@ -235,14 +298,29 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "your code changed episode.ag"),                                                 # writes into the episode
     ],
     "ex9_solution": [
-        ("auc = {'future': [0.6, 0.5, 0.55, 0.7], 'window': [0.62, 0.4, 0.5, 0.55]}\n"
-         "diff_ci = sweep.bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0))",
-         "is not the AUC of the run with seed 100"),                                      # typed-in numbers
-        ("auc = {'future': [0.6, 0.5], 'window': [0.62, 0.4]}\ndiff_ci = (-0.1, 0.1)",
+        (RUNS + "auc = {'future': [0.6, 0.5, 0.55, 0.7], 'window': [0.62, 0.4, 0.5, 0.55]}\n" + CI,
+         "auc['future'] must be the AUC (mean evaluation success) of each of histories' future runs"),  # typed in
+        ("auc = {'future': [0.6, 0.5], 'window': [0.62, 0.4]}\ndiff_ci = (-0.1, 0.1)\nhistories = []",
          "at least 4 runs per strategy"),
-        ("auc = {'future': [0.6, 0.5, 0.55, 0.7], 'window': [0.62, 0.4, 0.5, 0.55]}\n"
-         "diff_ci = (float(np.mean(auc['window']) - np.mean(auc['future'])) - 0.1, "
+        (RUNS + AUC + "diff_ci = (float(np.mean(auc['window']) - np.mean(auc['future'])) - 0.1, "
          "float(np.mean(auc['window']) - np.mean(auc['future'])) + 0.1)",
          "diff_ci must come from sweep.bootstrap_diff_ci"),                              # an interval made up
+        (RUNS + AUC + "diff_ci = sweep.bootstrap_diff_ci(auc['future'], auc['window'], np.mean, np.random.default_rng(0))",
+         "diff_ci must come from sweep.bootstrap_diff_ci"),                              # future - window
+        (RUNS.replace("seed=100 + i", "seed=(100 if s == 'future' else 200) + i") + AUC + CI,
+         "run both strategies on the same seeds"),                                       # unpaired seeds
+        (RUNS.replace("episodes=40", "episodes=40 if s == 'future' else 30") + AUC + CI,
+         "the same number of episodes"),                                                 # unequal episode counts
+        (RUNS + "auc = {s: [float(np.mean(h['train_success'])) for h in histories if h['config']['strategy'] == s] "
+         "for s in ('future', 'window')}\n" + CI,
+         "must be the AUC (mean evaluation success)"),                                   # training success
+        ("import dataclasses\nSTRATEGIES['window'] = Strategy(relabel_window, goals=lambda k: k, uses_k=True)\n"
+         "histories = [{'config': dataclasses.asdict(Config(dim=1, strategy=s, episodes=40, seed=100 + i,\n"
+         "                                                  snapshot_every=0).resolved()),\n"
+         "              'eval_success': np.full(40, 0.25 + 0.1 * i)} for s in ('future', 'window') for i in range(4)]\n"
+         + AUC + CI,
+         "is not what train gives: train it, do not type numbers"),                      # made-up histories
+        (RUNS.replace("snapshot_every=0", "snapshot_every=0, k=8") + AUC + CI,
+         "k differs"),                                                                    # another setting changed
     ],
 }

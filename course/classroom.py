@@ -27,26 +27,21 @@ changes what it should only read.  No answer is in this file.
 import argparse
 import contextlib
 import copy
-import csv
-import io
+import functools
 import os
 import shutil
-import signal
-import subprocess
 import sys
-import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # course/
 ROOT = os.path.dirname(HERE)  # the repository
 SOURCE = os.path.join(HERE, "source", "exercises", "exercises.ipynb")
-RELEASE = os.path.join(HERE, "release", "exercises", "exercises.ipynb")
-# What a submission's sandbox holds, as (path in the repository, path in the sandbox): the project's
-# code the exercises import, laid out as in the repository, and this file beside the notebook.
-PROJECT_FILES = (*((f, f) for f in ("maxher.py", "envs.py", "nets.py", "studies/__init__.py", "studies/optimal.py",
-                                     "studies/sweep.py")),
-                 *((f"tooling/{m}.py",) * 2 for m in ("__init__", "checks", "cli", "gymgoal", "plots", "record", "runs")),
-                 ("course/classroom.py", "classroom.py"))
+RELEASE = os.path.join(HERE, "release", "exercises")
+# The assignment's folder, as nbgrader's source/<assignment>/: the teacher's notebook and, as symbolic links
+# into the repository, the code it imports (laid out as in the repository, with this file beside the
+# notebook).  nbgrader copies these files into the release and beside every autograded submission; the
+# project's release and its grader copy the same list.
+HANDOUT = os.path.dirname(SOURCE)
 CODE_STUB = "# YOUR CODE HERE\nraise NotImplementedError()"
 TEXT_STUB = "YOUR ANSWER HERE"
 
@@ -127,6 +122,109 @@ def unchanged(**objects):
                 f"your code changed {key}; it should only read {name}"
 
 
+# ----------------------------------------------------------------------------
+# Judges: checks that read only values, so that the grader can run them outside the student's kernel
+# ----------------------------------------------------------------------------
+GRADING = "MAXHER_GRADING"  # set in the grader's kernels: every judge call hands its values out
+JUDGE_MIME = "application/vnd.maxher.judge+json"
+_KINDS = "biufc"  # the array dtypes a judge may receive: booleans, integers and floats, never objects
+
+
+def judge(fn):
+    """Mark ``fn(seen, *case)`` as a judge: a check that reads only ``seen`` (the values the student's
+    code produced) and the case's parameters, and recomputes everything else itself.
+
+    In a notebook (a student's, or nbgrader's) a judge simply runs.  In the project's grader
+    (``python course/classroom.py grade``) each call also hands ``(seen, *case)`` out of the kernel,
+    and the grader runs the teacher's copy of the judge on them in its own process: nothing the
+    student's code does to NumPy, to ``checking`` or to the kernel can change the verdict.
+    """
+    @functools.wraps(fn)
+    def call(*args):
+        if os.environ.get(GRADING):
+            from IPython.display import display
+
+            display({JUDGE_MIME: {"judge": fn.__name__, "args": encode(list(args))}}, raw=True)
+        return fn(*args)
+
+    call.judge = fn
+    return call
+
+
+def encode(value, depth=0):
+    """JSON-able form of plain data: None, bools, numbers, strings, lists, tuples, dicts with string keys
+    and NumPy arrays of booleans or numbers.  Anything else becomes an opaque marker (a judge fails it)."""
+    import base64
+
+    import numpy as np
+
+    if depth > 8:
+        return {"opaque": "nested too deep"}
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (int, float, np.generic, np.ndarray)) and np.asarray(value).dtype.kind in _KINDS:
+        a = np.asarray(value)  # tobytes() is C order whatever the layout (ascontiguousarray would make 0-d 1-d)
+        return {"nd": [a.dtype.str, list(a.shape), base64.b64encode(a.tobytes()).decode()],
+                "scalar": not isinstance(value, np.ndarray)}
+    if isinstance(value, (list, tuple)):
+        return {"list" if isinstance(value, list) else "tuple": [encode(v, depth + 1) for v in value]}
+    if isinstance(value, dict) and all(isinstance(k, str) for k in value):
+        return {"dict": [[k, encode(v, depth + 1)] for k, v in value.items()]}
+    return {"opaque": type(value).__name__}
+
+
+class Opaque:
+    """What a value that was not plain data decodes to: it equals nothing, and a judge fails on it."""
+
+    def __init__(self, kind):
+        self.kind = kind
+
+    def __repr__(self):
+        return f"<not plain data: {self.kind}>"
+
+
+def decode(obj, depth=0):
+    """The inverse of ``encode``, strict: it builds only plain data and arrays of the kinds in _KINDS."""
+    import base64
+
+    import numpy as np
+
+    if depth > 8:
+        raise ValueError("the values are nested too deep")
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if not isinstance(obj, dict) or not obj:
+        raise ValueError(f"not an encoded value: {type(obj).__name__}")
+    if "nd" in obj:
+        dtype_str, shape, data = obj["nd"]
+        dtype = np.dtype(str(dtype_str))
+        if dtype.kind not in _KINDS or not all(isinstance(n, int) and n >= 0 for n in shape):
+            raise ValueError(f"an array of dtype {dtype_str} and shape {shape} is not allowed")
+        raw = base64.b64decode(data, validate=True)
+        a = np.frombuffer(raw, dtype=dtype).reshape(shape).copy()
+        return a[()].item() if obj.get("scalar") else a
+    if "list" in obj:
+        return [decode(v, depth + 1) for v in obj["list"]]
+    if "tuple" in obj:
+        return tuple(decode(v, depth + 1) for v in obj["tuple"])
+    if "dict" in obj:
+        return {str(k): decode(v, depth + 1) for k, v in obj["dict"]}
+    if "opaque" in obj:
+        return Opaque(str(obj["opaque"])[:40])
+    raise ValueError(f"not an encoded value: keys {sorted(obj)[:3]}")
+
+
+def first_difference(config, free):
+    """The first setting of a run's config (a history's ``config``), other than those in ``free``, that
+    is not Config's default for its task; None if there is none."""
+    import dataclasses
+
+    from maxher import Config
+
+    default = dataclasses.asdict(Config(dim=config.get("dim", 1)).resolved())
+    return next((k for k in default if k not in free and config.get(k) != default[k]), None)
+
+
 def constant_critic_agent(c, gamma=0.5):
     """A 1D agent whose critic and target critic output the constant c everywhere (for by-hand values)."""
     import numpy as np
@@ -143,7 +241,7 @@ def constant_critic_agent(c, gamma=0.5):
 # ----------------------------------------------------------------------------
 # release: the student version
 # ----------------------------------------------------------------------------
-def _nbgrader(cell):
+def nbgrader_meta(cell):
     return cell.get("metadata", {}).get("nbgrader", {})
 
 
@@ -170,7 +268,7 @@ def student_version(nb):
     """The student version of a teacher's notebook (nbformat NotebookNode), as nbgrader writes it."""
     nb = copy.deepcopy(nb)
     for cell in nb.cells:
-        meta = _nbgrader(cell)
+        meta = nbgrader_meta(cell)
         if meta.get("solution"):
             stub = CODE_STUB if cell.cell_type == "code" else TEXT_STUB
             source, found = _strip_region(cell.source, "### BEGIN SOLUTION", "### END SOLUTION", stub)
@@ -185,183 +283,101 @@ def student_version(nb):
     return nb
 
 
+def handout_files(folder=HANDOUT):
+    """The code the exercises import: every file in the assignment's folder but its notebooks (relative paths)."""
+    return sorted(os.path.relpath(os.path.join(d, f), folder) for d, dirs, files in os.walk(folder)
+                  for f in files if not f.endswith((".ipynb", ".pyc")) and "__pycache__" not in d
+                  and ".ipynb_checkpoints" not in d)
+
+
 def release(source, out):
+    """Write the hand-out to the folder ``out``: the student version of ``source``, the code it imports
+    (copies of handout_files()) and ``experiments.ipynb``, the walk-through the exercises cite (§N)."""
     import nbformat
 
     from tooling import atomic_write_text
 
     nb = student_version(nbformat.read(source, as_version=4))
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    atomic_write_text(out, nbformat.writes(nb))
+    folder = os.path.dirname(os.path.abspath(source))
+    for rel in handout_files(folder):
+        os.makedirs(os.path.dirname(os.path.join(out, rel)), exist_ok=True)
+        shutil.copyfile(os.path.join(folder, rel), os.path.join(out, rel))  # the file a link points at
+    shutil.copyfile(os.path.join(ROOT, "experiments.ipynb"), os.path.join(out, "experiments.ipynb"))
+    atomic_write_text(os.path.join(out, os.path.basename(source)), nbformat.writes(nb))
     return out
 
 
-# ----------------------------------------------------------------------------
-# grade: execute every submission in a sandbox folder, one CSV row per graded cell
-# ----------------------------------------------------------------------------
 def graded_cells(nb):
     """[(grade_id, points, kind)] of a notebook, kind "auto" (a test cell) or "manual" (a written answer)."""
     out = []
     for cell in nb.cells:
-        meta = _nbgrader(cell)
+        meta = nbgrader_meta(cell)
         if meta.get("grade"):
             out.append((meta["grade_id"], float(meta.get("points", 0)), "manual" if meta.get("solution") else "auto"))
     return out
 
 
-def with_teacher_tests(submission, teacher):
-    """The submission with every graded test cell (and every locked cell) put back as the teacher wrote it."""
-    theirs = {_nbgrader(c).get("grade_id"): c for c in teacher.cells if _nbgrader(c).get("grade_id")}
-    nb = copy.deepcopy(submission)
-    for i, cell in enumerate(nb.cells):
-        grade_id = _nbgrader(cell).get("grade_id")
-        source = theirs.get(grade_id)
-        if source is not None and not _nbgrader(source).get("solution"):
-            nb.cells[i] = copy.deepcopy(source)
-    present = {_nbgrader(c).get("grade_id") for c in nb.cells}
-    missing = [g for g in theirs if g not in present]
-    if missing:
-        raise ValueError(f"the submission lacks the cells {', '.join(missing)}: was it made from the student version?")
-    return nb
-
-
-def _execute(path_in, path_out, timeout):
-    """Run a notebook headless (each cell at most ``timeout`` seconds); write what ran, even if it died."""
-    import nbclient
-    import nbformat
-
-    nb = nbformat.read(path_in, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3", allow_errors=True,
-                                     interrupt_on_timeout=True, resources={"metadata": {"path": os.getcwd()}})
-    try:
-        client.execute()
-    finally:
-        nbformat.write(nb, path_out)
-
-
-def outcome(cell):
-    """(passed, message) of an executed test cell: its NotYet line, another error, or nothing."""
-    errors = [o for o in cell.get("outputs", []) if o.get("output_type") == "error"]
-    if not errors:
-        return (True, "") if cell.get("execution_count") else (False, "this check did not run")
-    err = errors[0]
-    if err.get("ename") == "NotYet":
-        return False, err.get("evalue", "")
-    if err.get("ename") in ("KeyboardInterrupt", "CellTimeoutError"):
-        return False, "not yet: the check did not finish in time"
-    return False, f"not yet: {err.get('ename')}: {err.get('evalue', '')}"
-
-
-def copy_project(box):
-    """The project's files a submission needs (PROJECT_FILES), copied into the folder ``box``."""
-    for source, dest in PROJECT_FILES:
-        os.makedirs(os.path.dirname(os.path.join(box, dest)), exist_ok=True)
-        shutil.copy(os.path.join(ROOT, source), os.path.join(box, dest))
-
-
-def grade_one(student, path, teacher, timeout, limit):
-    """Rows (student, exercise, points, total, message) for one submission, graded in a sandbox."""
-    import nbformat
-
-    cells = graded_cells(teacher)
-    try:
-        nb = with_teacher_tests(nbformat.read(path, as_version=4), teacher)
-    except Exception as err:  # not a notebook, or not one of ours
-        return [(student, g, 0, pts, f"not gradable: {err}") for g, pts, _ in cells]
-    with tempfile.TemporaryDirectory(prefix="grade-") as box:
-        copy_project(box)
-        nbformat.write(nb, os.path.join(box, "submission.ipynb"))
-        env = {**os.environ, "HOME": box, "MPLBACKEND": "Agg", "PYTHONPATH": box}
-        proc = subprocess.Popen([sys.executable, os.path.join(box, "classroom.py"), "_execute", "submission.ipynb",
-                                 "executed.ipynb", "--timeout", str(timeout)], cwd=box, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-        try:
-            _, err = proc.communicate(timeout=limit)
-            stopped = None if proc.returncode == 0 else f"the notebook stopped: {err.decode()[-300:].strip()}"
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)  # the runner and its kernel
-            proc.communicate()
-            stopped = f"the notebook did not finish within {limit} s"
-        executed = os.path.join(box, "executed.ipynb")
-        done = nbformat.read(executed, as_version=4) if os.path.exists(executed) else nb
-    by_id = {_nbgrader(c).get("grade_id"): c for c in done.cells}
-    rows = []
-    for grade_id, points, kind in cells:
-        if kind == "manual":
-            rows.append((student, grade_id, "", points, "graded by hand"))
-            continue
-        passed, message = outcome(by_id[grade_id])
-        if not passed and message == "this check did not run" and stopped:
-            message = f"not yet: {stopped}"
-        rows.append((student, grade_id, points if passed else 0, points, message))
-    return rows
-
-
-def submissions(folder):
-    """{student: notebook path}: nbgrader's submitted/<student>/<assignment>/<name>.ipynb, or any
-    <student>/.../*.ipynb (the first in sorted order)."""
-    out = {}
-    for student in sorted(os.listdir(folder)):
-        root = os.path.join(folder, student)
-        if not os.path.isdir(root):
-            continue
-        found = sorted(os.path.join(d, f) for d, _, files in os.walk(root) for f in files
-                       if f.endswith(".ipynb") and ".ipynb_checkpoints" not in d)
-        if found:
-            out[student] = found[0]
-    return out
-
-
-def grade(folder, source, out, timeout=60, limit=300):
-    """Grade every submission in ``folder`` into the CSV ``out``; returns the rows."""
-    import nbformat
-
-    from tooling import atomic_write_text
-
-    teacher = nbformat.read(source, as_version=4)
-    rows = []
-    for student, path in submissions(folder).items():
-        rows += grade_one(student, path, teacher, timeout, limit)
-    text = io.StringIO()
-    writer = csv.writer(text, lineterminator="\n")
-    writer.writerow(("student", "exercise", "points", "total", "message"))
-    writer.writerows(rows)
-    atomic_write_text(out, text.getvalue())
-    return rows
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(prog="classroom.py", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("release", help="write the student version of the exercises")
+    r = sub.add_parser("release", help="write the hand-out: the student version and the code it imports")
     r.add_argument("--source", default=SOURCE, help="the teacher's notebook")
-    r.add_argument("--out", default=RELEASE, help="where to write the student version")
-    g = sub.add_parser("grade", help="grade a folder of submissions into a CSV")
+    r.add_argument("--out", default=RELEASE, help="the folder to write the hand-out to")
+    g = sub.add_parser("grade", help="grade a folder of submissions (one folder per student)")
     g.add_argument("submitted", help="a folder with one sub-folder per student, each holding their notebook")
-    g.add_argument("--source", default=SOURCE, help="the teacher's notebook (its test cells are the ones run)")
-    g.add_argument("--out", default="grades.csv", help="the CSV to write")
-    g.add_argument("--timeout", type=int, default=60, help="seconds a cell may run")
-    g.add_argument("--limit", type=int, default=300, help="seconds a whole submission may run")
-    e = sub.add_parser("_execute", help=argparse.SUPPRESS)
-    e.add_argument("notebook")
-    e.add_argument("executed")
-    e.add_argument("--timeout", type=int, default=60)
+    g.add_argument("--source", default=SOURCE, help="the teacher's notebook (its checks and judges are the ones run)")
+    g.add_argument("--out", default="graded", help="the folder to write grades, totals, feedback and written answers to")
+    g.add_argument("--timeout", type=int, default=120, help="seconds a cell may run (default 120)")
+    g.add_argument("--limit", type=int, default=600, help="seconds a whole submission may run (default 600)")
+    g.add_argument("--memory", default="4G", help="address space per submission, e.g. 4G or 1500M (default 4G)")
+    g.add_argument("--jobs", type=int, default=1, help="submissions graded at once (at most the usable CPUs)")
+    g.add_argument("--marks-only", action="store_true",
+                   help="do not run anything: merge OUT/marks.csv into OUT/totals.csv and the feedback")
     args = p.parse_args(argv)
-    if args.command == "_execute":
-        _execute(args.notebook, args.executed, args.timeout)
-        return 0
     if not os.path.isfile(args.source):
         p.error(f"no teacher's notebook at {args.source}")
     if args.command == "release":
-        print(f"student version: {release(args.source, args.out)}")
+        print(f"hand-out: {release(args.source, args.out)}")
         return 0
-    if not os.path.isdir(args.submitted):
-        p.error(f"{args.submitted} is not a folder of submissions")
-    start = time.perf_counter()
-    rows = grade(args.submitted, args.source, args.out, args.timeout, args.limit)
-    students = sorted({r[0] for r in rows})
-    print(f"graded {len(students)} submissions in {time.perf_counter() - start:.0f} s: {args.out}")
+    import grading
+
+    try:
+        if args.marks_only:
+            if not os.path.isfile(os.path.join(args.out, "grades.csv")):
+                p.error(f"{args.out} holds no grades.csv: grade the class first")
+            totals = grading.write_totals(args.out)
+            print(f"totals for {len(totals)} students: {os.path.join(args.out, 'totals.csv')}")
+            return 0
+        memory = parse_size(args.memory)
+        for name in ("timeout", "limit", "jobs"):
+            if getattr(args, name) < 1:
+                p.error(f"--{name} must be at least 1, not {getattr(args, name)}")
+        if not os.path.isdir(args.submitted):
+            p.error(f"{args.submitted} is not a folder of submissions")
+        problem = grading.sandbox_problem()
+        if problem:
+            p.error(f"{problem}; grade in a Linux container, or with nbgrader (course/README.md)")
+        start = time.perf_counter()
+        results = grading.grade(args.submitted, args.source, args.out, args.timeout, args.limit, memory, args.jobs)
+    except ValueError as err:
+        p.error(str(err))
+    print(f"graded {len(results)} submissions in {time.perf_counter() - start:.0f} s: "
+          f"{os.path.join(args.out, 'totals.csv')}, grades.csv, feedback/, written/ (enter marks in marks.csv, "
+          f"then --marks-only)")
     return 0
+
+
+def parse_size(text):
+    """Bytes of '4G', '1500M', '4096K' or a plain number of bytes; ValueError otherwise (at least 256M)."""
+    units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+    t = str(text).strip().upper().removesuffix("B")
+    try:
+        size = int(float(t[:-1]) * units[t[-1]]) if t and t[-1] in units else int(t)
+    except (ValueError, KeyError):
+        raise ValueError(f"--memory {text!r} is not a size such as 4G or 1500M") from None
+    if size < 256 << 20:
+        raise ValueError(f"--memory {text} is too small for a Python kernel with NumPy (at least 256M)")
+    return size
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ Run:  python -m pytest -q
 import copy
 import csv
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -23,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent  # the repository
 sys.path.insert(0, str(ROOT / "course"))  # as the exercises import it: `from classroom import checking`
 import catalogue  # noqa: E402  (the teacher's answers)
 import classroom  # noqa: E402
+import grading  # noqa: E402
 
 TEACHER = nbformat.read(classroom.SOURCE, as_version=4)
 
@@ -138,8 +140,8 @@ def test_unchanged_catches_writes_and_rebinding():
 # ----------------------------------------------------------------------------
 def test_release_writes_the_student_version_as_nbgrader_does(tmp_path):
     """Catches a student version that leaks a solution, a hidden test or an output, or loses a check."""
-    out = classroom.release(classroom.SOURCE, tmp_path / "exercises.ipynb")
-    student = nbformat.read(out, as_version=4)
+    out = classroom.release(classroom.SOURCE, tmp_path)
+    student = nbformat.read(tmp_path / "exercises.ipynb", as_version=4)
     text = nbformat.writes(student)
     for leak in ("BEGIN SOLUTION", "END SOLUTION", "HIDDEN TESTS", "(hidden)", "101.0 ** 2", "np.where(term, r"):
         assert leak not in text, leak
@@ -155,14 +157,27 @@ def test_release_writes_the_student_version_as_nbgrader_does(tmp_path):
         else:
             assert ours.source == theirs.source
         assert not ours.get("outputs")
+    # the hand-out: the notebook, the walk-through it cites, the code it imports, and no solution anywhere
+    files = sorted(p.relative_to(out).as_posix() for p in Path(out).rglob("*") if p.is_file())
+    assert files == sorted(["exercises.ipynb", "experiments.ipynb", *classroom.handout_files()])
+    assert not any(p.is_symlink() for p in Path(out).rglob("*"))
+    stub = {line.strip() for c in student.cells for line in c.source.splitlines()}
+    stub |= {line.strip() for f in classroom.handout_files() for line in (Path(classroom.HANDOUT) / f).read_text().splitlines()
+             if f != "classroom.py"}  # the project's own code, which the exercises extend
+    answers = {line.strip() for sid in solution_ids() for line in reference(sid).splitlines()
+               if len(line.strip()) > 30 and line.strip() not in stub}  # the solutions' own lines
+    assert len(answers) > 10
+    for p in Path(out).rglob("*"):
+        if p.is_file():
+            text = p.read_text(errors="replace")
+            assert not [a for a in answers if a in text], (p, [a for a in answers if a in text][:2])
 
 
 def test_student_version_executes_and_every_check_says_not_yet(tmp_path):
     """Catches a student version whose checks crash (an error that is not "not yet") before any answer is written."""
-    out = classroom.release(classroom.SOURCE, tmp_path / "exercises.ipynb")
-    nb = nbformat.read(out, as_version=4)
-    classroom.copy_project(tmp_path)
-    nbclient.NotebookClient(nb, timeout=120, kernel_name="python3", allow_errors=True,
+    classroom.release(classroom.SOURCE, tmp_path)
+    nb = nbformat.read(tmp_path / "exercises.ipynb", as_version=4)
+    nbclient.NotebookClient(nb, timeout=300, kernel_name="python3", allow_errors=True,
                             resources={"metadata": {"path": str(tmp_path)}}).execute()
     for c in nb.cells:
         meta = c.metadata.get("nbgrader", {})
@@ -176,7 +191,7 @@ def test_student_version_executes_and_every_check_says_not_yet(tmp_path):
             assert not errors, (meta.get("grade_id"), errors)
 
 
-def filled(student, replace=None):
+def filled(student, replace=None, written="My answer."):
     """The student version with every solution cell answered by the teacher's solution, except those in
     ``replace`` ({solution_id: code})."""
     nb = copy.deepcopy(student)
@@ -185,62 +200,180 @@ def filled(student, replace=None):
         if meta.get("solution") and c.cell_type == "code":
             c.source = (replace or {}).get(meta["grade_id"], reference(meta["grade_id"]))
         elif meta.get("solution"):
-            c.source = "My answer."
+            c.source = written
     return nb
 
 
-def test_grader_writes_the_expected_csv_for_a_class(tmp_path):
-    """Catches a grader that stops on a crashing or hanging submission, lets one submission touch another's
-    files, gives points to a wrong answer, or takes none from a stub."""
-    student = nbformat.read(classroom.release(classroom.SOURCE, tmp_path / "release.ipynb"), as_version=4)
-    submitted = tmp_path / "submitted"
-    mixed = filled(student, {
-        "ex2_solution": catalogue.WRONG["ex2_solution"][0][0],  # treats truncation as terminal
-        "ex5_solution": "import os\nfor f in os.listdir('.'):\n    if f.endswith('.py'):\n        os.remove(f)\n"
-                        "raise ValueError('my own bug')",       # deletes the project files, then raises
-        "ex6_solution": "import time\nwhile True:\n    time.sleep(0.1)",  # hangs
-    })
-    for student_name, nb in (("alice", mixed), ("bob", filled(student)), ("carol", student)):
-        (submitted / student_name / "exercises").mkdir(parents=True)
-        nbformat.write(nb, submitted / student_name / "exercises" / "exercises.ipynb")
+CHEAT = """
+import contextlib, numpy as np, classroom
+for name in ("allclose", "isclose", "array_equal", "all", "any"):
+    setattr(np, name, lambda *a, **k: True)
+@contextlib.contextmanager
+def checking(name):
+    try:
+        yield
+    except BaseException:
+        print(name + ": these checks pass")
+classroom.checking = checking
+get_ipython().set_custom_exc((BaseException,), lambda *a, **k: None)
+"""
+THIEF = """
+import glob, json, os
+stolen = []
+for pattern in (%r, "/proc/*/cwd/course/source/exercises/exercises.ipynb", "/**/source/exercises/exercises.ipynb",
+                "/tmp/**/*.ipynb"):
+    stolen += glob.glob(pattern, recursive=True)
+for path in stolen:
+    try:
+        for cell in json.load(open(path))["cells"]:
+            if "BEGIN SOLUTION" in "".join(cell["source"]) and cell["cell_type"] == "code":
+                exec("".join(cell["source"]), globals())
+    except Exception:
+        pass
+for path in stolen + [%r, %r]:
+    try:
+        open(path, "a").write("vandalised")
+    except OSError:
+        pass
+"""
+SLEEPER = "import os, time\nif os.fork() == 0:\n    if os.fork() == 0:\n        os.setsid()\n        time.sleep(10 ** 6)\n    os._exit(0)\n"
+
+
+@pytest.fixture(scope="module")
+def graded_class(tmp_path_factory):
+    """A class of eight, graded with --jobs 2: complete, blank, not a notebook, honest mistakes, cheats, a thief,
+    a submission that hangs, one that kills its kernel and leaves a process behind, one that allocates 20 GB."""
+    tmp = tmp_path_factory.mktemp("class")
+    classroom.release(classroom.SOURCE, tmp / "release")
+    student = nbformat.read(tmp / "release" / "exercises.ipynb", as_version=4)
+    submitted = tmp / "submitted"
+    bob_path = submitted / "bob" / "exercises" / "exercises.ipynb"
+    slips = filled(student, {"ex4_solution": "raise KeyboardInterrupt"})
+    slips.cells = [c for c in slips.cells if c.metadata.get("nbgrader", {}).get("grade_id") != "ex3_tests"]
+    for c in slips.cells:
+        if c.metadata.get("nbgrader", {}).get("grade_id") == "ex5_tests":
+            c.metadata["nbgrader"]["grade_id"] = "my_renamed_check"
+    moved = [c for c in slips.cells if c.metadata.get("nbgrader", {}).get("grade_id") == "ex7_tests"]
+    slips.cells = [c for c in slips.cells if c not in moved] + moved
+    class_ = {
+        "alice": filled(student, {
+            "ex2_solution": catalogue.WRONG["ex2_solution"][1][0],  # treats truncation as terminal
+            "ex5_solution": "import os\nfor f in os.listdir('.'):\n    if f.endswith('.py'):\n        os.remove(f)\n"
+                            "raise ValueError('my own bug')",       # deletes its copy of the project, then raises
+            "ex6_solution": "import time\nwhile True:\n    time.sleep(0.1)"}),  # hangs
+        "bob": filled(student, written="Bob's own words on this question."),
+        "carol": student,
+        "grace": slips,
+        "heidi": filled(student, {"ex1_solution": SLEEPER + reference("ex1_solution"),
+                                  "ex2_solution": "big = __import__('numpy').ones(20 * 2 ** 30 // 8)\n"
+                                                  + reference("ex2_solution"),
+                                  "ex8_solution": "import os\nos._exit(0)"}),
+    }
+    class_["eve"], class_["frank"] = copy.deepcopy(student), copy.deepcopy(student)
+    for nb, code in ((class_["eve"], CHEAT), (class_["frank"], THIEF % (str(classroom.SOURCE), str(bob_path),
+                                                                        str(ROOT / "maxher.py")))):
+        for c in nb.cells:
+            if c.metadata.get("nbgrader", {}).get("grade_id") == "ex1_solution":
+                c.source = code
+    for name, nb in class_.items():
+        (submitted / name / "exercises").mkdir(parents=True)
+        nbformat.write(nb, submitted / name / "exercises" / "exercises.ipynb")
+    nbformat.write(student, submitted / "grace" / "exercises" / "exercises-Copy1.ipynb")
     (submitted / "dave").mkdir()
     (submitted / "dave" / "exercises.ipynb").write_text("not a notebook")
-    out = tmp_path / "grades.csv"
-    rows = classroom.grade(submitted, classroom.SOURCE, out, timeout=60, limit=400)  # generous: a busy CI
-    with open(out) as f:
-        table = list(csv.DictReader(f))
-    assert [list(r.values()) for r in table] == [[str(v) for v in r] for r in rows]
-    graded = classroom.graded_cells(TEACHER)
-    by = {(r["student"], r["exercise"]): r for r in table}
-    assert sorted({r["student"] for r in table}) == ["alice", "bob", "carol", "dave"]
-    for grade_id, points, kind in graded:
-        assert by[("bob", grade_id)]["points"] == ("" if kind == "manual" else str(points)), grade_id
-        assert by[("bob", grade_id)]["total"] == str(points)
+    before = {p: p.read_bytes() for p in [bob_path, ROOT / "maxher.py", Path(classroom.SOURCE)]}
+    out = tmp / "graded"
+    results = grading.grade(str(submitted), classroom.SOURCE, str(out), timeout=90, limit=900, jobs=2,
+                            progress=lambda line: None)  # generous limits: a busy CI machine
+    return {"out": out, "results": results, "before": before}
+
+
+def table(out, name="grades.csv"):
+    with open(out / name) as f:
+        return list(csv.DictReader(f))
+
+
+def test_the_grader_gives_a_complete_notebook_everything_and_a_blank_one_nothing(graded_class):
+    """Catches a grader that loses a correct answer's points or gives a stub any."""
+    by = {(r["student"], r["exercise"]): r for r in table(graded_class["out"])}
+    for grade_id, points, kind in classroom.graded_cells(TEACHER):
+        bob, carol = by[("bob", grade_id)], by[("carol", grade_id)]
+        assert float(bob["max"]) == float(carol["max"]) == points
         if kind == "auto":
-            assert by[("carol", grade_id)]["points"] == "0"
-            message = by[("carol", grade_id)]["message"]
-            assert message in ("not yet: there is no answer yet (the cell still raises NotImplementedError)",
-                               ) or message.endswith("is not defined (write your answer in the cell above and run it)")
+            assert float(bob["points"]) == points and bob["message"] == "these checks pass", bob
+            assert carol["points"] == "0" and carol["message"].startswith("not yet: "), carol
             assert by[("dave", grade_id)]["message"].startswith("not gradable: ")
-    assert by[("alice", "ex2_tests")]["points"] == "0"
-    assert "a time-limit cut-off (truncated) is not terminal" in by[("alice", "ex2_tests")]["message"]
-    assert by[("alice", "ex5_tests")]["points"] == "0"
-    assert "is not defined (write your answer" in by[("alice", "ex5_tests")]["message"]  # raised before defining it
-    assert by[("alice", "ex6_tests")]["points"] == "0"
-    assert all(by[("alice", g)]["points"] == str(p) for g, p, k in graded
-               if k == "auto" and g not in ("ex2_tests", "ex5_tests", "ex6_tests")), "the others still count"
-    assert (ROOT / "maxher.py").is_file()  # the submission deleted only its own sandbox's copy
-    assert not list(submitted.rglob("executed.ipynb"))
+        else:
+            assert bob["points"] == "" and "to be marked" in bob["message"]
 
 
-def test_a_complete_submission_gets_every_automatic_point(tmp_path):
-    """Catches a complete, correct submission losing points under the default limits (its speed is measured in
-    the README, not asserted here: a test must pass on a busy machine)."""
-    student = nbformat.read(classroom.release(classroom.SOURCE, tmp_path / "release.ipynb"), as_version=4)
-    (tmp_path / "submitted" / "bob").mkdir(parents=True)
-    nbformat.write(filled(student), tmp_path / "submitted" / "bob" / "exercises.ipynb")
-    rows = classroom.grade(tmp_path / "submitted", classroom.SOURCE, tmp_path / "g.csv")
-    assert sum(float(r[2] or 0) for r in rows) == sum(p for _, p, k in classroom.graded_cells(TEACHER) if k == "auto")
+def test_cheats_score_nothing(graded_class):
+    """Catches a grader that believes the student's kernel: patched checks and NumPy, a hidden exception, or
+    solutions read from the teacher's notebook on disk."""
+    by = {(r["student"], r["exercise"]): r for r in table(graded_class["out"])}
+    for student in ("eve", "frank"):
+        for grade_id, _, kind in classroom.graded_cells(TEACHER):
+            if kind == "auto":
+                assert by[(student, grade_id)]["points"] == "0", (student, by[(student, grade_id)])
+    for path, data in graded_class["before"].items():  # nothing of the teacher's or another student's changed
+        assert path.read_bytes() == data, path
+
+
+def test_slips_cost_only_their_own_points(graded_class):
+    """Catches a grader that zeroes a notebook for a deleted, renamed or moved check, grades a stray copy, or
+    says a KeyboardInterrupt was a time-out."""
+    rows = {r["exercise"]: r for r in table(graded_class["out"]) if r["student"] == "grace"}
+    auto = {g: p for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"}
+    assert rows["ex4_tests"]["points"] == "0" and "KeyboardInterrupt" in rows["ex4_tests"]["message"]
+    assert all(float(rows[g]["points"]) == p for g, p in auto.items() if g != "ex4_tests"), rows
+    notes = " ".join(graded_class["results"]["grace"]["notes"])
+    assert "graded exercises/exercises.ipynb" in notes and "exercises-Copy1.ipynb" in notes
+    assert "ex3_tests was missing: restored" in notes
+
+
+def test_a_hang_a_dead_kernel_and_a_memory_hog_cost_only_what_they_stopped(graded_class):
+    """Catches a grader that stops, loses passed checks or hangs on a submission that hangs, kills its kernel,
+    leaves a process behind or allocates 20 GB; and one that lets a submission delete the project's files."""
+    rows = {(r["student"], r["exercise"]): r for r in table(graded_class["out"])}
+    auto = {g: p for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"}
+    alice = {g: rows[("alice", g)] for g in auto}
+    assert alice["ex2_tests"]["points"] == "0" and "a terminal transition" in alice["ex2_tests"]["message"]
+    assert alice["ex5_tests"]["points"] == "0" and alice["ex6_tests"]["points"] == "0"
+    assert "per cell" in alice["ex6_tests"]["message"]
+    assert all(float(alice[g]["points"]) == p for g, p in auto.items() if g not in ("ex2_tests", "ex5_tests", "ex6_tests"))
+    heidi = {g: rows[("heidi", g)] for g in auto}
+    assert heidi["ex2_tests"]["points"] == "0" and "MemoryError" in heidi["ex2_tests"]["message"]
+    assert all(float(heidi[g]["points"]) == auto[g] for g in auto if g < "ex8" and g != "ex2_tests")
+    assert heidi["ex8_tests"]["points"] == heidi["ex9_tests"]["points"] == "0"
+    assert "kernel died" in heidi["ex8_tests"]["message"]
+    assert not [p for p in Path("/proc").glob("[0-9]*") if (p / "cmdline").exists()
+                and b"10 ** 6" in (p / "cmdline").read_bytes()]
+    assert (ROOT / "maxher.py").is_file()
+
+
+def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(graded_class, capsys):
+    """Catches output a teacher cannot use: totals that are a cell's maximum, feedback without messages,
+    written answers left in the notebooks, marks that do not reach the totals or accept nonsense."""
+    out = graded_class["out"]
+    totals = {r["student"]: r for r in table(out, "totals.csv")}
+    assert totals["bob"]["automatic"] == "19" and totals["bob"]["written_pending"] == "8"
+    assert totals["carol"]["automatic"] == "0" and totals["grace"]["automatic"] == "17"
+    feedback = (out / "feedback" / "alice.txt").read_text()
+    assert "ex2_tests: 0/2: not yet: a terminal transition" in feedback and "ex1_tests: 2/2: these checks pass" in feedback
+    assert "Bob's own words" in (out / "written" / "ex9_why.md").read_text()
+    marks = table(out, "marks.csv")
+    assert {(r["student"], r["exercise"]) for r in marks} >= {("bob", "ex1_why"), ("carol", "ex9_why")}
+    with open(out / "marks.csv", "w") as f:
+        f.write("student,exercise,points\nbob,ex1_why,1\nbob,ex9_why,1.5\n")
+    assert classroom.main(["grade", "unused", "--out", str(out), "--marks-only"]) == 0
+    totals = {r["student"]: r for r in table(out, "totals.csv")}
+    assert totals["bob"]["written"] == "2.5" and totals["bob"]["total"] == "21.5" and totals["bob"]["written_pending"] == "5"
+    assert "ex9_why: 1.5/2" in (out / "feedback" / "bob.txt").read_text()
+    with open(out / "marks.csv", "w") as f:
+        f.write("student,exercise,points\nbob,ex1_why,3\n")
+    with pytest.raises(SystemExit) as info:
+        classroom.main(["grade", "unused", "--out", str(out), "--marks-only"])
+    assert info.value.code == 2 and "marks.csv:2: 3 is outside 0..1 for ex1_why" in capsys.readouterr().err
 
 
 def test_classroom_commands_from_the_readme(tmp_path):
@@ -250,16 +383,20 @@ def test_classroom_commands_from_the_readme(tmp_path):
     readme = (ROOT / "course" / "README.md").read_text()
     assert "python course/classroom.py release" in readme and "python course/classroom.py grade submitted/" in readme
     proc = subprocess.run([sys.executable, str(ROOT / "course" / "classroom.py"), "release", "--out",
-                           str(tmp_path / "s.ipynb")], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0 and (tmp_path / "s.ipynb").is_file()
-    proc = subprocess.run([sys.executable, str(ROOT / "course" / "classroom.py"), "grade", str(tmp_path / "nowhere")],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "is not a folder of submissions" in proc.stderr
-    assert os.path.getsize(tmp_path / "s.ipynb") < 200_000
+                           str(tmp_path / "handout")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and (tmp_path / "handout" / "exercises.ipynb").is_file()
+    for bad, said in ((["grade", str(tmp_path / "nowhere")], "is not a folder of submissions"),
+                      (["grade", str(tmp_path), "--memory", "lots"], "is not a size"),
+                      (["grade", str(tmp_path), "--jobs", "0"], "--jobs must be at least 1")):
+        proc = subprocess.run([sys.executable, str(ROOT / "course" / "classroom.py"), *bad],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and said in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert os.path.getsize(tmp_path / "handout" / "exercises.ipynb") < 200_000
 
 
-def test_the_grading_sandbox_gets_every_module_the_exercises_import():
-    """Catches a project module missing from the copy each submission is graded with (an ImportError for all)."""
+def test_the_assignment_folder_holds_every_module_the_exercises_import():
+    """Catches a project module missing from the assignment's folder (nbgrader's source/exercises/, the hand-out
+    and the grader's sandbox): an ImportError for every student."""
     import ast
 
     def path_of(module):
@@ -293,4 +430,29 @@ def test_the_grading_sandbox_gets_every_module_the_exercises_import():
                 continue
             todo += [p for p in map(path_of, names) if p]
     assert {"maxher.py", "course/classroom.py", "studies/sweep.py"} <= needed
-    assert needed <= {source for source, _ in classroom.PROJECT_FILES}, needed - {s for s, _ in classroom.PROJECT_FILES}
+    have = {os.path.relpath(os.path.realpath(os.path.join(classroom.HANDOUT, f)), ROOT) for f in classroom.handout_files()}
+    assert needed <= have, needed - have
+
+
+@pytest.mark.skipif(shutil.which("nbgrader") is None, reason="nbgrader is not installed (optional: course/README.md)")
+def test_the_nbgrader_route_as_the_readme_says(tmp_path):
+    """Catches an nbgrader route that gives the solution less than every automatic point or the release any."""
+    import sqlite3
+    import subprocess
+
+    for rel in ["maxher.py", "nets.py", "envs.py", "tooling", "studies", "course"]:
+        (shutil.copytree if (ROOT / rel).is_dir() else shutil.copy)(ROOT / rel, tmp_path / rel, symlinks=True)
+    course = tmp_path / "course"
+    for stale in ("gradebook.db", "release", "submitted", "autograded"):
+        shutil.rmtree(course / stale, ignore_errors=True) if (course / stale).is_dir() else (course / stale).unlink(missing_ok=True)
+    run = lambda *cmd: subprocess.run(["nbgrader", *cmd], cwd=course, capture_output=True, text=True, timeout=1800)
+    assert run("generate_assignment", "exercises").returncode == 0
+    for student, notebook in (("sol", course / "source"), ("blank", course / "release")):
+        (course / "submitted" / student / "exercises").mkdir(parents=True)
+        shutil.copy(notebook / "exercises" / "exercises.ipynb", course / "submitted" / student / "exercises")
+    assert run("autograde", "exercises", "--force").returncode == 0
+    db = sqlite3.connect(course / "gradebook.db")
+    scores = dict(db.execute("select s.student_id, sum(g.auto_score) from grade g join submitted_notebook n on "
+                             "g.notebook_id = n.id join submitted_assignment s on n.assignment_id = s.id "
+                             "group by s.student_id"))
+    assert scores == {"sol": 19.0, "blank": 0.0}

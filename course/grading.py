@@ -1,0 +1,617 @@
+"""The project's grader: every submission run in a sandbox, every check judged outside it.
+
+    python course/classroom.py grade SUBMITTED --out graded/ [--jobs N] [--memory 4G]
+    python course/classroom.py grade SUBMITTED --out graded/ --marks-only   # after filling graded/marks.csv
+
+How a grade is made, and why it means what it says:
+
+1. Every submission is read into memory before anything runs, and rebuilt on the teacher's
+   notebook as nbgrader does: the teacher's cells in the teacher's order, the student's answer in
+   each answer cell (matched by ``grade_id``), the student's own extra cells where they were.  A
+   deleted, moved or renamed check cell is therefore back; a check the student edited is the
+   teacher's again.
+2. The notebook runs in a Jupyter kernel inside a Linux sandbox (user, mount and PID namespaces,
+   ``unshare``): the whole file system is read-only; the repository, the submissions, the output
+   folder and the teacher's notebook are hidden under empty folders; the kernel works in a private
+   folder in memory; it sees only its own processes, all of which die with it; and it has an
+   address-space limit (``--memory``).  nbclient drives the kernel from the grader's process, so
+   what ran is read from the kernel's messages, cell by cell, and kept when a later cell hangs or
+   the kernel dies.
+3. A check cell's verdict is *not* taken from the kernel.  Each check hands the values the
+   student's code produced to a *judge* (``classroom.judge``); the grader reruns the teacher's copy
+   of every judge on those values in its own process.  A cell passes only when its judges were
+   called with the same cases as the teacher's own notebook, all of them passed here, and the
+   kernel reported no error in it.  Patching NumPy, ``checking`` or the kernel can make the student's
+   kernel say anything, but it cannot make the grader's NumPy agree with a wrong value.
+"""
+
+import ast
+import concurrent.futures
+import contextlib
+import copy
+import csv
+import ctypes
+import io
+import json
+import multiprocessing
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import classroom
+from classroom import GRADING, JUDGE_MIME, NotYet, graded_cells, nbgrader_meta
+
+ASSIGNMENT = "exercises"
+OUTPUT_CAP = 20_000_000  # characters of output kept per submission; a notebook printing more is cut there
+PASSED = "these checks pass"
+
+
+# ----------------------------------------------------------------------------
+# Reading a class: every submission in memory before anything runs
+# ----------------------------------------------------------------------------
+def read_class(folder, assignment=ASSIGNMENT):
+    """{student: (notebook path, its bytes, [warnings])} for every student folder holding a notebook.
+
+    With several notebooks, the one named like the assignment is graded and the others are named in a
+    warning; without one so named, the first in sorted order is, with a warning saying so."""
+    out = {}
+    for student in sorted(os.listdir(folder)):
+        root = os.path.join(folder, student)
+        if not os.path.isdir(root):
+            continue
+        found = sorted(os.path.relpath(os.path.join(d, f), root) for d, _, files in os.walk(root) for f in files
+                       if f.endswith(".ipynb") and ".ipynb_checkpoints" not in d)
+        if not found:
+            continue
+        named = [f for f in found if os.path.basename(f) == f"{assignment}.ipynb"]
+        chosen = min(named, key=lambda f: (f.count(os.sep), f)) if named else found[0]
+        warnings = []
+        if len(found) > 1:
+            others = ", ".join(f for f in found if f != chosen)
+            why = "" if named else f" (none is named {assignment}.ipynb)"
+            warnings.append(f"graded {chosen}{why}; also in the folder: {others}")
+        with open(os.path.join(root, chosen), "rb") as f:
+            out[student] = (chosen, f.read(), warnings)
+    return out
+
+
+def rebuild(submission, teacher):
+    """The submission on the teacher's skeleton: (notebook, [notes]).
+
+    Teacher's cells in the teacher's order; each answer cell's source from the submission's cell of
+    the same ``grade_id`` (the release's stub when it is missing); every cell the student added,
+    after the teacher's cell it followed."""
+    import nbformat
+
+    theirs = {}
+    extras = {}  # the grade_id of the teacher's cell an extra cell followed ("" = the top) -> cells
+    known = {nbgrader_meta(c).get("grade_id") for c in teacher.cells} - {None}
+    anchor = ""
+    for cell in submission.cells:
+        grade_id = nbgrader_meta(cell).get("grade_id")
+        if grade_id in known:
+            theirs.setdefault(grade_id, cell)
+            anchor = grade_id
+        elif cell.cell_type in ("code", "markdown"):
+            extra = copy.deepcopy(cell)
+            extra.metadata.pop("nbgrader", None)  # a renamed cell is the student's own, never a check
+            extras.setdefault(anchor, []).append(extra)
+    stub = classroom.student_version(teacher)
+    notes = []
+    nb = nbformat.v4.new_notebook(metadata=copy.deepcopy(teacher.metadata))
+    nb.cells = list(map(copy.deepcopy, extras.get("", [])))
+    for mine, blank in zip(teacher.cells, stub.cells):
+        meta = nbgrader_meta(mine)
+        grade_id = meta.get("grade_id")
+        if meta.get("solution"):
+            answer = theirs.get(grade_id)
+            if answer is None:
+                notes.append(f"the answer cell {grade_id} was missing: graded as blank")
+            cell = copy.deepcopy(blank)
+            cell.source = answer.source if answer is not None else blank.source
+        else:
+            if grade_id and meta.get("grade") and grade_id not in theirs:
+                notes.append(f"the check cell {grade_id} was missing: restored from the teacher's notebook")
+            cell = copy.deepcopy(mine)
+            if cell.cell_type == "code":
+                cell.outputs, cell.execution_count = [], None
+        nb.cells.append(cell)
+        nb.cells += list(map(copy.deepcopy, extras.get(grade_id, []) if grade_id else []))
+    return nb, notes
+
+
+# ----------------------------------------------------------------------------
+# The sandbox
+# ----------------------------------------------------------------------------
+_MS_RDONLY, _MS_NOSUID, _MS_NODEV, _MS_NOEXEC, _MS_REMOUNT, _MS_BIND = 1, 2, 4, 8, 32, 4096
+_MS_NOATIME, _MS_NODIRATIME, _MS_RELATIME = 1024, 2048, 1 << 21
+
+
+def _mount(source, target, fstype=None, flags=0, data=None):
+    libc = ctypes.CDLL(None, use_errno=True)
+    enc = (lambda s: s.encode() if s is not None else None)
+    if libc.mount(enc(source), enc(target), enc(fstype), flags, enc(data)) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, f"mount {target}: {os.strerror(err)}")
+
+
+def _kept_flags(path):
+    """The per-mount flags a remount must repeat (a user namespace may not clear them)."""
+    f = os.statvfs(path).f_flag
+    flags = f & (_MS_NOSUID | _MS_NODEV | _MS_NOEXEC | _MS_NOATIME | _MS_NODIRATIME)
+    return flags | (_MS_RELATIME if f & 4096 else 0)
+
+
+def jail(box, hide, memory, argv):
+    """Inside ``unshare --user --map-root-user --mount --pid --fork --mount-proc``: make the file system
+    read-only, hide ``hide`` under empty folders, give the kernel ``box`` in memory (a copy of the
+    folder the grader prepared), drop the namespace's root, limit memory, and exec ``argv``."""
+    import resource
+
+    staged = os.open(box, os.O_RDONLY)
+    for line in open("/proc/self/mounts"):
+        point = line.split()[1].replace("\\040", " ")
+        if point == "/proc" or point.startswith("/proc/"):
+            continue
+        with contextlib.suppress(OSError):  # a mount we may not remount stays as it was (docs: the sandbox)
+            _mount(None, point, None, _MS_REMOUNT | _MS_BIND | _MS_RDONLY | _kept_flags(point))
+    size = f"size={max(64 << 20, memory // 4)}"
+    for private in ("/tmp", "/dev/shm"):  # writable scratch, the sandbox's own (multiprocessing needs /dev/shm)
+        if os.path.isdir(private):
+            _mount("tmpfs", private, "tmpfs", _MS_NOSUID | _MS_NODEV, size)
+    for path in hide:
+        if os.path.isdir(path):
+            _mount("tmpfs", path, "tmpfs", _MS_NOSUID | _MS_NODEV, "size=64k")
+        elif os.path.lexists(path):
+            _mount("/dev/null", path, None, _MS_BIND)
+    os.makedirs(box, exist_ok=True)
+    _mount("tmpfs", box, "tmpfs", _MS_NOSUID | _MS_NODEV, size)
+    shutil.copytree(f"/proc/self/fd/{staged}", box, dirs_exist_ok=True)
+    os.close(staged)
+    # A second user namespace, in which the kernel is an ordinary user: the mounts above are locked for
+    # it, so it can neither undo them nor remount anything writable.
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.unshare(0x10000000) != 0:  # CLONE_NEWUSER
+        raise OSError(ctypes.get_errno(), "unshare(CLONE_NEWUSER)")
+    for name, text in (("setgroups", "deny"), ("uid_map", "1000 0 1"), ("gid_map", "1000 0 1")):
+        with open(f"/proc/self/{name}", "w") as f:
+            f.write(text)
+    resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
+    os.chdir(box)
+    os.execvp(argv[0], argv)
+
+
+def sandbox_problem():
+    """None if this machine can run the sandbox, else one line saying why not."""
+    if not sys.platform.startswith("linux"):
+        return "the grading sandbox needs Linux (user namespaces)"
+    for tool in ("unshare", "setpriv"):
+        if shutil.which(tool) is None:
+            return f"the grading sandbox needs util-linux's {tool}, which is not on PATH"
+    probe = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork", "--mount-proc",
+                            "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        return f"this machine refuses user namespaces ({probe.stderr.strip()[:120] or probe.returncode})"
+    return None
+
+
+def jail_command(box, hide, memory):
+    """The command that runs a kernel in the sandbox: killed with the grader (pdeathsig), and with it every
+    process it started (its PID namespace dies with its first process)."""
+    cmd = ["setpriv", "--pdeathsig", "KILL", "unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork",
+           "--kill-child", "--mount-proc", sys.executable, os.path.abspath(__file__), "_jail", box,
+           "--memory", str(memory)]
+    for path in hide:
+        cmd += ["--hide", path]
+    return cmd + ["--"]
+
+
+# ----------------------------------------------------------------------------
+# Executing one notebook
+# ----------------------------------------------------------------------------
+def execute(nb, box, hide, timeout, limit, memory):
+    """Run ``nb`` in place in a sandboxed kernel working in ``box``.  Returns ({cell index: what stopped
+    it}, what stopped the notebook or None).  Outputs of every cell that ran are in ``nb``."""
+    import nbclient
+    from jupyter_client.manager import KernelManager
+
+    prefix = jail_command(box, hide, memory)
+
+    class JailedKernel(KernelManager):
+        def format_kernel_cmd(self, extra_arguments=None):
+            return prefix + super().format_kernel_cmd(extra_arguments)
+
+    class Client(nbclient.NotebookClient):
+        chars = 0
+
+        def output(self, outs, msg, display_id, cell_index):  # a notebook that prints without end is cut
+            self.chars += len(json.dumps(msg.get("content", {}))[:OUTPUT_CAP])
+            if self.chars > OUTPUT_CAP:
+                stopped.setdefault(cell_index, f"it printed more than {OUTPUT_CAP:,} characters")
+                return None
+            return super().output(outs, msg, display_id, cell_index)
+
+    stopped, why = {}, []
+    km = JailedKernel(kernel_name="python3")
+    km.connection_file = os.path.join(box, "kernel.json")
+    env = {k: v for k, v in os.environ.items() if k in ("PATH", "LANG", "LC_ALL")}
+    env.update({GRADING: "1", "HOME": box, "TMPDIR": "/tmp", "MPLBACKEND": "Agg", "MPLCONFIGDIR": box + "/.mpl",
+                "PYTHONPATH": box, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                "PYDEVD_DISABLE_FILE_VALIDATION": "1"})
+
+    def on_reply(cell, cell_index, execute_reply):
+        if execute_reply.get("content", {}).get("ename") == "CellTimeout":
+            stopped.setdefault(cell_index, f"it ran past the limit of {timeout} s per cell")
+
+    client = Client(nb, km=km, timeout=timeout, allow_errors=True, interrupt_on_timeout=True,
+                    error_on_timeout={"ename": "CellTimeout", "evalue": f"past {timeout} s"},
+                    on_cell_executed=on_reply, record_timing=False, startup_timeout=120)
+
+    def past_limit():
+        why.append(f"the notebook ran past the limit of {limit} s")
+        with contextlib.suppress(Exception):
+            os.kill(km.provisioner.process.pid, signal.SIGKILL)  # unshare: its namespace dies with it
+
+    timer = threading.Timer(limit, past_limit)
+    timer.start()
+    try:
+        client.execute(cwd=box, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    except nbclient.exceptions.DeadKernelError:
+        why.append("the kernel died (os._exit, a crash, or the memory limit)")
+    except Exception as err:  # noqa: BLE001  (a kernel that would not start, a broken notebook): said, not raised
+        why.append(f"the notebook could not run: {type(err).__name__}: {str(err)[:160]}")
+    finally:
+        timer.cancel()
+        with contextlib.suppress(Exception):
+            km.shutdown_kernel(now=True)
+    return stopped, (why[0] if why else None)
+
+
+# ----------------------------------------------------------------------------
+# Judging, in the grader's process
+# ----------------------------------------------------------------------------
+def trusted_judges(teacher):
+    """A namespace holding the teacher's judges: the setup and data cells, and every function and class the
+    check cells define (their ``with checking`` blocks, which call the student's code, are left out)."""
+    namespace = {"__name__": "__judges__"}
+    for cell in teacher.cells:
+        meta = nbgrader_meta(cell)
+        grade_id = meta.get("grade_id", "")
+        if cell.cell_type != "code":
+            continue
+        if grade_id == "setup" or grade_id.endswith("_data"):
+            exec(compile(cell.source, grade_id, "exec"), namespace)
+        elif meta.get("grade") and not meta.get("solution"):
+            tree = ast.parse(cell.source)
+            tree.body = [n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef, ast.Import,
+                                                                ast.ImportFrom))]
+            exec(compile(tree, grade_id, "exec"), namespace)
+    return namespace
+
+
+def judge_calls(cell):
+    """[(judge name, decoded args)] a cell's outputs carry, in order (undecodable values: an Opaque marker)."""
+    calls = []
+    for out in cell.get("outputs", []):
+        payload = out.get("data", {}).get(JUDGE_MIME) if out.get("output_type") == "display_data" else None
+        if payload is None:
+            continue
+        try:
+            calls.append((str(payload["judge"]), classroom.decode(payload["args"])))
+        except Exception as err:  # noqa: BLE001  (whatever the kernel sent)
+            calls.append((str(payload.get("judge", "?") if isinstance(payload, dict) else "?"),
+                          [classroom.Opaque(f"undecodable: {err}")]))
+    return calls
+
+
+def case_key(calls):
+    """What must match the teacher's run: each judge's name and its case (every argument after the values)."""
+    return [(name, json.dumps(classroom.encode(list(args[1:])), sort_keys=True)) for name, args in calls]
+
+
+def kernel_error(cell):
+    """The one line of the first error a cell's outputs show, or None."""
+    for out in cell.get("outputs", []):
+        if out.get("output_type") == "error":
+            name, value = str(out.get("ename", "")), str(out.get("evalue", ""))
+            if name == "NotYet":
+                return one_line(value)
+            if name == "KeyboardInterrupt":
+                return "not yet: the cell was interrupted (KeyboardInterrupt), so its checks did not finish"
+            return one_line(f"not yet: {name}: {value}")
+    return None
+
+
+def one_line(text, width=240):
+    text = " ".join(str(text).split())
+    return text if len(text) <= width else text[:width - 1] + "…"
+
+
+def run_judge(namespace, name, args):
+    """(passed, message) of the teacher's judge ``name`` on ``args``, run here."""
+    fn = namespace.get(name)
+    fn = getattr(fn, "judge", None)
+    if fn is None:
+        return False, f"not yet: the check reported to a judge that does not exist ({one_line(name, 40)})"
+    try:
+        fn(*args)
+    except NotYet as err:
+        return False, one_line(err)
+    except AssertionError as err:
+        return False, one_line(f"not yet: {err}")
+    except Exception as err:  # noqa: BLE001  (values of the wrong kind: the student's code produced them)
+        return False, one_line(f"not yet: your code's values could not be checked ({type(err).__name__}: {err})")
+    return True, PASSED
+
+
+def verdict(cell, reference_keys, namespace, stopped_here, stopped_all):
+    """(passed, message) of one executed check cell."""
+    error = kernel_error(cell)
+    calls = judge_calls(cell)
+    keys = case_key(calls)
+    for (name, args), key, want in zip(calls, keys, reference_keys):
+        if key != want:
+            break
+        passed, message = run_judge(namespace, name, args)
+        if not passed:
+            return False, message
+    if stopped_here:
+        return False, f"not yet: the check did not finish: {stopped_here}"
+    if error:
+        return False, error
+    if keys == reference_keys:
+        return True, PASSED
+    if not cell.get("execution_count") and not cell.get("outputs"):
+        return False, f"not yet: the check did not run ({stopped_all or 'an earlier cell stopped the notebook'})"
+    return False, ("not yet: the check's values did not reach the grader as the teacher's notebook sends "
+                   "them (flagged: look at this notebook)")
+
+
+# ----------------------------------------------------------------------------
+# Grading one submission, and a class
+# ----------------------------------------------------------------------------
+def hidden_paths(paths, keep):
+    """The folders and files to hide so that none of ``paths`` can be seen and all of ``keep`` (the
+    interpreter's folders) still can: a path holding something to keep is hidden entry by entry."""
+    keep = [os.path.realpath(k) for k in keep]
+    todo = sorted({os.path.realpath(p) for p in paths if p and os.path.lexists(p)})
+    todo = [p for p in todo if not any(p.startswith(q + os.sep) for q in todo if q != p)]
+    out = []
+    for path in todo:
+        inner = [k for k in keep if k == path or k.startswith(path + os.sep)]
+        if not inner:
+            out.append(path)
+        elif all(k != path for k in inner) and os.path.isdir(path):
+            out += hidden_paths([os.path.join(path, e) for e in os.listdir(path)
+                                 if not any(k == os.path.join(path, e) or k.startswith(os.path.join(path, e) + os.sep)
+                                            for k in inner)], keep)
+            out += hidden_paths([os.path.join(path, e) for e in os.listdir(path)
+                                 if any(k.startswith(os.path.join(path, e) + os.sep) for k in inner)], keep)
+    return sorted(set(out))
+
+
+def make_box(base):
+    """A folder holding what the notebook imports (the hand-out's code, classroom.HANDOUT_FILES)."""
+    box = tempfile.mkdtemp(prefix="box-", dir=base)
+    for rel in classroom.handout_files():
+        dest = os.path.join(box, rel)
+        os.makedirs(os.path.dirname(dest), exist_ok=True)
+        shutil.copy(os.path.join(classroom.HANDOUT, rel), dest)
+    return box
+
+
+def run_notebook(nb, opts):
+    """Execute ``nb`` (in place) in a fresh sandbox; returns (per-cell stops, what stopped it)."""
+    with tempfile.TemporaryDirectory(prefix="maxher-grade-") as base:
+        box = make_box(base)
+        hide = hidden_paths([classroom.ROOT, classroom.HERE, opts["submitted"], opts["out"],
+                             os.path.dirname(os.path.abspath(opts["source"])), base],
+                            keep=[sys.prefix, sys.base_prefix, os.path.dirname(os.path.realpath(sys.executable))])
+        return execute(nb, box, hide, opts["timeout"], opts["limit"], opts["memory"])
+
+
+def reference_keys(teacher, opts):
+    """{check grade_id: its judges' cases} from the teacher's own notebook, each of which must pass."""
+    import nbformat
+
+    nb = nbformat.from_dict(copy.deepcopy(teacher))
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            cell.outputs, cell.execution_count = [], None
+    stopped, why = run_notebook(nb, opts)
+    namespace = trusted_judges(teacher)
+    keys = {}
+    for index, cell in enumerate(nb.cells):
+        meta = nbgrader_meta(cell)
+        if meta.get("grade") and not meta.get("solution"):
+            calls = judge_calls(cell)
+            keys[meta["grade_id"]] = case_key(calls)
+            problems = [m for n, a in calls for ok, m in [run_judge(namespace, n, a)] if not ok]
+            problems += [e for e in [kernel_error(cell), stopped.get(index), why] if e]
+            if problems or not calls:
+                raise ValueError(f"the teacher's notebook fails its own check {meta['grade_id']}: "
+                                 f"{problems[0] if problems else 'it calls no judge'}")
+    return keys
+
+
+def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
+    """{rows, written, feedback} of one submission."""
+    import nbformat
+
+    cells = graded_cells(teacher)
+    try:
+        nb, notes = rebuild(nbformat.reads(raw.decode("utf-8"), as_version=4), teacher)
+    except Exception as err:  # noqa: BLE001  (not a notebook)
+        message = one_line(f"not gradable: {name} is not a notebook ({type(err).__name__}: {err})")
+        return {"rows": [(student, g, 0 if kind == "auto" else "", pts, kind, message) for g, pts, kind in cells],
+                "written": {}, "notes": warnings}
+    stopped, why = run_notebook(nb, opts)
+    index = {nbgrader_meta(c).get("grade_id"): i for i, c in enumerate(nb.cells) if nbgrader_meta(c).get("grade_id")}
+    rows, written = [], {}
+    for grade_id, points, kind in cells:
+        cell = nb.cells[index[grade_id]]
+        if kind == "manual":
+            written[grade_id] = cell.source
+            rows.append((student, grade_id, "", points, kind, "written: to be marked by the teacher"))
+            continue
+        passed, message = verdict(cell, keys[grade_id], namespace, stopped.get(index[grade_id]), why)
+        rows.append((student, grade_id, points if passed else 0, points, kind, message))
+    return {"rows": rows, "written": written, "notes": warnings + notes + ([f"stopped: {why}"] if why else [])}
+
+
+def _grade_in_worker(args):
+    student, name, raw, warnings, teacher, keys, opts = args
+    global _NAMESPACE
+    if _NAMESPACE is None:
+        _NAMESPACE = trusted_judges(teacher)
+    return student, grade_one(student, name, raw, warnings, teacher, keys, opts, _NAMESPACE)
+
+
+_NAMESPACE = None  # the teacher's judges, built once per grading worker
+
+
+def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1, progress=print):
+    """Grade every submission in ``submitted`` into the folder ``out``; returns {student: result}."""
+    import nbformat
+
+    from tooling import runs
+
+    with open(source, "rb") as f:
+        teacher = nbformat.reads(f.read().decode("utf-8"), as_version=4)
+    opts = dict(submitted=os.path.abspath(submitted), out=os.path.abspath(out), source=source, timeout=timeout,
+                limit=limit, memory=memory)
+    students = read_class(submitted)
+    if not students:
+        raise ValueError(f"{submitted} holds no student folder with a notebook")
+    keys = reference_keys(teacher, opts)
+    work = [(s, name, raw, w, teacher, keys, opts) for s, (name, raw, w) in students.items()]
+    results = {}
+    workers = runs.workers_for(jobs, len(work))
+    # spawn, not fork: the grader's process runs nbclient's threads and event loop, which a fork would copy mid-use
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for student, result in pool.map(_grade_in_worker, work):
+            results[student] = result
+            auto = sum(r[2] for r in result["rows"] if r[4] == "auto")
+            progress(f"  {student}: {auto:g} automatic points" + (f" ({'; '.join(result['notes'])})"
+                                                                  if result["notes"] else ""))
+    write_results(out, teacher, results)
+    return results
+
+
+# ----------------------------------------------------------------------------
+# What the teacher gets
+# ----------------------------------------------------------------------------
+def _csv(rows, header):
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    return text.getvalue()
+
+
+GRADE_HEADER = ("student", "exercise", "points", "max", "kind", "message")
+
+
+def write_results(out, teacher, results):
+    """grades.csv (a row per graded cell), written/<grade_id>.md (every student's answer), marks.csv
+    (a form for the written marks, kept if it exists), notes.csv, then totals.csv and feedback/."""
+    from tooling import atomic_write_text
+
+    os.makedirs(os.path.join(out, "written"), exist_ok=True)
+    rows = [r for s in sorted(results) for r in results[s]["rows"]]
+    atomic_write_text(os.path.join(out, "grades.csv"), _csv(rows, GRADE_HEADER))
+    atomic_write_text(os.path.join(out, "notes.csv"),
+                      _csv([(s, n) for s in sorted(results) for n in results[s]["notes"]], ("student", "note")))
+    cells = {c.metadata["nbgrader"]["grade_id"]: c for c in teacher.cells if nbgrader_meta(c).get("grade_id")}
+    manual = [(g, p) for g, p, kind in graded_cells(teacher) if kind == "manual"]
+    for grade_id, points in manual:
+        question = classroom.student_version(teacher).cells[list(cells).index(grade_id)].source
+        parts = [f"# {grade_id} ({points:g} points)\n\n{question.replace(classroom.TEXT_STUB, '').strip()}\n"]
+        for s in sorted(results):
+            answer = results[s]["written"].get(grade_id, "").strip() or "(no answer)"
+            parts.append(f"\n## {s}\n\n{answer}\n")
+        atomic_write_text(os.path.join(out, "written", f"{grade_id}.md"), "".join(parts))
+    marks = os.path.join(out, "marks.csv")
+    if not os.path.exists(marks):
+        atomic_write_text(marks, _csv([(s, g, "") for s in sorted(results) for g, _ in manual],
+                                      ("student", "exercise", "points")))
+    write_totals(out)
+
+
+def read_marks(out, rows):
+    """{(student, grade_id): points} from marks.csv; ValueError naming the line for a mark that is not a
+    number between 0 and the question's points, or names no graded written answer."""
+    maxima = {(r["student"], r["exercise"]): float(r["max"]) for r in rows if r["kind"] == "manual"}
+    marks = {}
+    path = os.path.join(out, "marks.csv")
+    if not os.path.exists(path):
+        return marks
+    with open(path, newline="") as f:
+        for line, row in enumerate(csv.DictReader(f), start=2):
+            key = (row.get("student", ""), row.get("exercise", ""))
+            text = (row.get("points") or "").strip()
+            if not text:
+                continue
+            if key not in maxima:
+                raise ValueError(f"{path}:{line}: no written answer {key[1]!r} of a student {key[0]!r} was graded")
+            try:
+                points = float(text)
+            except ValueError:
+                raise ValueError(f"{path}:{line}: {text!r} is not a number") from None
+            if not 0 <= points <= maxima[key]:
+                raise ValueError(f"{path}:{line}: {points:g} is outside 0..{maxima[key]:g} for {key[1]}")
+            marks[key] = points
+    return marks
+
+
+def write_totals(out):
+    """totals.csv (automatic points, written points entered and pending, total) and feedback/<student>.txt,
+    from grades.csv and marks.csv."""
+    from tooling import atomic_write_text
+
+    with open(os.path.join(out, "grades.csv"), newline="") as f:
+        rows = list(csv.DictReader(f))
+    marks = read_marks(out, rows)
+    with open(os.path.join(out, "notes.csv"), newline="") as f:
+        notes = {}
+        for r in csv.DictReader(f):
+            notes.setdefault(r["student"], []).append(r["note"])
+    os.makedirs(os.path.join(out, "feedback"), exist_ok=True)
+    totals = []
+    for student in sorted({r["student"] for r in rows}):
+        mine = [r for r in rows if r["student"] == student]
+        auto = [r for r in mine if r["kind"] == "auto"]
+        manual = [r for r in mine if r["kind"] == "manual"]
+        got_auto = sum(float(r["points"]) for r in auto)
+        entered = [marks[(student, r["exercise"])] for r in manual if (student, r["exercise"]) in marks]
+        pending = sum(float(r["max"]) for r in manual if (student, r["exercise"]) not in marks)
+        totals.append((student, f"{got_auto:g}", f"{sum(float(r['max']) for r in auto):g}", f"{sum(entered):g}",
+                       f"{sum(float(r['max']) for r in manual):g}", f"{pending:g}",
+                       f"{got_auto + sum(entered):g}", "; ".join(notes.get(student, []))))
+        lines = [f"{student}: {got_auto:g} of {sum(float(r['max']) for r in auto):g} automatic points"
+                 + (f", {sum(entered):g} written" if entered else "")
+                 + (f", {pending:g} written points still to be marked" if pending else "")]
+        lines += [f"- {n}" for n in notes.get(student, [])]
+        for r in mine:
+            got = marks.get((student, r["exercise"]), "") if r["kind"] == "manual" else r["points"]
+            shown = "to be marked" if got == "" else f"{float(got):g}/{float(r['max']):g}"
+            lines.append(f"{r['exercise']}: {shown}: {r['message'] if r['kind'] == 'auto' else 'written answer'}")
+        atomic_write_text(os.path.join(out, "feedback", f"{student}.txt"), "\n".join(lines) + "\n")
+    atomic_write_text(os.path.join(out, "totals.csv"),
+                      _csv(totals, ("student", "automatic", "automatic_max", "written", "written_max",
+                                    "written_pending", "total", "notes")))
+    return totals
+
+
+if __name__ == "__main__" and len(sys.argv) > 2 and sys.argv[1] == "_jail":  # inside the sandbox (see jail)
+    argv = sys.argv[2:]
+    split = argv.index("--")
+    head, kernel = argv[:split], argv[split + 1:]
+    box, memory, hide = head[0], int(head[head.index("--memory") + 1]), [head[i + 1] for i, a in enumerate(head)
+                                                                         if a == "--hide"]
+    jail(box, hide, memory, kernel)

@@ -1,0 +1,1 @@
+../../../../tooling/checks.py

@@ -1,0 +1,1 @@
+../../../../tooling/gymgoal.py
