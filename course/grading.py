@@ -190,7 +190,7 @@ def sandbox_problem():
     """None if this machine can run the sandbox, else one line saying why not."""
     if not sys.platform.startswith("linux"):
         return "the grading sandbox needs Linux (user namespaces)"
-    for tool in ("unshare", "setpriv"):
+    for tool in ("unshare",):
         if shutil.which(tool) is None:
             return f"the grading sandbox needs util-linux's {tool}, which is not on PATH"
     probe = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork", "--mount-proc",
@@ -201,9 +201,9 @@ def sandbox_problem():
 
 
 def jail_command(box, hide, memory):
-    """The command that runs a kernel in the sandbox: killed with the grader (pdeathsig), and with it every
-    process it started (its PID namespace dies with its first process)."""
-    cmd = ["setpriv", "--pdeathsig", "KILL", "unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork",
+    """The command that runs a kernel in the sandbox: every process it starts dies with it (its PID namespace
+    dies with its first process, which unshare kills when it is killed)."""
+    cmd = ["unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork",
            "--kill-child", "--mount-proc", sys.executable, os.path.abspath(__file__), "_jail", box,
            "--memory", str(memory)]
     for path in hide:
