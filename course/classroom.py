@@ -1,7 +1,7 @@
 """The classroom: graded exercises in nbgrader's format, a student version, and a grader.
 
-    python course/classroom.py release           # the student version of the exercises
-    python course/classroom.py grade SUBMITTED   # every submission in SUBMITTED -> grades.csv
+    python course/classroom.py release           # the hand-out: student version + the code it imports
+    python course/classroom.py grade SUBMITTED --out graded/   # sandboxed, judged outside the kernel
 
 The exercises (course/source/exercises/exercises.ipynb, the teacher's version)
 follow nbgrader's conventions, so a teacher who has nbgrader runs its usual
