@@ -7,21 +7,22 @@ The exercises (course/source/exercises/exercises.ipynb, the teacher's version)
 follow nbgrader's conventions, so a teacher who has nbgrader runs its usual
 ``nbgrader generate_assignment`` and ``nbgrader autograde``.  This file does the
 same two steps for a teacher who has not, with nothing beyond what the tests
-already need (nbformat, nbclient, ipykernel):
+already need (nbformat, nbclient, ipykernel) and, to grade, util-linux's unshare:
 
 * ``release`` does what nbgrader's ClearSolutions, ClearHiddenTests and
   ClearOutput preprocessors do: code between ``### BEGIN SOLUTION`` and
   ``### END SOLUTION`` becomes ``# YOUR CODE HERE`` / ``raise NotImplementedError()``,
   a written answer becomes ``YOUR ANSWER HERE``, the lines between
   ``### BEGIN HIDDEN TESTS`` and ``### END HIDDEN TESTS`` go, and so do outputs.
-* ``grade`` restores the teacher's test cells in each submission (as nbgrader
-  does, so that a student cannot edit a check), executes it headless with
-  nbclient in a folder of its own, in a process of its own, under a time limit,
-  and writes one CSV row per graded cell: student, exercise, points, total, message.
+* ``grade`` (course/grading.py) rebuilds each submission on the teacher's cells,
+  runs it in a sandboxed kernel, and judges every check on the values the
+  kernel hands out, in the grader's own process; it writes grades, totals,
+  feedback and the written answers to a folder.
 
 It also holds what the exercises' test cells call: ``checking`` turns any
 failure into "not yet: <what is wrong>", and ``unchanged`` catches code that
-changes what it should only read.  No answer is in this file.
+changes what it should only read, and ``judge`` marks the checks the grader
+reruns on values.  No answer is in this file.
 """
 
 import argparse
@@ -290,6 +291,13 @@ def handout_files(folder=HANDOUT):
                   and ".ipynb_checkpoints" not in d)
 
 
+def copy_handout(folder, out):
+    """Copy handout_files(folder) into ``out``, laid out the same way: the files the links point at."""
+    for rel in handout_files(folder):
+        os.makedirs(os.path.dirname(os.path.join(out, rel)), exist_ok=True)
+        shutil.copyfile(os.path.join(folder, rel), os.path.join(out, rel))
+
+
 def release(source, out):
     """Write the hand-out to the folder ``out``: the student version of ``source``, the code it imports
     (copies of handout_files()) and ``experiments.ipynb``, the walk-through the exercises cite (§N)."""
@@ -298,10 +306,7 @@ def release(source, out):
     from tooling import atomic_write_text
 
     nb = student_version(nbformat.read(source, as_version=4))
-    folder = os.path.dirname(os.path.abspath(source))
-    for rel in handout_files(folder):
-        os.makedirs(os.path.dirname(os.path.join(out, rel)), exist_ok=True)
-        shutil.copyfile(os.path.join(folder, rel), os.path.join(out, rel))  # the file a link points at
+    copy_handout(os.path.dirname(os.path.abspath(source)), out)
     shutil.copyfile(os.path.join(ROOT, "experiments.ipynb"), os.path.join(out, "experiments.ipynb"))
     atomic_write_text(os.path.join(out, os.path.basename(source)), nbformat.writes(nb))
     return out

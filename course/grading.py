@@ -41,7 +41,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 
 import classroom
 from classroom import GRADING, JUDGE_MIME, NotYet, graded_cells, nbgrader_meta
@@ -190,9 +189,8 @@ def sandbox_problem():
     """None if this machine can run the sandbox, else one line saying why not."""
     if not sys.platform.startswith("linux"):
         return "the grading sandbox needs Linux (user namespaces)"
-    for tool in ("unshare",):
-        if shutil.which(tool) is None:
-            return f"the grading sandbox needs util-linux's {tool}, which is not on PATH"
+    if shutil.which("unshare") is None:
+        return "the grading sandbox needs util-linux's unshare, which is not on PATH"
     probe = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork", "--mount-proc",
                             "true"], capture_output=True, text=True)
     if probe.returncode != 0:
@@ -383,25 +381,19 @@ def hidden_paths(paths, keep):
     todo = [p for p in todo if not any(p.startswith(q + os.sep) for q in todo if q != p)]
     out = []
     for path in todo:
-        inner = [k for k in keep if k == path or k.startswith(path + os.sep)]
-        if not inner:
+        if path in keep:
+            continue
+        if not any(k.startswith(path + os.sep) for k in keep):
             out.append(path)
-        elif all(k != path for k in inner) and os.path.isdir(path):
-            out += hidden_paths([os.path.join(path, e) for e in os.listdir(path)
-                                 if not any(k == os.path.join(path, e) or k.startswith(os.path.join(path, e) + os.sep)
-                                            for k in inner)], keep)
-            out += hidden_paths([os.path.join(path, e) for e in os.listdir(path)
-                                 if any(k.startswith(os.path.join(path, e) + os.sep) for k in inner)], keep)
+        elif os.path.isdir(path):
+            out += hidden_paths([os.path.join(path, e) for e in os.listdir(path)], keep)
     return sorted(set(out))
 
 
 def make_box(base):
-    """A folder holding what the notebook imports (the hand-out's code, classroom.HANDOUT_FILES)."""
+    """A folder holding what the notebook imports (the hand-out's code, classroom.handout_files())."""
     box = tempfile.mkdtemp(prefix="box-", dir=base)
-    for rel in classroom.handout_files():
-        dest = os.path.join(box, rel)
-        os.makedirs(os.path.dirname(dest), exist_ok=True)
-        shutil.copy(os.path.join(classroom.HANDOUT, rel), dest)
+    classroom.copy_handout(classroom.HANDOUT, box)
     return box
 
 
@@ -440,7 +432,7 @@ def reference_keys(teacher, opts):
 
 
 def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
-    """{rows, written, feedback} of one submission."""
+    """{rows, written, notes} of one submission."""
     import nbformat
 
     cells = graded_cells(teacher)
@@ -527,10 +519,10 @@ def write_results(out, teacher, results):
     atomic_write_text(os.path.join(out, "grades.csv"), _csv(rows, GRADE_HEADER))
     atomic_write_text(os.path.join(out, "notes.csv"),
                       _csv([(s, n) for s in sorted(results) for n in results[s]["notes"]], ("student", "note")))
-    cells = {c.metadata["nbgrader"]["grade_id"]: c for c in teacher.cells if nbgrader_meta(c).get("grade_id")}
+    questions = {nbgrader_meta(c).get("grade_id"): c.source for c in classroom.student_version(teacher).cells}
     manual = [(g, p) for g, p, kind in graded_cells(teacher) if kind == "manual"]
     for grade_id, points in manual:
-        question = classroom.student_version(teacher).cells[list(cells).index(grade_id)].source
+        question = questions[grade_id]
         parts = [f"# {grade_id} ({points:g} points)\n\n{question.replace(classroom.TEXT_STUB, '').strip()}\n"]
         for s in sorted(results):
             answer = results[s]["written"].get(grade_id, "").strip() or "(no answer)"
@@ -587,14 +579,15 @@ def write_totals(out):
         mine = [r for r in rows if r["student"] == student]
         auto = [r for r in mine if r["kind"] == "auto"]
         manual = [r for r in mine if r["kind"] == "manual"]
-        got_auto = sum(float(r["points"]) for r in auto)
+        got_auto, max_auto = sum(float(r["points"]) for r in auto), sum(float(r["max"]) for r in auto)
         entered = [marks[(student, r["exercise"])] for r in manual if (student, r["exercise"]) in marks]
+        written = sum(entered)
         pending = sum(float(r["max"]) for r in manual if (student, r["exercise"]) not in marks)
-        totals.append((student, f"{got_auto:g}", f"{sum(float(r['max']) for r in auto):g}", f"{sum(entered):g}",
+        totals.append((student, f"{got_auto:g}", f"{max_auto:g}", f"{written:g}",
                        f"{sum(float(r['max']) for r in manual):g}", f"{pending:g}",
-                       f"{got_auto + sum(entered):g}", "; ".join(notes.get(student, []))))
-        lines = [f"{student}: {got_auto:g} of {sum(float(r['max']) for r in auto):g} automatic points"
-                 + (f", {sum(entered):g} written" if entered else "")
+                       f"{got_auto + written:g}", "; ".join(notes.get(student, []))))
+        lines = [f"{student}: {got_auto:g} of {max_auto:g} automatic points"
+                 + (f", {written:g} written" if entered else "")
                  + (f", {pending:g} written points still to be marked" if pending else "")]
         lines += [f"- {n}" for n in notes.get(student, [])]
         for r in mine:
