@@ -201,7 +201,9 @@ def sandbox_problem():
 def jail_command(box, hide, memory):
     """The command that runs a kernel in the sandbox: every process it starts dies with it (its PID namespace
     dies with its first process, which unshare kills when it is killed)."""
-    cmd = ["unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork",
+    # setpriv: the sandbox is killed if the grader dies first (PR_SET_PDEATHSIG, kept across exec)
+    cmd = ["setpriv", "--pdeathsig", "KILL"] if shutil.which("setpriv") else []
+    cmd += ["unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork",
            "--kill-child", "--mount-proc", sys.executable, os.path.abspath(__file__), "_jail", box,
            "--memory", str(memory)]
     for path in hide:
@@ -216,11 +218,12 @@ def execute(nb, box, hide, timeout, limit, memory):
     """Run ``nb`` in place in a sandboxed kernel working in ``box``.  Returns ({cell index: what stopped
     it}, what stopped the notebook or None).  Outputs of every cell that ran are in ``nb``."""
     import nbclient
-    from jupyter_client.manager import KernelManager
+    from jupyter_client.manager import AsyncKernelManager
+    from jupyter_core.utils import run_sync
 
     prefix = jail_command(box, hide, memory)
 
-    class JailedKernel(KernelManager):
+    class JailedKernel(AsyncKernelManager):  # async, as nbclient's own: a blocking client stalls its timers
         def format_kernel_cmd(self, extra_arguments=None):
             return prefix + super().format_kernel_cmd(extra_arguments)
 
@@ -266,7 +269,7 @@ def execute(nb, box, hide, timeout, limit, memory):
     finally:
         timer.cancel()
         with contextlib.suppress(Exception):
-            km.shutdown_kernel(now=True)
+            run_sync(km.shutdown_kernel)(now=True)
     return stopped, (why[0] if why else None)
 
 
@@ -313,16 +316,24 @@ def case_key(calls):
 
 
 def kernel_error(cell):
-    """The one line of the first error a cell's outputs show, or None."""
+    """The one line of the first error a cell's outputs show ("not yet: ..."), or None."""
     for out in cell.get("outputs", []):
         if out.get("output_type") == "error":
             name, value = str(out.get("ename", "")), str(out.get("evalue", ""))
             if name == "NotYet":
                 return one_line(value)
             if name == "KeyboardInterrupt":
-                return "not yet: the cell was interrupted (KeyboardInterrupt), so its checks did not finish"
+                return "not yet: the cell was interrupted (KeyboardInterrupt) before it finished"
             return one_line(f"not yet: {name}: {value}")
     return None
+
+
+def after_answer(message, answer_error):
+    """A failed check's message, led by the error its answer cell stopped with (often the whole story)."""
+    if not answer_error:
+        return message
+    return one_line(f"not yet: your answer cell stopped first ({answer_error[len('not yet: '):]}); "
+                    f"then {message[len('not yet: '):] if message.startswith('not yet: ') else message}")
 
 
 def one_line(text, width=240):
@@ -444,6 +455,13 @@ def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
                 "written": {}, "notes": warnings}
     stopped, why = run_notebook(nb, opts)
     index = {nbgrader_meta(c).get("grade_id"): i for i, c in enumerate(nb.cells) if nbgrader_meta(c).get("grade_id")}
+    answer_error, answer_errors = None, {}  # check grade_id -> the error of an answer cell since the last check
+    for i, c in enumerate(nb.cells):
+        meta = nbgrader_meta(c)
+        if meta.get("solution") and c.cell_type == "code":
+            answer_error = (f"not yet: {stopped[i]}" if i in stopped else kernel_error(c)) or answer_error
+        elif meta.get("grade"):
+            answer_errors[meta["grade_id"]], answer_error = answer_error, None
     rows, written = [], {}
     for grade_id, points, kind in cells:
         cell = nb.cells[index[grade_id]]
@@ -452,6 +470,7 @@ def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
             rows.append((student, grade_id, "", points, kind, "written: to be marked by the teacher"))
             continue
         passed, message = verdict(cell, keys[grade_id], namespace, stopped.get(index[grade_id]), why)
+        message = message if passed else after_answer(message, answer_errors.get(grade_id))
         rows.append((student, grade_id, points if passed else 0, points, kind, message))
     return {"rows": rows, "written": written, "notes": warnings + notes + ([f"stopped: {why}"] if why else [])}
 
@@ -485,7 +504,8 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
     results = {}
     workers = runs.workers_for(jobs, len(work))
     # spawn, not fork: the grader's process runs nbclient's threads and event loop, which a fork would copy mid-use
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=runs.die_with_parent) as pool:
         for student, result in pool.map(_grade_in_worker, work):
             results[student] = result
             auto = sum(r[2] for r in result["rows"] if r[4] == "auto")

@@ -12,6 +12,7 @@ import csv
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import nbclient
@@ -239,9 +240,8 @@ for path in stolen + [%r, %r]:
 SLEEPER = "import os, time\nif os.fork() == 0:\n    if os.fork() == 0:\n        os.setsid()\n        time.sleep(10 ** 6)\n    os._exit(0)\n"
 
 
-CLASS = pytest.mark.skipif(not os.environ.get("MAXHER_CLASS_TEST"), reason=(
-    "the sandboxed class of eight is not yet reliable here (a run hung after a kernel died; issue 19, open): "
-    "set MAXHER_CLASS_TEST=1 to run it"))
+ALICE_EX2 = catalogue.WRONG["ex2_solution"][1]  # (code, what the message must say): truncation treated as terminal
+CLASS = pytest.mark.skipif(grading.sandbox_problem() is not None, reason=str(grading.sandbox_problem()))
 
 
 @pytest.fixture(scope="module")
@@ -262,7 +262,7 @@ def graded_class(tmp_path_factory):
     slips.cells = [c for c in slips.cells if c not in moved] + moved
     class_ = {
         "alice": filled(student, {
-            "ex2_solution": catalogue.WRONG["ex2_solution"][1][0],  # treats truncation as terminal
+            "ex2_solution": ALICE_EX2[0],  # treats truncation as terminal
             "ex5_solution": "import os\nfor f in os.listdir('.'):\n    if f.endswith('.py'):\n        os.remove(f)\n"
                             "raise ValueError('my own bug')",       # deletes its copy of the project, then raises
             "ex6_solution": "import time\nwhile True:\n    time.sleep(0.1)"}),  # hangs
@@ -346,7 +346,7 @@ def test_a_hang_a_dead_kernel_and_a_memory_hog_cost_only_what_they_stopped(grade
     rows = {(r["student"], r["exercise"]): r for r in table(graded_class["out"])}
     auto = {g: p for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"}
     alice = {g: rows[("alice", g)] for g in auto}
-    assert alice["ex2_tests"]["points"] == "0" and "a terminal transition" in alice["ex2_tests"]["message"]
+    assert alice["ex2_tests"]["points"] == "0" and ALICE_EX2[1] in alice["ex2_tests"]["message"]
     assert alice["ex5_tests"]["points"] == "0" and alice["ex6_tests"]["points"] == "0"
     assert "per cell" in alice["ex6_tests"]["message"]
     assert all(float(alice[g]["points"]) == p for g, p in auto.items() if g not in ("ex2_tests", "ex5_tests", "ex6_tests"))
@@ -369,7 +369,7 @@ def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(grade
     assert totals["bob"]["automatic"] == "19" and totals["bob"]["written_pending"] == "8"
     assert totals["carol"]["automatic"] == "0" and totals["grace"]["automatic"] == "17"
     feedback = (out / "feedback" / "alice.txt").read_text()
-    assert "ex2_tests: 0/2: not yet: a terminal transition" in feedback and "ex1_tests: 2/2: these checks pass" in feedback
+    assert f"ex2_tests: 0/2: not yet: {ALICE_EX2[1]}" in feedback and "ex1_tests: 2/2: these checks pass" in feedback
     assert "Bob's own words" in (out / "written" / "ex9_why.md").read_text()
     marks = table(out, "marks.csv")
     assert {(r["student"], r["exercise"]) for r in marks} >= {("bob", "ex1_why"), ("carol", "ex9_why")}
@@ -384,6 +384,28 @@ def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(grade
     with pytest.raises(SystemExit) as info:
         classroom.main(["grade", "unused", "--out", str(out), "--marks-only"])
     assert info.value.code == 2 and "marks.csv:2: 3 is outside 0..1 for ex1_why" in capsys.readouterr().err
+
+
+@CLASS
+def test_a_notebook_past_its_limit_or_printing_without_end_keeps_what_ran(tmp_path, monkeypatch):
+    """Catches a grader that loses the cells that ran when a notebook passes its limit, keeps output without
+    end, or leaves the kernel behind."""
+    monkeypatch.setattr(grading, "OUTPUT_CAP", 10_000)
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(source) for source in (
+        "print('first')", "for i in range(3000):\n    print('y' * 100)", "import time\ntime.sleep(10 ** 6)",
+        "print('never')")])
+    (tmp_path / "box").mkdir()
+    started = time.time()
+    stopped, why = grading.execute(nb, str(tmp_path / "box"), [], timeout=300, limit=30, memory=2 << 30)
+    assert time.time() - started < 290  # the notebook's limit stopped it, not the cell's (generous: busy CI)
+    assert why == "the notebook ran past the limit of 30 s"
+    assert stopped[1] == "it printed more than 10,000 characters"
+    assert [o.get("text") for o in nb.cells[0].outputs] == ["first\n"]
+    assert sum(len(o.get("text", "")) for o in nb.cells[1].outputs) <= 10_000
+    assert not nb.cells[3].outputs and not nb.cells[3].execution_count
+    time.sleep(1)
+    assert not [p for p in Path("/proc").glob("[0-9]*") if (p / "cmdline").exists()
+                and str(tmp_path).encode() in (p / "cmdline").read_bytes()]
 
 
 def test_classroom_commands_from_the_readme(tmp_path):
