@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from maxher import EPS_SCHEDULES, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env, train
-from tooling import atomic_write_text, gymgoal, json_text
+from tooling import atomic_write_text, cluster, gymgoal, json_text
 from tooling.checks import check_env, check_memory, episode_limit, history_bytes, memory_estimate, recorded_paths
 from tooling.plots import plot_curves, plot_trajectories, save_figure, task_label
 from tooling.record import evaluate
@@ -82,6 +82,8 @@ def build_parser():
     p.add_argument("--seeds", type=_positive_int, default=1, help="repeat over seeds seed, seed+1, ...")
     p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="worker processes for several runs (never more than the runs or the cores)")
+    p.add_argument("--dask", metavar="ADDRESS", help="run the sweep's runs on the Dask scheduler at ADDRESS "
+                   "(tcp://host:8786), or on a LocalCluster of --jobs workers if ADDRESS is 'local' (optional extra)")
     p.add_argument("--out", default="runs", help="folder in which the run folder is made")
     p.add_argument("--no-plot", action="store_true", help="write no PNG")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -118,7 +120,7 @@ def check_modes(args, given):
         if idle:
             raise UsageError(f"{flag(idle[0])} does nothing with --eval, which uses the saved run's own config")
     elif args.resume:
-        idle = sorted(given - {"resume", "jobs", "no_plot", "quiet"})
+        idle = sorted(given - {"resume", "jobs", "dask", "no_plot", "quiet"})
         if idle:
             raise UsageError(f"{flag(idle[0])} does nothing with --resume, which uses the sweep's saved plan")
     else:
@@ -353,11 +355,27 @@ def run_name(cfg):
 def train_main(args, given):
     """Train what the flags ask for (or what --resume's plan lists), save as it goes, report."""
     with contextlib.ExitStack() as hold:
-        return train_locked(args, *open_sweep(args, given, hold))
+        remote = None
+        if args.dask:  # before any folder is made: a wrong address, or no distributed, leaves nothing behind
+            try:
+                cluster.distributed()
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+            if args.dask != "local":
+                remote = on_cluster(hold, args.dask, 0)
+        return train_locked(args, *open_sweep(args, given, hold), remote)
 
 
-def train_locked(args, folder, configs, dims):
-    """train_main's work, with the run folder locked."""
+def on_cluster(stack, address, workers):
+    """--dask: (executor, stop) of the cluster at ``address``, closed with ``stack``; UsageError if none."""
+    try:
+        return stack.enter_context(cluster.connect(address, workers))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def train_locked(args, folder, configs, dims, remote=None):
+    """train_main's work, with the run folder locked; ``remote``: (executor, stop) of --dask ADDRESS."""
     todo = []
     for cfg in configs:  # --resume keeps a run only if it is whole and is the plan's; a new folder has none
         where = run_folder(folder, cfg.strategy, cfg.seed)
@@ -396,7 +414,12 @@ def train_locked(args, folder, configs, dims):
         def should_stop():
             return stop.is_set() or bool(write_error)
 
-        if len(todo) == 1:
+        if todo and args.dask:
+            with contextlib.ExitStack() as local:  # --dask local: a LocalCluster of no more workers than runs
+                executor, stop_runs = remote or on_cluster(local, "local", workers_for(args.jobs, len(todo)))
+                run_many(todo, on_done=run_done, should_stop=should_stop, on_fail=run_failed, executor=executor,
+                         stop=stop_runs)
+        elif len(todo) == 1:
             try:
                 run_done(1, train(todo[0], callback=progress, should_stop=should_stop))
             except (ValueError, RuntimeError) as err:  # a broken env, say: the run fails, the command reports it

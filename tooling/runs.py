@@ -15,6 +15,7 @@ import json
 import multiprocessing
 import multiprocessing.connection
 import os
+import platform
 import signal
 import zipfile
 
@@ -62,7 +63,7 @@ class RunFailed(RuntimeError):
     """A run ended without a history: its worker died (killed, out of memory) or its training raised."""
 
 
-def _die_with_parent():
+def die_with_parent():
     """Linux: a worker is killed when its parent dies, so that no orphan outlives a killed sweep."""
     try:
         import ctypes
@@ -79,7 +80,7 @@ def _run_in_worker(cfg, conn, stop):
     its last finished episode (the history is then marked "interrupted").  The event also covers a
     stop that came before this process had its own signal handlers.
     """
-    _die_with_parent()
+    die_with_parent()
     flag = StopFlag()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, flag.set)
@@ -98,7 +99,7 @@ def death(exitcode):
     return f"its worker exited with status {exitcode} before sending its history"
 
 
-def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None):
+def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, executor=None, stop=None):
     """Train every config, in up to ``jobs`` worker processes (one process per run); histories in input order.
 
     Never more workers than runs or usable CPUs.  Each run seeds its own generators
@@ -108,7 +109,14 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None):
     last finished episode (marked "interrupted"), and what ran is returned.  A run
     whose worker dies or raises is a failed run: ``on_fail(config, why)`` is called,
     the others go on, and without ``on_fail`` RunFailed is raised once they have.
+
+    With ``executor`` (any ``concurrent.futures.Executor``, such as a Dask client's
+    ``get_executor()``; tooling/cluster.py) the runs are submitted to it instead,
+    ``jobs`` is unused, and the same holds, with ``stop`` (an object with ``set()``
+    and ``is_set()`` that the executor's workers can see) telling running runs to stop.
     """
+    if executor is not None:
+        return _run_on(executor, configs, on_done, should_stop, on_fail, stop)
     workers = workers_for(jobs, len(configs))
     ctx = multiprocessing.get_context()
     if ctx.get_start_method() != "fork" and any(AS_IMPORTED.get(c.strategy) is not STRATEGIES[c.strategy]
@@ -167,6 +175,84 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None):
             process.kill()
             process.join()
             receive.close()
+    if failed and on_fail is None:
+        raise RunFailed(f"{len(failed)} of {len(configs)} runs failed: " + "; ".join(failed))
+    return [out[i] for i in sorted(out)]
+
+
+def code_digest():
+    """A digest of the algorithm's files: a worker elsewhere must train with the same code."""
+    import hashlib
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    digest = hashlib.sha256()
+    for name in ("maxher.py", "nets.py", "envs.py"):
+        with open(os.path.join(here, name), "rb") as f:
+            digest.update(f.read())
+    return digest.hexdigest()
+
+
+class Polled:
+    """``stop.is_set`` asked at most once a second (a cluster's event is a round trip; train() polls every step)."""
+
+    def __init__(self, stop, every=1.0):
+        self.stop, self.every, self.next, self.value = stop, every, 0.0, False
+
+    def __call__(self):
+        import time
+
+        if not self.value and time.monotonic() >= self.next:
+            self.value, self.next = bool(self.stop.is_set()), time.monotonic() + self.every
+        return self.value
+
+
+def train_submitted(cfg, digest, stop):
+    """What an executor's worker runs for one config: ("ok", history), ("failed", why) or ("not started", None)."""
+    if stop is not None and stop.is_set():
+        return "not started", None  # queued when the sweep was stopped
+    if digest != code_digest():
+        return "failed", f"maxher.py, nets.py or envs.py on the worker's machine ({platform.node()}) differ from these"
+    try:
+        return "ok", train(cfg, should_stop=Polled(stop) if stop is not None else never)
+    except Exception as err:  # noqa: BLE001  (a broken env, a diverged run: the run fails, the sweep goes on)
+        return "failed", f"{type(err).__name__}: {err}"
+
+
+def _run_on(executor, configs, on_done, should_stop, on_fail, stop):
+    """run_many's work with an executor: submit every run, save each as it arrives, cancel the queue on a stop."""
+    import concurrent.futures as cf
+
+    digest, out, failed = code_digest(), {}, []
+    futures = {executor.submit(train_submitted, cfg, digest, stop): i for i, cfg in enumerate(configs)}
+    pending, stopping = set(futures), False
+    try:
+        while pending:
+            if not stopping and should_stop():
+                stopping = True
+                if stop is None:  # what has not started never will; what runs is left to the executor's owner
+                    break
+                stop.set()  # the queued runs return unstarted, the running ones at their last finished episode
+            done, pending = cf.wait(pending, timeout=0.1, return_when=cf.FIRST_COMPLETED)
+            for future in sorted(done, key=futures.get):
+                i = futures[future]
+                if future.cancelled():
+                    continue
+                err = future.exception()
+                status, result = ("failed", f"{type(err).__name__}: {err}") if err else future.result()
+                if status == "not started":
+                    continue
+                if status == "ok":
+                    out[i] = result
+                    if on_done:
+                        on_done(len(out), result)
+                else:
+                    why = " ".join(str(result).split())[:300]
+                    failed.append(f"{configs[i].strategy} seed {configs[i].seed}: {why}")
+                    if on_fail:
+                        on_fail(configs[i], why)
+    finally:
+        for future in pending:  # the caller is going (an exception, a stop without ``stop``): nothing left queued
+            future.cancel()
     if failed and on_fail is None:
         raise RunFailed(f"{len(failed)} of {len(configs)} runs failed: " + "; ".join(failed))
     return [out[i] for i in sorted(out)]
