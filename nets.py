@@ -102,11 +102,12 @@ class MLP:
         h = x
         cache = [x]  # the input of every layer, then the output
         for i, (W, b) in enumerate(self.params.layers, start=1):
-            z = h @ W + b  # affine map, (B, n_i)
+            z = h @ W  # affine map, (B, n_i): z = h W + b, with the sum and the activation written
+            z += b  # into z itself (in place: a third fewer big temporaries; studies/benchmark.py, Max HER)
             if i < self.n_layers:
-                h = np.maximum(z, 0.0)  # ReLU
+                h = np.maximum(z, 0.0, out=z)  # ReLU
             elif self.out_activation == "tanh":
-                h = np.tanh(z)
+                h = np.tanh(z, out=z)
             else:
                 h = z
             cache.append(h)

@@ -82,6 +82,9 @@ class GoalEnvAdapter:
         self.reward_range = reward_range  # (r_min, r_max), or None: the target is not clipped
         self.continuing = bool(getattr(env.unwrapped, "continuing_task", False))
         self.max_steps = env.spec.max_episode_steps if env.spec is not None else None
+        # A continuing maze task's compute_terminated is False whatever the goals (gymnasium_robotics/envs/maze/
+        # maze_v4.py); it answers one pair at a time, which row by row cost Max HER 20 ms per batch of 16,384.
+        self.never_terminates = self.continuing and env.spec is not None and is_maze(env.spec.id)
 
     @staticmethod
     def _info(info):
@@ -101,6 +104,8 @@ class GoalEnvAdapter:
     def compute_terminated(self, achieved_goal, desired_goal, info):
         """Row by row when the env's own method does not return one value per row."""
         achieved_goal, desired_goal = np.asarray(achieved_goal), np.asarray(desired_goal)
+        if self.never_terminates:
+            return np.zeros(achieved_goal.shape[:-1], dtype=bool)
         out = np.asarray(self.env.unwrapped.compute_terminated(achieved_goal, desired_goal, info))
         if out.shape == achieved_goal.shape[:-1]:
             return out.astype(bool)

@@ -238,10 +238,11 @@ def evaluate_point(actor, env, obs, record):
     paths = [[o["achieved_goal"]] for o in obs]
     active, t = np.arange(n), 0
     while active.size:
-        a, _ = policy(actor, pos[active], goal[active])  # (n_active, act_dim)
-        pos[active] = env.move(pos[active], a)
-        reached = env.compute_terminated(pos[active], goal[active], {})
-        ret[active] += env.compute_reward(pos[active], goal[active], {})
+        here, there = pos[active], goal[active]
+        a, _ = policy(actor, here, there)  # (n_active, act_dim)
+        here = pos[active] = env.move(here, a)
+        reached = env.compute_terminated(here, there, {})
+        ret[active] += np.where(reached, env.goal_reward, env.step_reward)  # env.compute_reward, from `reached`
         success[active] |= reached
         t += 1
         if record:

@@ -159,6 +159,23 @@ def test_smoke_real_point_maze_trains_from_the_command_line(tmp_path):
     assert_one_line_error(run_cli("--env", "PointMaze_Nope-v3", "--out", tmp_path), "PointMaze_Nope")
 
 
+@pytest.mark.parametrize("continuing", [True, False])
+def test_a_real_maze_answers_termination_for_a_batch_as_it_does_row_by_row(continuing):
+    """Catches the adapter's shortcut for a continuing maze (never terminated) disagreeing with what the env itself
+    says one pair at a time, or being taken for an episodic maze."""
+    robotics_or_skip()
+    from tooling import gymgoal
+
+    env = gymgoal.make("PointMaze_UMaze-v3", None, continuing)
+    assert env.never_terminates is continuing
+    rng = np.random.default_rng(0)
+    ag = rng.uniform(-1.5, 1.5, (500, 2))
+    dg = ag + rng.normal(scale=0.4, size=ag.shape)  # some within the goal radius (0.45), some not
+    row_by_row = [env.env.unwrapped.compute_terminated(a, d, {}) for a, d in zip(ag, dg)]
+    assert env.compute_terminated(ag, dg, {}).tolist() == row_by_row
+    assert any(row_by_row) is not continuing
+
+
 # ----------------------------------------------------------------------------
 def run_cli(*args, timeout=120, **kwargs):
     return subprocess.run([sys.executable, str(HERE / "maxher.py"), *map(str, args)], capture_output=True,
