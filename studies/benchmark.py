@@ -24,6 +24,11 @@ table reports medians.  What is measured:
 9. with the extras: what the maze defaults cost, an optimisation step with the
    maze's networks (2 x 64, batch 128) against OpenAI baselines' size (3 x 256,
    batch 256), and one evaluation against a training episode.
+
+``--against [REV]`` measures only issue 21's targets: the README's commands here
+against commit REV (default 6cfff53), each pair run alternately, back to back, and
+with the extras a maze Max HER run against a future run, then and now; written to
+studies/results/against.json.
 """
 
 import argparse
@@ -293,6 +298,92 @@ def maze_costs(repeats):
 
 
 # ----------------------------------------------------------------------------
+# Issue 21's targets: the documented commands against an earlier commit, back to back
+# ----------------------------------------------------------------------------
+BASELINE = "6cfff53"  # the commit issue 21 measured from
+COMMANDS = [  # (name, maxher.py flags, at most this share of the baseline's wall time)
+    ("2D, every strategy, 10 seeds", ["--dim", "2", "--strategy", "all", "--seeds", "10"], 0.65),
+    ("2D, one default run", ["--dim", "2"], 0.65),
+    ("1D, every strategy, 10 seeds", ["--dim", "1", "--strategy", "all", "--seeds", "10"], 0.75),
+    ("1D, one default run", ["--dim", "1"], 0.75),
+]
+
+
+def command_seconds(tree, flags, out):
+    """Wall time of ``python maxher.py FLAGS`` run in the checkout ``tree`` (a collapsed 1D seed exits 1: fine)."""
+    import subprocess
+    import sys
+
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "maxher.py", *flags, "--out", out, "--quiet"], cwd=tree,
+                          capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    if proc.returncode not in (0, 1) or "results: " not in proc.stdout:
+        raise RuntimeError(f"{tree}: maxher.py {' '.join(flags)} failed: {proc.stderr.strip()[-300:]}")
+    return seconds
+
+
+def against(rev, repeats, commands=COMMANDS):
+    """Each command's median wall time here and in ``rev`` (a clean export of that commit), run alternately, back
+    to back, so that the machine's load falls on both alike; and their ratio against its target."""
+    import subprocess
+    import tempfile
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="maxher-against-") as tmp:
+        then = os.path.join(tmp, rev)
+        os.mkdir(then)
+        archive = subprocess.run(["git", "archive", rev], cwd=here, capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", then], input=archive, check=True)
+        for name, flags, target in commands:
+            times = {"then": [], "now": []}
+            for r in range(repeats if "--seeds" not in flags else max(1, repeats // 3)):
+                for key, tree in (("then", then), ("now", here)):
+                    times[key].append(command_seconds(tree, flags, os.path.join(tmp, f"{key}-{r}")))
+            ratio = statistics.median(times["now"]) / statistics.median(times["then"])
+            rows.append({"command": "python maxher.py " + " ".join(flags), "name": name,
+                         "then_s": statistics.median(times["then"]), "now_s": statistics.median(times["now"]),
+                         "ratio": ratio, "target": target, "met": ratio <= target, "runs_each": len(times["now"])})
+        maze = maze_max_against_future(then, here, tmp)
+    return {"baseline": rev, "rows": rows, "maze": maze}
+
+
+def maze_max_against_future(then, now, tmp, episodes=100, target=1.3):
+    """A maze Max HER run's wall time over a future run's (the same seed and episodes), then and now; None without
+    the extras.  Per episode the costs do not change along a run (300 steps each), so 100 episodes stand for 300."""
+    try:
+        maxher.make_env(Config(env="PointMaze_UMaze-v3"))
+    except ValueError:
+        return None
+    flags = ["--env", "PointMaze_UMaze-v3", "--episodes", str(episodes), "--seed", "100", "--no-plot"]
+    seconds = {}
+    for key, tree in (("then", then), ("now", now)):
+        for strategy in ("future", "max"):
+            seconds[key, strategy] = command_seconds(tree, flags + ["--strategy", strategy],
+                                                     os.path.join(tmp, f"maze-{key}"))
+    ratio = {key: seconds[key, "max"] / seconds[key, "future"] for key in ("then", "now")}
+    return {"episodes": episodes, "seconds": {f"{k} {s}": v for (k, s), v in seconds.items()},
+            "max_over_future_then": ratio["then"], "max_over_future_now": ratio["now"], "target": target,
+            "met": ratio["now"] <= target}
+
+
+def print_against(a):
+    print(f"the documented commands against {a['baseline']} (median wall time, run alternately, back to back)")
+    for row in a["rows"]:
+        print(f"  {row['name']:30s} {row['then_s']:7.1f} s then, {row['now_s']:7.1f} s now: {row['ratio']:.2f}x "
+              f"(target at most {row['target']:.2f}x: {'met' if row['met'] else 'NOT MET'}; "
+              f"{row['runs_each']} run{'s' if row['runs_each'] > 1 else ''} each)")
+    z = a["maze"]
+    if z is None:
+        print("  maze Max HER against future: the optional extras are not installed, skipped")
+    else:
+        print(f"  maze (UMaze, {z['episodes']} episodes): a max run takes {z['max_over_future_then']:.2f}x a future run "
+              f"then, {z['max_over_future_now']:.2f}x now (target at most {z['target']:.2f}x: "
+              f"{'met' if z['met'] else 'NOT MET'}); " + ", ".join(f"{k} {v:.0f} s" for k, v in z["seconds"].items()))
+
+
+# ----------------------------------------------------------------------------
 def peak_memory_mb(fn):
     tracemalloc.start()
     fn()
@@ -305,8 +396,18 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer repeats and episodes (a smoke run)")
     p.add_argument("--out", default="studies/results/benchmark.json", help="where to write the results as JSON")
+    p.add_argument("--against", metavar="REV", nargs="?", const=BASELINE,
+                   help=f"only time the documented commands here against commit REV (default {BASELINE}, issue 21's "
+                        "baseline), back to back; written to studies/results/against.json")
     args = p.parse_args(argv)
     reps = 2 if args.quick else 5
+    if args.against:
+        result = against(args.against, 1 if args.quick else 3)
+        print_against(result)
+        out = os.path.join(os.path.dirname(args.out), "against.json")
+        atomic_write_text(out, json_text(result))
+        print(f"\nwritten: {out}")
+        return
     episodes = 10 if args.quick else 40
     result = {"machine": {"python": platform.python_version(), "numpy": np.__version__,
                           "processor": platform.processor() or platform.machine(),
