@@ -2,6 +2,7 @@
 
     cli.py       the command line of maxher.py (flags from Config, run folders, --eval, --resume)
     runs.py      many runs in worker processes, stopping on a signal, run folders saved and loaded
+    cluster.py   the same runs on a Dask cluster (--dask; the optional extra distributed)
     record.py    train()'s recording hook: metrics by name, the paper's evaluation, Q snapshots
     checks.py    pre-flight checks before train() allocates: the env's contract, the memory estimate
     plots.py     the paper's Fig. 1-4 over seeds, trajectories
