@@ -13,8 +13,10 @@ table reports medians.  What is measured:
 3. Max HER's share of a run's wall time, against ``future``'s;
 4. a seed sweep's wall time with 1 worker and with 2;
 5. peak memory of a default run and of Max HER scoring at the largest T;
-6. the one optimisation kept in the algorithm's code, against its plain form,
-   as a share of a training step: reused gradient buffers (backward's ``out=``);
+6. the optimisations kept in the code, each against its plain form: reused
+   gradient buffers (backward's ``out=``), as a share of a training step; and
+   MLP.forward's in-place bias and activation, on Max HER at the maze's T and on
+   a 2D optimisation step;
 7. if PyTorch is importable: the same training loop with PyTorch networks
    (CPU, one thread, same sizes and batch) as a baseline.  Never a dependency;
 8. Max HER per episode at PointMaze's T = 300 with the maze's networks: in
@@ -216,6 +218,48 @@ def gradient_buffer_gain(cfg, repeats):
     reused = median_time(lambda: [maxher.optimise(agent, batch, cfg, bounds) for _ in range(n)], repeats) / n
     plain = median_time(lambda: [fresh() for _ in range(n)], repeats) / n
     return {"reused_us": 1e6 * reused, "fresh_us": 1e6 * plain}
+
+
+def plain_forward(self, x):
+    """MLP.forward with a new array for every result, ``z = h @ W + b`` as Eq.-style code reads."""
+    h, cache = x, [x]
+    for i, (W, b) in enumerate(self.params.layers, start=1):
+        z = h @ W + b
+        h = np.maximum(z, 0.0) if i < self.n_layers else (np.tanh(z) if self.out_activation == "tanh" else z)
+        cache.append(h)
+    return h, cache
+
+
+def in_place_forward_gain(repeats):
+    """MLP.forward (bias and activation written in place) against plain_forward: Max HER's scoring of one maze
+    episode (T = 300, the maze's networks) and a 2D optimisation step, in ms; and whether they agree bit for bit."""
+    import nets
+
+    cfg = Config(env="PointMaze_UMaze-v3").resolved()
+    rng = np.random.default_rng(0)
+    T = 300
+    ep = Episode(rng.uniform(-1.5, 1.5, (T + 1, 4)), rng.uniform(-1.5, 1.5, (T + 1, 2)), rng.uniform(-1, 1, (T, 2)),
+                 rng.uniform(-1.5, 1.5, 2))
+    agent, env = Agent(4, 2, 2, cfg, rng), MazeRewards()
+    bounds = maxher.target_bounds(cfg, (0.0, 1.0), continuing=True)
+    point = Config(dim=2).resolved()
+    step_agent = Agent(2, 2, 2, point, np.random.default_rng(0))
+    batch = maxher.Batch(*(rng.uniform(-1, 1, (point.batch_size, 2)) for _ in range(2)), np.full(point.batch_size, -1.0),
+                         *(rng.uniform(-1, 1, (point.batch_size, 2)) for _ in range(2)), np.zeros(point.batch_size))
+    step_bounds = maxher.target_bounds(point, (-1.0, 100.0))
+    out, deltas = {}, {}
+    for name, forward in (("in_place", nets.MLP.forward), ("plain", plain_forward)):
+        original, nets.MLP.forward = nets.MLP.forward, forward
+        try:
+            deltas[name] = max_her_scores(ep, agent, env, cfg.gamma, bounds)[1]
+            out[f"maze_scoring_ms_{name}"] = 1e3 * median_time(lambda: max_her_scores(ep, agent, env, cfg.gamma,
+                                                                                      bounds), repeats)
+            out[f"step_us_{name}"] = 1e6 * median_time(lambda: [maxher.optimise(step_agent, batch, point, step_bounds)
+                                                                for _ in range(500)], repeats) / 500
+        finally:
+            nets.MLP.forward = original
+    out["identical"] = bool(np.array_equal(deltas["in_place"], deltas["plain"]))
+    return out
 
 
 def scoring_share(cfg):
@@ -450,6 +494,7 @@ def main(argv=None):
             maxher.make_env(Config(dim=2)), 0.98, (-50.0, 100.0))),
     }
     result["max_her_at_maze_T"] = maze_scoring(reps)
+    result["in_place_forward"] = in_place_forward_gain(reps)
     result["maze_costs"] = maze_costs(reps)
     print_table(result)
     atomic_write_text(args.out, json_text(result))
@@ -485,6 +530,10 @@ def print_table(r):
     print(f"\nMax HER at T = {z['T']} (PointMaze; maze networks; rewards: {z['rewards']}): in batches of "
           f"{z['rows_per_batch']} pairs {z['batches_ms']:.0f} ms and {z['batches_peak_mb']:.0f} MB peak per episode; "
           f"one batch of {z['T'] ** 2} pairs {z['whole_ms']:.0f} ms and {z['whole_peak_mb']:.0f} MB")
+    f = r["in_place_forward"]
+    print(f"in-place forward against plain (z = h @ W + b): Max HER at the maze's T {f['maze_scoring_ms_in_place']:.0f} "
+          f"against {f['maze_scoring_ms_plain']:.0f} ms per episode, a 2D optimisation step {f['step_us_in_place']:.0f} "
+          f"against {f['step_us_plain']:.0f} us; " + ("bit for bit the same" if f["identical"] else "NOT THE SAME NUMBERS"))
     c = r["maze_costs"]
     if c is None:
         print("maze step costs: the optional extras are not installed, skipped")
