@@ -473,7 +473,10 @@ def test_the_nbgrader_route_as_the_readme_says(tmp_path):
     import subprocess
 
     for rel in ["maxher.py", "nets.py", "envs.py", "tooling", "studies", "course"]:
-        (shutil.copytree if (ROOT / rel).is_dir() else shutil.copy)(ROOT / rel, tmp_path / rel, symlinks=True)
+        if (ROOT / rel).is_dir():
+            shutil.copytree(ROOT / rel, tmp_path / rel, symlinks=True)
+        else:
+            shutil.copy(ROOT / rel, tmp_path / rel)
     course = tmp_path / "course"
     for stale in ("gradebook.db", "release", "submitted", "autograded"):
         shutil.rmtree(course / stale, ignore_errors=True) if (course / stale).is_dir() else (course / stale).unlink(missing_ok=True)
