@@ -37,7 +37,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from envs import PointGoalEnv
-from nets import MLP, Adam, soft_update
+from nets import MLP, Adam, InputNorm, RunningNorm, soft_update
 
 
 # ----------------------------------------------------------------------------
@@ -87,6 +87,16 @@ class Config:
     clip_target: bool = _field(True, "clip the Bellman target to the attainable range of Q, [r_min / (1 - gamma), "
                                "r_max] for the paper's tasks (target_bounds)")
     action_l2: float = _field(0.0, "actor penalty action_l2 * mean(a^2), as OpenAI baselines' HER (not in the paper)")
+    action_noise: float = _field(0.0, "std of Gaussian noise added to the actor's action, as a share of the action "
+                                 "range's half-width, before the clip (OpenAI baselines' HER: noise_eps 0.2; not in "
+                                 "the paper)")
+    normalise: bool = _field(False, "feed actor and critic the observation and goal as running z-scores clipped to "
+                             "+-norm_clip, as OpenAI baselines' HER (not in the paper)")
+    norm_clip: float = _field(5.0, "clip of the normalised observation and goal (OpenAI baselines' HER: 5)")
+    updates: int = _field(0, "optimisation steps after each episode instead of one per environment step (0: Alg. 1; "
+                          "OpenAI baselines' HER: 40 per cycle of 2 episodes, so 20 per episode)")
+    target_update: str = _field("step", "Eq. (7) after every optimisation 'step' (Alg. 1), or once per 'episode', "
+                                "after its updates (OpenAI baselines' HER: once per cycle of 2 episodes)")
     terminal_in_target: bool = _field(True, "no bootstrap past a reached goal, y = r + gamma (1 - done) Q' (False: "
                                       "Alg. 1 as printed, erratum 5)")
     max_her_critic: str = _field("target", "critic inside Max HER's target: 'target' (theta^Q') or 'online' "
@@ -140,6 +150,11 @@ class Agent:
         self.obs_dim, self.act_dim, self.goal_dim = obs_dim, act_dim, goal_dim
         self.actor = MLP([obs_dim + goal_dim, *hidden, act_dim], out_activation="tanh", rng=rng)
         self.critic = MLP([obs_dim + act_dim + goal_dim, *hidden, 1], rng=rng)
+        self.obs_norm = self.goal_norm = None
+        if cfg.normalise:  # not the paper: s and g enter both networks as running z-scores (OpenAI baselines' HER)
+            self.obs_norm, self.goal_norm = RunningNorm(obs_dim, cfg.norm_clip), RunningNorm(goal_dim, cfg.norm_clip)
+            self.actor.inputs = InputNorm((self.obs_norm, obs_dim), (self.goal_norm, goal_dim))
+            self.critic.inputs = InputNorm((self.obs_norm, obs_dim), (None, act_dim), (self.goal_norm, goal_dim))
         self.actor_targ = self.actor.copy()  # theta^mu' <- theta^mu
         self.critic_targ = self.critic.copy()  # theta^Q' <- theta^Q
         self.actor_opt = Adam(self.actor.params, lr=cfg.lr_actor)
@@ -151,6 +166,11 @@ class Agent:
         """mu(s, g) for one state: (obs_dim,), (goal_dim,) -> (act_dim,)."""
         a, _ = self.actor.forward(np.concatenate([o, g])[None])
         return a[0]
+
+    def observe(self, o, g):
+        """Add states (B, obs_dim) and goals (B, goal_dim) to the running statistics (Config.normalise)."""
+        self.obs_norm.update(o)
+        self.goal_norm.update(g)
 
 
 def q_value(critic, o, a, g):
@@ -312,13 +332,19 @@ def optimise(agent, batch, cfg, bounds):
         agent.critic_opt.step(grads_q)  # update the critic by minimising L (Eq. 3's step, by gradient descent)
         loss_pi, grads_pi = compute_loss_pi(agent, batch.o, batch.g, cfg.action_l2, out=agent.actor_grads)  # Eq. (6)
         agent.actor_opt.step(grads_pi)  # one step of gradient ascent on J
-        # Alg. 1 prints theta^Q' <- tau theta^Q + (1 - tau) theta^Q, a typo for (1 - tau) theta^Q' (README, erratum 1);
-        # printed_target_update runs the line as printed: theta^Q' <- theta^Q, a soft update with tau = 1.
-        soft_update(agent.critic_targ, agent.critic, 1.0 if cfg.printed_target_update else cfg.tau)  # Eq. (7): Q'
-        soft_update(agent.actor_targ, agent.actor, cfg.tau)  # Eq. (7): mu'; update the target networks
+        if cfg.target_update == "step":  # (not, with target_update "episode": train() does it once per episode)
+            update_targets(agent, cfg)
     if not (math.isfinite(loss_q) and math.isfinite(loss_pi)):
         raise Diverged(f"critic {loss_q}, actor {loss_pi}")
     return loss_q, loss_pi
+
+
+def update_targets(agent, cfg):
+    """Alg. 1, "update the target networks", Eq. (7)."""
+    # Alg. 1 prints theta^Q' <- tau theta^Q + (1 - tau) theta^Q, a typo for (1 - tau) theta^Q' (README, erratum 1);
+    # printed_target_update runs the line as printed: theta^Q' <- theta^Q, a soft update with tau = 1.
+    soft_update(agent.critic_targ, agent.critic, 1.0 if cfg.printed_target_update else cfg.tau)  # Eq. (7): Q'
+    soft_update(agent.actor_targ, agent.actor, cfg.tau)  # Eq. (7): mu'; update the target networks
 
 
 # ----------------------------------------------------------------------------
@@ -527,7 +553,8 @@ STRATEGIES = {  # the paper's six, then the variants of "Beyond the paper"
 # Exploration, Sec. IV-B
 # ----------------------------------------------------------------------------
 class EpsilonGreedy:
-    """With probability eps a uniform random action, else mu(s, g) (Sec. IV-B).
+    """With probability eps a uniform random action, else mu(s, g) (Sec. IV-B), plus Gaussian noise if
+    ``cfg.action_noise`` (OpenAI baselines' HER: its random_eps is eps held at 0.3, its noise_eps 0.2).
 
     eps <- max(eps_min, eps_decay * eps) after every step or every episode,
     as ``cfg.eps_schedule`` says (README, erratum 4).  Random actions are drawn
@@ -543,7 +570,11 @@ class EpsilonGreedy:
         """a_t for state o and goal g."""
         if self.rng.random() < self.eps:
             return self.low + (self.high - self.low) * self.rng.random(self.low.shape)  # uniform over the box
-        return agent.act(o, g)
+        a = agent.act(o, g)
+        if self.cfg.action_noise:  # not the paper: mu(s, g) + N(0, (noise * half-width)^2), clipped (baselines' HER)
+            a = np.clip(a + self.cfg.action_noise * (self.high - self.low) / 2 * self.rng.normal(size=a.shape),
+                        self.low, self.high)
+        return a
 
     def decay(self, when):
         """Decay eps if the schedule is ``when``: "step" or "episode"."""
@@ -647,7 +678,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
                 obs, r, terminated, truncated, info = env.step(a)  # execute a_t, observe r_t and s_{t+1}
                 buffer.add(Batch.one(o, a, r, obs["observation"], g, terminated))  # store (s_t,a_t,r_t,s_t+1,g) in R
                 E.add(a, obs, r, terminated, truncated, info)  # add (s_t, a_t, s_{t+1}) to E
-                if buffer.n >= cfg.batch_size:  # perform one step of optimisation, Eq. (4)-(7)
+                if buffer.n >= cfg.batch_size and not cfg.updates:  # perform one step of optimisation, Eq. (4)-(7)
                     E.losses.append(optimise(agent, buffer.sample(cfg.batch_size, rng.replay), cfg, bounds))
                 explore.decay("step")  # decay the exploration factor, if per step (the default; erratum 4)
                 o = obs["observation"]
@@ -661,6 +692,13 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
             t, goals = relabel(ep, ctx)  # the strategy's new goals (Max HER: g_new = arg max delta(g^), Eq. 9-10)
             new = relabelled_transitions(ep, t, goals, env)  # compute r^_t (and done^_t) for the new goals
             buffer.add(new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
+            if cfg.normalise:  # not Alg. 1: the running statistics of the states and goals stored (baselines' HER)
+                agent.observe(ep.obs[:-1], np.repeat(ep.goal[None], ep.T, axis=0))
+                agent.observe(new.o, new.g)
+            n = cfg.updates if buffer.n >= cfg.batch_size else 0  # not Alg. 1: baselines' schedule, n steps now
+            E.losses += [optimise(agent, buffer.sample(cfg.batch_size, rng.replay), cfg, bounds) for _ in range(n)]
+            if cfg.target_update == "episode" and E.losses:  # not Alg. 1: Eq. (7) once, after the episode's steps
+                update_targets(agent, cfg)
             explore.decay("episode")  # decay the exploration factor, if per episode (--eps-schedule episode)
             row = log.record(episode, E, ep, new, agent, explore.eps)  # metrics, evaluation, Q snapshots
             if callback is not None:

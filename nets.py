@@ -4,6 +4,7 @@ Everything here is NumPy, float64, and written to be read beside the paper:
 
     MLP.forward(x)          -> (y, cache)      nothing is kept on the object
     MLP.backward(dy, cache) -> (grads, dx)     grads mirrors MLP.params
+    RunningNorm(size)(x)                       x as a running z-score, clipped (OpenAI baselines' HER; opt-in)
     Adam(params).step(grads)                   Kingma & Ba, in place
     soft_update(target, source, tau)           Eq. (7)
     numerical_grad(f, x)                       centred finite differences, to check every backward
@@ -87,6 +88,7 @@ class MLP:
         self.sizes = [int(n) for n in sizes]
         self.out_activation = out_activation
         self.n_layers = len(self.sizes) - 1
+        self.inputs = None  # or an InputNorm that every input passes first (not the paper: Config.normalise)
         shapes = []
         for i, (m, n) in enumerate(zip(self.sizes[:-1], self.sizes[1:]), start=1):
             shapes += [(f"W{i}", (m, n)), (f"b{i}", (n,))]
@@ -99,8 +101,8 @@ class MLP:
 
     def forward(self, x):
         """x: (B, n_in) -> y: (B, n_out), cache for backward."""
-        h = x
-        cache = [x]  # the input of every layer, then the output
+        h = x if self.inputs is None else self.inputs(x)  # as is, unless the inputs are normalised
+        cache = [h]  # the input of every layer, then the output
         for i, (W, b) in enumerate(self.params.layers, start=1):
             z = h @ W  # affine map, (B, n_i): z = h W + b, with the sum and the activation written
             z += b  # into z itself (in place: a third fewer big temporaries; studies/benchmark.py, Max HER)
@@ -115,6 +117,9 @@ class MLP:
 
     def backward(self, dy, cache, param_grads=True, out=None):
         """dy = dL/dy, (B, n_out) -> (grads like params, dx = dL/dx (B, n_in)).
+
+        With normalised inputs, dx is the gradient with respect to the normalised
+        input: for a part that is not normalised (the critic's action) that is dL/dx.
 
         ``param_grads=False`` skips dL/dtheta and returns (None, dx): the actor
         update only needs the critic's input gradient.  ``out``, as in NumPy: a
@@ -144,11 +149,13 @@ class MLP:
         other.out_activation = self.out_activation
         other.n_layers = self.n_layers
         other.params = self.params.copy()
+        other.inputs = self.inputs  # shared: a target network normalises with the same statistics
         return other
 
     def save(self, path):
-        """Write the parameters to ``path`` (.npz), atomically."""
+        """Write the parameters (and the input statistics, if normalised) to ``path`` (.npz), atomically."""
         arrays = {name: value for name, value in self.params.items()}
+        arrays.update(self.inputs.state() if self.inputs is not None else {})
         atomic_write(path, lambda f: np.savez(f, **arrays))
 
     def load(self, path):
@@ -162,14 +169,86 @@ class MLP:
             # a truncated or corrupt file: BadZipFile, EOFError or a ValueError from NumPy
             raise ValueError(f"{path} is not a readable .npz parameter file "
                              f"({type(err).__name__}: {err})") from None
+        statistics = {name: stored.pop(name) for name in list(stored) if name.startswith("norm")}
         expected = {name: shape for name, shape in self.params.shapes}
         got = {name: value.shape for name, value in stored.items()}
         if got != expected:
             raise ValueError(f"{path} holds parameters {got}, but this network "
                              f"(sizes {self.sizes}) needs {expected}")
+        if (self.inputs is not None) != bool(statistics):
+            raise ValueError(f"{path} holds {'no ' if self.inputs is not None else ''}input statistics, but this "
+                             f"network's inputs are {'' if self.inputs is not None else 'not '}normalised")
         for name, value in stored.items():
             self.params[name] = value
+        if self.inputs is not None:
+            self.inputs.load_state(statistics, path)
         return self
+
+
+class RunningNorm:
+    """x -> clip((x - mean) / std, -clip, clip), with the mean and std of every x seen so far.
+
+    OpenAI baselines' HER (her/normalizer.py) does this to the observation and the
+    goal: std = sqrt(max(eps^2, E[x^2] - E[x]^2)) with eps = 0.01, x first clipped to
+    +-200 (its clip_obs), the result to +-5 (norm_clip).  Before any update it is
+    mean 0 and std 1: x clipped.
+    """
+
+    def __init__(self, size, clip=5.0, eps=0.01, clip_raw=200.0):
+        self.clip, self.eps, self.clip_raw = float(clip), float(eps), float(clip_raw)
+        self.sum, self.sumsq, self.count = np.zeros(size), np.zeros(size), 0
+        self.mean, self.std = np.zeros(size), np.ones(size)
+
+    def update(self, x):
+        """Add the rows of x, (B, size), to the statistics."""
+        x = np.clip(x, -self.clip_raw, self.clip_raw)
+        self.sum += x.sum(axis=0)
+        self.sumsq += (x * x).sum(axis=0)
+        self.count += len(x)
+        self.recompute()
+
+    def recompute(self):
+        """mean and std from the sums."""
+        self.mean = self.sum / self.count  # E[x]
+        self.std = np.sqrt(np.maximum(self.eps ** 2, self.sumsq / self.count - self.mean ** 2))  # E[x^2] - E[x]^2
+
+    def __call__(self, x):
+        z = (np.clip(x, -self.clip_raw, self.clip_raw) - self.mean) / self.std
+        return np.clip(z, -self.clip, self.clip)
+
+
+class InputNorm:
+    """A network's input stage when its input is [x_1 | x_2 | ...]: each part through its RunningNorm, or as
+    is where that is None (the critic's action, already in [-1, 1])."""
+
+    def __init__(self, *parts):
+        self.parts = parts  # (RunningNorm or None, width), in the order of the input's columns
+
+    def __call__(self, x):
+        out, start = [], 0
+        for norm, width in self.parts:
+            block = x[:, start:start + width]
+            out.append(block if norm is None else norm(block))
+            start += width
+        return np.concatenate(out, axis=1)
+
+    def state(self):
+        """The statistics as arrays named norm<part>_<what>, for save."""
+        return {f"norm{i}_{what}": np.asarray(getattr(norm, what), dtype=np.float64)
+                for i, (norm, _) in enumerate(self.parts) if norm is not None for what in ("sum", "sumsq", "count")}
+
+    def load_state(self, arrays, path):
+        """Set the statistics from arrays that state() wrote; ValueError naming ``path`` if they do not fit."""
+        want = self.state()
+        if {k: v.shape for k, v in arrays.items()} != {k: v.shape for k, v in want.items()}:
+            raise ValueError(f"{path} holds input statistics {sorted(arrays)} that do not fit this network's "
+                             f"{sorted(want)}")
+        for i, (norm, _) in enumerate(self.parts):
+            if norm is not None:
+                norm.sum, norm.sumsq = arrays[f"norm{i}_sum"].copy(), arrays[f"norm{i}_sumsq"].copy()
+                norm.count = int(arrays[f"norm{i}_count"])
+                if norm.count:
+                    norm.recompute()
 
 
 class Adam:

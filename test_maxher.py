@@ -1122,7 +1122,8 @@ def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
     assert env.reward_range == (0.0, 1.0) and not env.continuing
     assert gymgoal.make("PointMaze_UMazeDense-v3").reward_range is None
     assert made[-1][1] == {"continuing_task": True}  # the env's own time limit
-    assert gymgoal.make("FetchReach-v4").reward_range is None and made[-1][1] == {}
+    assert gymgoal.make("FetchReach-v4").reward_range == (-1.0, 0.0) and made[-1][1] == {}  # baselines' clip
+    assert gymgoal.make("FetchReachDense-v4").reward_range is None
     with pytest.raises(ValueError, match="env 'PointMaze_Nope-v3': Environment `PointMaze_Nope-v3` doesn't exist"):
         gymgoal.make("PointMaze_Nope-v3")
     with pytest.raises(ValueError, match=r"env 'FetchPush-v4' could not be built: AssertionError: .*requirements-extra"):
@@ -1187,6 +1188,139 @@ def test_maze_defaults_are_documented_and_used():
             assert f"| `--{name.replace('_', '-')}` | {value:g} |" in readme, name
     assert Config(dim=2).resolved().hidden == 20 and Config(dim=2).resolved().depth == 1
     assert Agent(4, 2, 2, maze, np.random.default_rng(0)).actor.sizes == [6, 64, 64, 2]
+
+
+# ----------------------------------------------------------------------------
+# OpenAI baselines' DDPG + HER recipe, as options (issue 20): each piece against an independent answer
+# ----------------------------------------------------------------------------
+def test_running_norm_is_numpys_mean_and_std_of_everything_seen():
+    """Catches running statistics that drift from the data's mean and (population) std when fed in uneven
+    chunks, a std without its floor, and a normalisation or clip applied in the wrong order."""
+    from nets import RunningNorm
+
+    rng = np.random.default_rng(0)
+    data = np.column_stack([rng.normal(3.0, 2.0, 1000), rng.uniform(-1, 1, 1000), np.full(1000, 7.0),
+                            rng.normal(0, 500.0, 1000)])
+    norm = RunningNorm(4, clip=5.0)
+    assert np.array_equal(norm(np.array([[1.0, -7.0, 0.5, 300.0]])), [[1.0, -5.0, 0.5, 5.0]])  # before any update
+    for chunk in np.split(data, [1, 30, 400, 401]):
+        norm.update(chunk)
+    seen = np.clip(data, -200, 200)  # baselines clips the raw input to +-200 first
+    assert np.allclose(norm.mean, seen.mean(axis=0), rtol=1e-12, atol=1e-12)
+    assert np.allclose(norm.std[:2], seen.std(axis=0)[:2], rtol=1e-9)
+    assert norm.std[2] == 0.01  # a constant input: the floor eps, not 0
+    x = rng.normal(3.0, 2.0, (50, 4))
+    expected = np.clip((np.clip(x, -200, 200) - seen.mean(axis=0)) / np.maximum(seen.std(axis=0), 0.01), -5, 5)
+    assert np.allclose(norm(x), expected, rtol=1e-9, atol=1e-12)
+
+
+def normalised_agent(rng):
+    """A 2D agent with normalised inputs whose statistics are far from 0 and 1."""
+    agent = Agent(2, 2, 2, Config(dim=2, hidden=6, normalise=True).resolved(), rng)
+    agent.observe(rng.normal(4.0, 3.0, (200, 2)), rng.normal(-2.0, 0.5, (200, 2)))
+    return agent
+
+
+def test_normalised_networks_keep_their_gradients_and_share_statistics_with_their_targets():
+    """Catches normalisation that breaks the hand-written gradients (Eq. 6, and dQ/da, which must stay the
+    derivative with respect to the raw action), a target network with statistics of its own, or an action
+    that gets normalised too."""
+    rng = np.random.default_rng(1)
+    agent = normalised_agent(rng)
+    o, g, a = rng.normal(4.0, 3.0, (7, 2)), rng.normal(-2.0, 0.5, (7, 2)), rng.uniform(-1, 1, (7, 2))
+
+    def minus_j():
+        act, _ = policy(agent.actor, o, g)
+        return -np.mean(q_value(agent.critic, o, act, g)[0])
+
+    loss, grads = compute_loss_pi(agent, o, g)
+    for name in agent.actor.params:
+        assert rel_error(grads[name], numerical_grad(minus_j, agent.actor.params[name])) < 1e-6, name
+    q, cache = q_value(agent.critic, o, a, g)
+    _, dx = agent.critic.backward(np.ones((7, 1)), cache, param_grads=False)
+    dq_da = numerical_grad(lambda: q_value(agent.critic, o, a, g)[0].sum(), a)
+    assert rel_error(dx[:, 2:4], dq_da) < 1e-6
+    assert agent.critic_targ.inputs is agent.critic.inputs and agent.actor_targ.inputs.parts[0][0] is agent.obs_norm
+    plain = MLP(agent.critic.sizes)
+    plain.params.flat[:] = agent.critic.params.flat
+    z = np.column_stack([agent.obs_norm(o), a, agent.goal_norm(g)])  # the action passes as it is
+    assert np.allclose(plain.forward(z)[0][:, 0], q, rtol=1e-12, atol=1e-12)
+
+
+def test_a_normalised_network_saves_and_loads_its_statistics(tmp_path):
+    """Catches --eval of a normalised run with the statistics lost (every action wrong), or a plain file taken
+    for a normalised network without a word."""
+    rng = np.random.default_rng(2)
+    agent = normalised_agent(rng)
+    agent.actor.save(tmp_path / "actor.npz")
+    other = Agent(2, 2, 2, Config(dim=2, hidden=6, normalise=True).resolved(), np.random.default_rng(9))
+    other.actor.load(tmp_path / "actor.npz")
+    o, g = rng.normal(4.0, 3.0, (5, 2)), rng.normal(-2.0, 0.5, (5, 2))
+    assert np.array_equal(policy(other.actor, o, g)[0], policy(agent.actor, o, g)[0])
+    with pytest.raises(ValueError, match="holds input statistics, but this network's inputs are not normalised"):
+        Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng).actor.load(tmp_path / "actor.npz")
+    Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng).actor.save(tmp_path / "plain.npz")
+    with pytest.raises(ValueError, match="holds no input statistics"):
+        other.actor.load(tmp_path / "plain.npz")
+
+
+def test_action_noise_is_gaussian_around_the_actor_and_stays_in_the_box():
+    """Catches noise of the wrong scale (baselines: noise_eps times the half-width), noise that is not centred
+    on the actor's action, an action pushed outside the box, and noise 0 that still draws from the generator."""
+    class Fixed:
+        def __init__(self, mu):
+            self.mu = np.array(mu)
+
+        def act(self, o, g):
+            return self.mu.copy()
+
+    box = Box(np.array([-2.0, -1.0]), np.array([2.0, 1.0]))  # half-widths 2 and 1
+    cfg = Config(dim=2, eps_start=0.0, eps_min=0.0, action_noise=0.2).resolved()
+    explore = maxher.EpsilonGreedy(cfg, box, np.random.default_rng(0))
+    draws = np.array([explore.action(Fixed([0.5, 0.0]), None, None) for _ in range(20_000)])
+    assert np.allclose(draws.mean(axis=0), [0.5, 0.0], atol=5 * 0.4 / np.sqrt(20_000))
+    assert np.allclose(draws.std(axis=0), [0.4, 0.2], rtol=0.03)  # 0.2 x half-width, per coordinate
+    edge = np.array([explore.action(Fixed([1.9, 0.95]), None, None) for _ in range(2_000)])
+    assert edge.max(axis=0).tolist() == [2.0, 1.0] and (edge <= box.high).all()
+    quiet = maxher.EpsilonGreedy(dataclasses.replace(cfg, action_noise=0.0), box, np.random.default_rng(0))
+    assert quiet.action(Fixed([0.5, 0.0]), None, None).tolist() == [0.5, 0.0]
+    reference = np.random.default_rng(0)
+    reference.random()  # the one draw of the epsilon test
+    assert quiet.rng.random() == reference.random()  # and nothing else was drawn
+
+
+@pytest.mark.parametrize("updates, target_update", [(0, "step"), (5, "step"), (5, "episode"), (0, "episode")])
+def test_optimisation_and_target_updates_follow_the_schedule(monkeypatch, updates, target_update):
+    """Catches a schedule that still optimises every step, runs the wrong number of updates after an episode,
+    or moves the target networks more or less often than asked."""
+    calls = []
+    for name in ("optimise", "update_targets"):
+        real = getattr(maxher, name)
+        monkeypatch.setattr(maxher, name, lambda *a, _real=real, _name=name: calls.append(_name) or _real(*a))
+    cfg = Config(dim=1, strategy="final", episodes=4, batch_size=4, n_eval=0, updates=updates,
+                 target_update=target_update)
+    hist = maxher.train(cfg)
+    expected, stored, episodes_optimised = 0, 0, 0  # the schedule worked out from the episodes' lengths
+    for length in hist["train_length"].astype(int):
+        before = expected
+        for _ in range(length):
+            stored += 1
+            expected += 1 if not updates and stored >= 4 else 0  # one step per env step once R holds a batch
+        stored += length  # "final": one relabelled transition per transition
+        expected += updates if stored >= 4 else 0
+        episodes_optimised += expected > before
+    assert calls.count("optimise") == expected > 0
+    assert calls.count("update_targets") == (expected if target_update == "step" else episodes_optimised)
+
+
+def test_the_recipe_fields_are_checked():
+    """Catches a recipe option that accepts a value training cannot use."""
+    for bad, message in ((dict(action_noise=-0.1), "action_noise must be non-negative"),
+                         (dict(norm_clip=0.0), "norm_clip must be positive"),
+                         (dict(updates=-1), "updates must be non-negative"),
+                         (dict(target_update="cycle"), "target_update must be 'step' or 'episode'")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            Config(**bad)
 
 
 # ----------------------------------------------------------------------------

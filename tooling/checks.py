@@ -69,6 +69,14 @@ def check_config(cfg):
         raise ValueError("alpha must be non-negative")
     if cfg.action_l2 < 0:
         raise ValueError("action_l2 must be non-negative")
+    if cfg.action_noise < 0:
+        raise ValueError("action_noise must be non-negative")
+    if not cfg.norm_clip > 0:
+        raise ValueError("norm_clip must be positive")
+    if cfg.updates < 0:
+        raise ValueError("updates must be non-negative (0: one optimisation step per environment step)")
+    if cfg.target_update not in ("step", "episode"):
+        raise ValueError("target_update must be 'step' or 'episode'")
     if not 0 <= (cfg.eps_start if cfg.eps_min is None else cfg.eps_min) <= cfg.eps_start <= 1:
         raise ValueError("need 0 <= eps_min <= eps_start <= 1")
     if not 0 < cfg.eps_decay <= 1:

@@ -30,8 +30,9 @@ import numpy as np
 
 EXTRA = "pip install -r requirements-extra.txt  (gymnasium-robotics and mujoco)"
 # Sparse rewards from the envs' documentation: PointMaze pays 1 within 0.45 of the goal, else 0 (its
-# "Dense" ids pay exp(-distance) on every step: no clip is derived for those).
-SPARSE_REWARDS = {"PointMaze": (0.0, 1.0)}
+# "Dense" ids pay exp(-distance) on every step: no clip is derived for those); Fetch pays -1 until the goal is
+# within 0.05, then 0, which clips the target to [-1 / (1 - gamma), 0] as OpenAI baselines' HER does.
+SPARSE_REWARDS = {"PointMaze": (0.0, 1.0), "Fetch": (-1.0, 0.0)}
 
 
 class MissingExtra(ValueError):
@@ -70,21 +71,22 @@ def make(env_id, max_steps=None, continuing=True):
                          f"requirements-extra.txt are the ones it was tested with)") from None
     family = next((name for name in SPARSE_REWARDS if env_id.startswith(name)), None)
     sparse = getattr(env.unwrapped, "reward_type", None) == "sparse"
-    return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None)
+    return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None,
+                          never_terminates=is_maze(env_id) and bool(getattr(env.unwrapped, "continuing_task", False)))
 
 
 class GoalEnvAdapter:
     """A Gymnasium goal env as train() reads it (see the module docstring)."""
 
-    def __init__(self, env, reward_range=None):
+    def __init__(self, env, reward_range=None, never_terminates=False):
         self.env = env
         self.observation_space, self.action_space, self.spec = env.observation_space, env.action_space, env.spec
         self.reward_range = reward_range  # (r_min, r_max), or None: the target is not clipped
         self.continuing = bool(getattr(env.unwrapped, "continuing_task", False))
         self.max_steps = env.spec.max_episode_steps if env.spec is not None else None
-        # A continuing maze task's compute_terminated is False whatever the goals (gymnasium_robotics/envs/maze/
-        # maze_v4.py); it answers one pair at a time, which row by row cost Max HER 20 ms per batch of 16,384.
-        self.never_terminates = self.continuing and env.spec is not None and is_maze(env.spec.id)
+        # True for a continuing maze task, whose compute_terminated is False whatever the goals (gymnasium_robotics/
+        # envs/maze/maze_v4.py); it answers one pair at a time, which row by row cost Max HER 20 ms per 16,384 rows.
+        self.never_terminates = never_terminates
 
     @staticmethod
     def _info(info):

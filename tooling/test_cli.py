@@ -501,7 +501,7 @@ def test_missing_extras_are_one_line_saying_what_to_install():
             "sys.exit(maxher.main(['--env', 'PointMaze_UMaze-v3', '--episodes', '1']))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=HERE)
     assert_one_line_error(proc, "env PointMaze_UMaze-v3 needs the optional extras: pip install -r requirements-extra.txt")
-    assert (HERE / "requirements-extra.txt").read_text().count("==") == 3  # gymnasium, -robotics, mujoco pinned
+    assert (HERE / "requirements-extra.txt").read_text().count("==") == 4  # gymnasium, -robotics, mujoco, distributed pinned
 
 
 # -- Reliability: dead workers, folders that do not match their plan, locks, signals to one worker ----------

@@ -28,7 +28,7 @@ ALGORITHM_1 = [  # (the paper's line, a fragment of the train() line that implem
     ("    Execute a_t, observe r_t and s_{t+1}", "env.step(a)"),
     ("    Store (s_t, a_t, r_t, s_{t+1}, g) in R", "buffer.add(Batch.one("),
     ("    Add (s_t, a_t, s_{t+1}) to E", "E.add(a, obs"),
-    ("    Perform one step of optimization (Eq. 4-7)", "optimise(agent, buffer.sample("),
+    ("    Perform one step of optimization (Eq. 4-7)", "E.losses.append(optimise(agent, buffer.sample("),
     ("  For each g^ in E: delta(g^); g_new = arg max", "t, goals = relabel(ep, ctx)"),
     ("  Compute r^_t for all transitions in E using g_new", "new = relabelled_transitions("),
     ("  Store (s_t, a_t, r^_t, s_{t+1}, g_new) in R", "buffer.add(new)"),
