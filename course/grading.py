@@ -401,6 +401,20 @@ def hidden_paths(paths, keep):
     return sorted(set(out))
 
 
+SYSTEM = {"bin", "dev", "etc", "lib", "lib32", "lib64", "libx32", "proc", "run", "sbin", "sys", "tmp", "usr"}
+
+
+def beyond_the_system():
+    """Every top-level entry of / but the system's (SYSTEM): another checkout of the course, a home folder,
+    /opt, /srv ... may hold solutions too.  (The interpreter's own folders stay visible: hidden_paths' keep.)"""
+    out = []
+    for entry in os.listdir("/"):
+        path = os.path.join("/", entry)
+        if entry not in SYSTEM and os.path.realpath(path).split(os.sep)[1] not in SYSTEM:
+            out.append(path)
+    return out
+
+
 def make_box(base):
     """A folder holding what the notebook imports (the hand-out's code, classroom.handout_files())."""
     box = tempfile.mkdtemp(prefix="box-", dir=base)
@@ -413,7 +427,7 @@ def run_notebook(nb, opts):
     with tempfile.TemporaryDirectory(prefix="maxher-grade-") as base:
         box = make_box(base)
         hide = hidden_paths([classroom.ROOT, classroom.HERE, opts["submitted"], opts["out"],
-                             os.path.dirname(os.path.abspath(opts["source"])), base],
+                             os.path.dirname(os.path.abspath(opts["source"])), base, *beyond_the_system()],
                             keep=[sys.prefix, sys.base_prefix, os.path.dirname(os.path.realpath(sys.executable))])
         return execute(nb, box, hide, opts["timeout"], opts["limit"], opts["memory"])
 
