@@ -214,12 +214,13 @@ def train_submitted(cfg, digest, stop):
         return "failed", f"maxher.py, nets.py or envs.py on the worker's machine ({platform.node()}) differ from these"
     try:
         return "ok", train(cfg, should_stop=Polled(stop) if stop is not None else never)
-    except Exception as err:  # noqa: BLE001  (a broken env, a diverged run: the run fails, the sweep goes on)
+    except Exception as err:  # noqa: BLE001  (a broken env, say: the run fails, the sweep goes on)
         return "failed", f"{type(err).__name__}: {err}"
 
 
 def _run_on(executor, configs, on_done, should_stop, on_fail, stop):
-    """run_many's work with an executor: submit every run, save each as it arrives, cancel the queue on a stop."""
+    """run_many's work with an executor: submit every run, hand each over as it arrives, and on a stop set
+    ``stop`` (or, without one, stop waiting and cancel what has not started)."""
     import concurrent.futures as cf
 
     digest, out, failed = code_digest(), {}, []
