@@ -115,31 +115,20 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
     ``jobs`` is unused, and the same holds, with ``stop`` (an object with ``set()``
     and ``is_set()`` that the executor's workers can see) telling running runs to stop.
     """
+    outcomes = Outcomes(configs, on_done, on_fail)
     if executor is not None:
-        return _run_on(executor, configs, on_done, should_stop, on_fail, stop)
+        return _run_on(executor, configs, should_stop, stop, outcomes)
     workers = workers_for(jobs, len(configs))
     ctx = multiprocessing.get_context()
     if ctx.get_start_method() != "fork" and any(AS_IMPORTED.get(c.strategy) is not STRATEGIES[c.strategy]
                                                 for c in configs):
         workers = 1  # a strategy registered here (a notebook's) would not exist in a fresh worker: run here
-    out, failed = {}, []
-
-    def finished(i, hist):
-        out[i] = hist
-        if on_done:
-            on_done(len(out), hist)
-
-    def lost(cfg, why):
-        failed.append(f"{cfg.strategy} seed {cfg.seed}: {why}")
-        if on_fail:
-            on_fail(cfg, why)
-
     if workers == 1:
         for i, cfg in enumerate(configs):
             if should_stop():
                 break
-            finished(i, train(cfg, should_stop=should_stop))
-        return [out[i] for i in sorted(out)]
+            outcomes.finished(i, train(cfg, should_stop=should_stop))
+        return outcomes.histories()
     stop = ctx.Event()  # set once: every running worker stops at its last finished episode
     queue, running = list(enumerate(configs)), {}  # running: i -> (process, the end its history arrives on)
     try:
@@ -167,17 +156,39 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
                 receive.close()
                 del running[i]
                 if status == "ok":
-                    finished(i, result)
+                    outcomes.finished(i, result)
                 else:
-                    lost(configs[i], result or death(process.exitcode))
+                    outcomes.lost(configs[i], result or death(process.exitcode))
     finally:
         for process, receive in running.values():  # the parent is going (an exception): take the workers along
             process.kill()
             process.join()
             receive.close()
-    if failed and on_fail is None:
-        raise RunFailed(f"{len(failed)} of {len(configs)} runs failed: " + "; ".join(failed))
-    return [out[i] for i in sorted(out)]
+    return outcomes.histories()
+
+
+class Outcomes:
+    """What run_many collects as runs end, whichever way they run: histories by input position, and failures."""
+
+    def __init__(self, configs, on_done, on_fail):
+        self.configs, self.on_done, self.on_fail = configs, on_done, on_fail
+        self.out, self.failed = {}, []
+
+    def finished(self, i, hist):
+        self.out[i] = hist
+        if self.on_done:
+            self.on_done(len(self.out), hist)
+
+    def lost(self, cfg, why):
+        self.failed.append(f"{cfg.strategy} seed {cfg.seed}: {why}")
+        if self.on_fail:
+            self.on_fail(cfg, why)
+
+    def histories(self):
+        """The histories in input order; RunFailed, once every run has ended, if one failed and no on_fail took it."""
+        if self.failed and self.on_fail is None:
+            raise RunFailed(f"{len(self.failed)} of {len(self.configs)} runs failed: " + "; ".join(self.failed))
+        return [self.out[i] for i in sorted(self.out)]
 
 
 def code_digest():
@@ -218,12 +229,12 @@ def train_submitted(cfg, digest, stop):
         return "failed", f"{type(err).__name__}: {err}"
 
 
-def _run_on(executor, configs, on_done, should_stop, on_fail, stop):
+def _run_on(executor, configs, should_stop, stop, outcomes):
     """run_many's work with an executor: submit every run, hand each over as it arrives, and on a stop set
     ``stop`` (or, without one, stop waiting and cancel what has not started)."""
     import concurrent.futures as cf
 
-    digest, out, failed = code_digest(), {}, []
+    digest = code_digest()
     futures = {executor.submit(train_submitted, cfg, digest, stop): i for i, cfg in enumerate(configs)}
     pending, stopping = set(futures), False
     try:
@@ -243,20 +254,13 @@ def _run_on(executor, configs, on_done, should_stop, on_fail, stop):
                 if status == "not started":
                     continue
                 if status == "ok":
-                    out[i] = result
-                    if on_done:
-                        on_done(len(out), result)
+                    outcomes.finished(i, result)
                 else:
-                    why = " ".join(str(result).split())[:300]
-                    failed.append(f"{configs[i].strategy} seed {configs[i].seed}: {why}")
-                    if on_fail:
-                        on_fail(configs[i], why)
+                    outcomes.lost(configs[i], " ".join(str(result).split())[:300])
     finally:
         for future in pending:  # the caller is going (an exception, a stop without ``stop``): nothing left queued
             future.cancel()
-    if failed and on_fail is None:
-        raise RunFailed(f"{len(failed)} of {len(configs)} runs failed: " + "; ".join(failed))
-    return [out[i] for i in sorted(out)]
+    return outcomes.histories()
 
 
 def usable_cpus():
