@@ -71,14 +71,13 @@ def make(env_id, max_steps=None, continuing=True):
                          f"requirements-extra.txt are the ones it was tested with)") from None
     family = next((name for name in SPARSE_REWARDS if env_id.startswith(name)), None)
     sparse = getattr(env.unwrapped, "reward_type", None) == "sparse"
-    return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None,
-                          never_terminates=is_maze(env_id) and bool(getattr(env.unwrapped, "continuing_task", False)))
+    return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None, maze=is_maze(env_id))
 
 
 class GoalEnvAdapter:
     """A Gymnasium goal env as train() reads it (see the module docstring)."""
 
-    def __init__(self, env, reward_range=None, never_terminates=False):
+    def __init__(self, env, reward_range=None, maze=False):
         self.env = env
         self.observation_space, self.action_space, self.spec = env.observation_space, env.action_space, env.spec
         self.reward_range = reward_range  # (r_min, r_max), or None: the target is not clipped
@@ -86,7 +85,7 @@ class GoalEnvAdapter:
         self.max_steps = env.spec.max_episode_steps if env.spec is not None else None
         # True for a continuing maze task, whose compute_terminated is False whatever the goals (gymnasium_robotics/
         # envs/maze/maze_v4.py); it answers one pair at a time, which row by row cost Max HER 20 ms per 16,384 rows.
-        self.never_terminates = never_terminates
+        self.never_terminates = maze and self.continuing
 
     @staticmethod
     def _info(info):
