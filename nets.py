@@ -105,7 +105,7 @@ class MLP:
         cache = [h]  # the input of every layer, then the output
         for i, (W, b) in enumerate(self.params.layers, start=1):
             z = h @ W  # affine map, (B, n_i): z = h W + b, with the sum and the activation written
-            z += b  # into z itself (in place: a third fewer big temporaries; studies/benchmark.py, Max HER)
+            z += b  # into z itself (in place: one big temporary per layer, not three; studies/benchmark.py, Max HER)
             if i < self.n_layers:
                 h = np.maximum(z, 0.0, out=z)  # ReLU
             elif self.out_activation == "tanh":
