@@ -385,13 +385,22 @@ def session_processes(sid):
     return live_processes(3, sid)
 
 
+def saved_now(folder, pattern):
+    """How many files match ``pattern`` under ``folder`` now; 0 while a folder vanishes mid-glob (the CLI's write
+    probe makes and removes <strategy>/seed<n> before training, and Python 3.11's glob raises on that)."""
+    try:
+        return len(list(folder.glob(pattern)))
+    except FileNotFoundError:
+        return 0
+
+
 def interrupted_cli(tmp_path, flags, sig, to_group, after_saved):
     """Start the CLI in its own session, wait until ``after_saved`` runs are saved, send ``sig`` (to the
     whole process group, as a terminal's Ctrl-C does, or to the main process only); return what it did."""
     proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 120
-    while len(list(tmp_path.glob("*/*/seed*/summary.json"))) < after_saved or not list(tmp_path.glob("*/plan.json")):
+    while saved_now(tmp_path, "*/*/seed*/summary.json") < after_saved or not saved_now(tmp_path, "*/plan.json"):
         assert proc.poll() is None and time.time() < deadline, "the run ended before it could be interrupted"
         time.sleep(0.05)
     time.sleep(1.0)  # well inside a run
