@@ -80,23 +80,26 @@ class Config:
     k: int = _field(4, "relabelled goals per transition of the strategies that use k (max-future: candidates "
                     "per transition) (HER paper's 4)")
     alpha: float = _field(1.0, "max-soft: P(goal) proportional to delta(goal)^alpha (0: episode; large: max)")
-    eps_start: float = _field(1.0, "initial exploration factor epsilon (Sec. IV-B)")
+    eps_start: float = _field(None, "initial exploration factor epsilon (Sec. IV-B)")
     eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
     eps_min: float = _field(None, "floor of epsilon (Sec. IV-B for the paper's tasks)")
     eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (see README errata)")
     clip_target: bool = _field(True, "clip the Bellman target to the attainable range of Q, [r_min / (1 - gamma), "
                                "r_max] for the paper's tasks (target_bounds)")
-    action_l2: float = _field(0.0, "actor penalty action_l2 * mean(a^2), as OpenAI baselines' HER (not in the paper)")
-    action_noise: float = _field(0.0, "std of Gaussian noise added to the actor's action, as a share of the action "
+    action_l2: float = _field(None, "actor penalty action_l2 * mean(a^2), as OpenAI baselines' HER (not in the paper)")
+    action_noise: float = _field(None, "std of Gaussian noise added to the actor's action, as a share of the action "
                                  "range's half-width, before the clip (OpenAI baselines' HER: noise_eps 0.2; not in "
                                  "the paper)")
-    normalise: bool = _field(False, "feed actor and critic the observation and goal as running z-scores clipped to "
+    normalise: bool = _field(None, "feed actor and critic the observation and goal as running z-scores clipped to "
                              "+-norm_clip, as OpenAI baselines' HER (not in the paper)")
     norm_clip: float = _field(5.0, "clip of the normalised observation and goal (OpenAI baselines' HER: 5)")
-    updates: int = _field(0, "optimisation steps after each episode instead of one per environment step (0: Alg. 1; "
+    updates: int = _field(None, "optimisation steps after each episode instead of one per environment step (0: Alg. 1; "
                           "OpenAI baselines' HER: 40 per cycle of 2 episodes, so 20 per episode)")
-    target_update: str = _field("step", "Eq. (7) after every optimisation 'step' (Alg. 1), or once per 'episode', "
+    target_update: str = _field(None, "Eq. (7) after every optimisation 'step' (Alg. 1), or once per 'episode', "
                                 "after its updates (OpenAI baselines' HER: once per cycle of 2 episodes)")
+    replay_k: int = _field(None, "future only: store no relabelled copies, but give each sampled transition, with "
+                           "probability 1 - 1/(1 + replay_k), a goal achieved later in its episode, drawn at minibatch "
+                           "time (OpenAI baselines' HER: 4); needs updates > 0; 0: future as the paper (k stored goals)")
     terminal_in_target: bool = _field(True, "no bootstrap past a reached goal, y = r + gamma (1 - done) Q' (False: "
                                       "Alg. 1 as printed, erratum 5)")
     max_her_critic: str = _field("target", "critic inside Max HER's target: 'target' (theta^Q') or 'online' "
@@ -117,25 +120,38 @@ class Config:
 
     @property
     def task(self):
-        """The key of TASK_DEFAULTS for this config: 1, 2 (the paper's tasks) or "gym"."""
-        return self.dim if self.env == "point" else "gym"
+        """The key of TASK_DEFAULTS for this config: 1, 2 (the paper's tasks), "fetch" or "gym"."""
+        return self.dim if self.env == "point" else "fetch" if self.env.startswith("Fetch") else "gym"
+
+    def defaults(self):
+        """What ``None`` means for each field of TASK_FIELDS in this config (replay_k is future's alone)."""
+        return {**TASK_DEFAULTS[self.task], **({} if self.strategy == "future" else {"replay_k": 0})}
 
     def resolved(self):
         """The same config with every ``None`` replaced by its task's default (TASK_DEFAULTS)."""
-        defaults = TASK_DEFAULTS[self.task]
+        defaults = self.defaults()
         return dataclasses.replace(self, **{k: defaults[k] for k in TASK_FIELDS if getattr(self, k) is None})
 
 
 # The defaults that differ between tasks, each None in Config (README, "Choices the paper leaves open";
-# studies/README.md, "On a real benchmark").  "gym" is for Gymnasium envs such as PointMaze, where max_steps None keeps
-# the env's own time limit (300 for PointMaze_UMaze-v3).
+# studies/README.md, "On a real benchmark" and "Fetch").  "gym" is for Gymnasium envs such as PointMaze, where
+# max_steps None keeps the env's own time limit (300 for PointMaze_UMaze-v3); "fetch" is for Gymnasium-Robotics' Fetch
+# envs (50 steps), which take OpenAI baselines' HER recipe (docs/reference.md): the rest leave it off.
+PLAIN = dict(eps_start=1.0, action_l2=0.0, action_noise=0.0, normalise=False, updates=0, target_update="step",
+             replay_k=0)
 TASK_DEFAULTS = {
-    1: dict(episodes=100, hidden=4, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1),
-    2: dict(episodes=300, hidden=20, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1),
+    1: dict(episodes=100, hidden=4, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1,
+            **PLAIN),
+    2: dict(episodes=300, hidden=20, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1,
+            **PLAIN),
     "gym": dict(episodes=300, hidden=64, depth=2, max_steps=None, lr_critic=1e-3, batch_size=128, eps_min=0.2,
-                eval_every=5),
+                eval_every=5, **PLAIN),
+    "fetch": dict(episodes=200, hidden=256, depth=3, max_steps=None, lr_critic=1e-3, batch_size=256, eps_min=0.3,
+                  eval_every=5, eps_start=0.3, action_l2=1.0, action_noise=0.2, normalise=True, updates=20,
+                  target_update="episode", replay_k=4),
 }
 TASK_FIELDS = tuple(TASK_DEFAULTS[1])
+OFF_AT_ZERO = ("updates", "replay_k")  # the counts among them for which 0 means "not used"
 
 
 # ----------------------------------------------------------------------------
@@ -209,9 +225,13 @@ def ring_slots(ptr, m, size):
 
 
 class ReplayBuffer:
-    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten."""
+    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten.
 
-    def __init__(self, obs_dim, act_dim, goal_dim, size):
+    With ``future_goals`` it also keeps, for Config.replay_k, each transition's achieved goal
+    ag_{t+1} and how many transitions of its episode follow it (end_episode, sample).
+    """
+
+    def __init__(self, obs_dim, act_dim, goal_dim, size, future_goals=False):
         self.size, self.ptr, self.n = size, 0, 0
         self.o = np.zeros((size, obs_dim))
         self.a = np.zeros((size, act_dim))
@@ -219,6 +239,9 @@ class ReplayBuffer:
         self.o2 = np.zeros((size, obs_dim))
         self.g = np.zeros((size, goal_dim))
         self.done = np.zeros(size)
+        if future_goals:
+            self.ag2 = np.zeros((size, goal_dim))  # ag_{t+1}: what transition t achieved
+            self.left = np.zeros(size, dtype=np.int64)  # T - 1 - t: the transitions after t in its episode
 
     def add(self, batch):
         """Store the M transitions of a Batch."""
@@ -228,11 +251,20 @@ class ReplayBuffer:
         self.ptr = (self.ptr + m) % self.size
         self.n = min(self.n + m, self.size)
 
-    def sample(self, batch_size, rng):
-        """A uniform minibatch of N transitions (with replacement), as a Batch."""
+    def end_episode(self, ep):
+        """Mark the last ep.T transitions stored as episode ``ep``, in order (future_goals only)."""
+        i = ring_slots(self.ptr - ep.T, ep.T, self.size)
+        self.ag2[i], self.left[i] = ep.ag[1:], np.arange(ep.T)[::-1]
+
+    def sample(self, batch_size, rng, her=None):
+        """A uniform minibatch of N transitions (with replacement), as a Batch.
+
+        ``her = (p, env)``: each goes to minibatch-time relabelling (future_relabel) with probability p.
+        """
         i = rng.integers(0, self.n, size=batch_size)  # sample a random minibatch of N transitions from R
         # x.take(i, axis=0) is x[i], the rows i
-        return Batch(*(x.take(i, axis=0) for x in (self.o, self.a, self.r, self.o2, self.g, self.done)))
+        batch = Batch(*(x.take(i, axis=0) for x in (self.o, self.a, self.r, self.o2, self.g, self.done)))
+        return batch if her is None else future_relabel(self, i, batch, rng, *her)
 
 
 class GoalArchive:
@@ -372,6 +404,20 @@ def relabelled_transitions(ep, t, goals, env):
     return Batch(ep.obs[t], ep.actions[t], r_hat, ep.obs[t + 1], goals, done_hat)
 
 
+def future_relabel(buffer, i, batch, rng, p, env):
+    """``future`` at minibatch time (OpenAI baselines' replay_k): stored transitions i, as ``batch``, each given with
+    probability p a goal ag[j], j uniform in {t+1, ..., T} of its own episode, with r^ and done^ recomputed.
+
+    The transitions after slot i in the ring are the rest of its episode (stored in order, overwritten oldest first).
+    """
+    her = rng.random(len(i)) < p  # which transitions are replayed with a new goal
+    j = (i + rng.integers(0, buffer.left[i] + 1)) % buffer.size  # transition t' in {t..T-1}: its ag_{t'+1}
+    g = np.where(her[:, None], buffer.ag2[j], batch.g)
+    r = np.where(her, env.compute_reward(buffer.ag2[i], g, {}), batch.r)  # r^_t for the new goal
+    done = np.where(her, env.compute_terminated(buffer.ag2[i], g, {}), batch.done)  # reached the new goal: terminal
+    return batch._replace(g=g, r=r, done=done.astype(np.float64))
+
+
 @dataclass(kw_only=True)
 class RelabelContext:
     """What a strategy may use besides the episode."""
@@ -434,10 +480,16 @@ def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds, terminal=Tru
     return (q - y) ** 2  # Eq. (8): delta = Q(s_t, a_t, g) - y_t, squared
 
 
-MAX_HER_ROWS = 2 ** 14  # (candidate, transition) pairs scored at once: T <= 128 in one batch (studies/benchmark.py)
+MAX_HER_WHOLE = 2 ** 14  # (candidate, transition) pairs scored in one batch: the paper's T <= 128 episodes
+MAX_HER_ROWS = 6144  # longer episodes in batches of at most this many pairs: PointMaze's T = 300 (studies/benchmark.py)
 
 
-def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target", rows=MAX_HER_ROWS):
+def max_her_rows(T):
+    """Pairs per batch for an episode of T steps: all T x T if they fit MAX_HER_WHOLE, else MAX_HER_ROWS."""
+    return T * T if T * T <= MAX_HER_WHOLE else MAX_HER_ROWS
+
+
+def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target", rows=None):
     """Max HER (Alg. 1, bottom; Eq. 9-10).  Returns (g_new, delta for every candidate).
 
     Candidates g^_i = ag[i], i = 1..T: every state the episode reached.  For each,
@@ -448,13 +500,14 @@ def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target"
     with the *target* networks inside the target, as in the training target of
     Alg. 1 (the paper writes theta^Q in Q' here; README, erratum 3).  The T x T
     (candidate, transition) pairs go through the networks in batches of about
-    ``rows`` pairs: one batch for the paper's T = 100; PointMaze's T = 300 (90,000
-    pairs) in six, which bounds the memory and gives the same deltas.
+    ``rows`` pairs (default max_her_rows(T)): one batch for the paper's T = 100;
+    PointMaze's T = 300 (90,000 pairs) in fifteen of 6,000, which bounds the memory,
+    keeps the temporaries in cache and gives the same deltas to rounding.
     """
     T = ep.T
     cand = ep.ag[1:]  # (T, goal_dim) candidate goals: for g^ in E, every state the episode reached
     delta = np.empty(T)
-    per = max(1, rows // T)  # candidates per batch
+    per = max(1, (rows or max_her_rows(T)) // T)  # candidates per batch
     for c in range(0, T, per):
         block = cand[c:c + per]  # (n, goal_dim)
         t = np.tile(np.arange(T), len(block))  # row i*T + t pairs candidate c+i with transition t   (n*T,)
@@ -533,7 +586,7 @@ class Strategy:
 
 def max_her_batch(T, k):
     """The (transition, goal) pairs max_her_scores puts through the networks at once: T x T, in batches."""
-    return T * min(T, max(1, MAX_HER_ROWS // T))
+    return T * min(T, max(1, max_her_rows(T) // T))
 
 
 STRATEGIES = {  # the paper's six, then the variants of "Beyond the paper"
@@ -664,7 +717,9 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     relabel = STRATEGIES[cfg.strategy].relabel
     bounds = target_bounds(cfg, getattr(env, "reward_range", None), getattr(env, "continuing", False))
     agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
-    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size)  # line 3: initialise replay buffer R
+    # line 3: initialise replay buffer R (with replay_k, it also keeps what future_relabel draws from)
+    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size, future_goals=cfg.replay_k > 0)
+    her = (1 - 1 / (1 + cfg.replay_k), env) if cfg.replay_k else None  # not Alg. 1: future at minibatch time
     explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
     archive = GoalArchive(goal_dim, cfg.buffer_size)  # every achieved goal so far, for `random`
     log = (recorder or record.Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
@@ -679,7 +734,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
                 buffer.add(Batch.one(o, a, r, obs["observation"], g, terminated))  # store (s_t,a_t,r_t,s_t+1,g) in R
                 E.add(a, obs, r, terminated, truncated, info)  # add (s_t, a_t, s_{t+1}) to E
                 if buffer.n >= cfg.batch_size and not cfg.updates:  # perform one step of optimisation, Eq. (4)-(7)
-                    E.losses.append(optimise(agent, buffer.sample(cfg.batch_size, rng.replay), cfg, bounds))
+                    E.losses.append(optimise(agent, buffer.sample(cfg.batch_size, rng.replay, her), cfg, bounds))
                 explore.decay("step")  # decay the exploration factor, if per step (the default; erratum 4)
                 o = obs["observation"]
                 if should_stop():  # not Alg. 1: Ctrl-C or SIGTERM
@@ -691,12 +746,15 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
                                  critic=cfg.max_her_critic)
             t, goals = relabel(ep, ctx)  # the strategy's new goals (Max HER: g_new = arg max delta(g^), Eq. 9-10)
             new = relabelled_transitions(ep, t, goals, env)  # compute r^_t (and done^_t) for the new goals
-            buffer.add(new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
+            if cfg.replay_k:  # not Alg. 1: `new` is not stored, each minibatch draws its own goals (baselines' HER)
+                buffer.end_episode(ep)
+            else:
+                buffer.add(new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
             if cfg.normalise:  # not Alg. 1: the running statistics of the states and goals stored (baselines' HER)
                 agent.observe(ep.obs[:-1], np.repeat(ep.goal[None], ep.T, axis=0))
                 agent.observe(new.o, new.g)
             n = cfg.updates if buffer.n >= cfg.batch_size else 0  # not Alg. 1: baselines' schedule, n steps now
-            E.losses += [optimise(agent, buffer.sample(cfg.batch_size, rng.replay), cfg, bounds) for _ in range(n)]
+            E.losses += [optimise(agent, buffer.sample(cfg.batch_size, rng.replay, her), cfg, bounds) for _ in range(n)]
             if cfg.target_update == "episode" and E.losses:  # not Alg. 1: Eq. (7) once, after the episode's steps
                 update_targets(agent, cfg)
             explore.decay("episode")  # decay the exploration factor, if per episode (--eps-schedule episode)

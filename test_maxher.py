@@ -1126,7 +1126,7 @@ def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
     assert gymgoal.make("FetchReachDense-v4").reward_range is None
     with pytest.raises(ValueError, match="env 'PointMaze_Nope-v3': Environment `PointMaze_Nope-v3` doesn't exist"):
         gymgoal.make("PointMaze_Nope-v3")
-    with pytest.raises(ValueError, match=r"env 'FetchPush-v4' could not be built: AssertionError: .*requirements-extra"):
+    with pytest.raises(ValueError, match=r"env 'FetchPush-v4' could not be built: AssertionError.* at .*:\d+ \(mujoco .*requirements-extra"):
         gymgoal.make("FetchPush-v4")
 
 
@@ -1175,7 +1175,7 @@ def test_max_her_in_batches_equals_one_batch_and_leaves_t_100_whole():
         parts = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=rows)
         np.testing.assert_allclose(parts[1], whole[1], rtol=1e-12)
         assert np.array_equal(parts[0], whole[0])
-    assert maxher.MAX_HER_ROWS >= 100 * 100
+    assert maxher.max_her_rows(100) == 100 * 100 and maxher.max_her_rows(300) == maxher.MAX_HER_ROWS < 300 * 300
 
 
 def test_maze_defaults_are_documented_and_used():
@@ -1184,7 +1184,7 @@ def test_maze_defaults_are_documented_and_used():
     readme = (HERE / "studies" / "README.md").read_text()
     for name, value in maxher.TASK_DEFAULTS["gym"].items():
         assert getattr(maze, name) == value
-        if value is not None:
+        if value is not None and name not in maxher.PLAIN:  # the recipe's fields: off, as for the paper's tasks
             assert f"| `--{name.replace('_', '-')}` | {value:g} |" in readme, name
     assert Config(dim=2).resolved().hidden == 20 and Config(dim=2).resolved().depth == 1
     assert Agent(4, 2, 2, maze, np.random.default_rng(0)).actor.sizes == [6, 64, 64, 2]
@@ -1311,6 +1311,74 @@ def test_optimisation_and_target_updates_follow_the_schedule(monkeypatch, update
         episodes_optimised += expected > before
     assert calls.count("optimise") == expected > 0
     assert calls.count("update_targets") == (expected if target_update == "step" else episodes_optimised)
+
+
+def test_minibatch_future_draws_each_later_goal_of_its_own_episode_uniformly():
+    """Catches baselines' replay_k relabelling with the wrong probability, a goal from another episode or from the
+    transition's past, a ring that loses the rest of an episode when it wraps, and r / done left as stored."""
+    env = PointGoalEnv(1, tolerance=0.05)
+    buffer = maxher.ReplayBuffer(1, 1, 1, 8, future_goals=True)
+    episodes = {"A": [0.0, 1.0, 2.0, 3.0], "B": [10.0, 11.0, 12.0, 13.0, 14.0]}  # ag[0..T] of two episodes
+    stored = []  # A fills slots 0-2, B 3-6, then A2 (A + 100) slots 7, 0, 1: over A's first two, round the ring
+    for name in ("A", "B", "A2"):
+        ag = np.array(episodes[name[0]]) + (100.0 if name == "A2" else 0.0)
+        T = len(ag) - 1
+        for t in range(T):  # the stored goal 50 is nobody's achieved goal: reward -1, not terminal
+            buffer.add(Batch.one(ag[t:t + 1], np.zeros(1), -1.0, ag[t + 1:t + 2], np.array([50.0]), False))
+        buffer.end_episode(Episode(ag[:, None], ag[:, None], np.zeros((T, 1)), np.array([50.0])))
+        stored += [(ag[t], sorted(ag[t + 1:])) for t in range(T)]
+    later = {o: goals for o, goals in stored[-buffer.n:]}  # what survives in the ring of 8: the goals after each t
+    assert len(later) == 8 and 0.0 not in later and 1.0 not in later and 2.0 in later  # A's last one survives
+    rng = np.random.default_rng(0)
+    draws = [buffer.sample(256, rng, her=(0.8, env)) for _ in range(80)]
+    o, g, r, done = (np.concatenate([getattr(b, f) for b in draws]) for f in ("o", "g", "r", "done"))
+    o, g = o[:, 0], g[:, 0]
+    relabelled = g != 50.0
+    n = len(o)
+    assert abs(relabelled.mean() - 0.8) < 5 * np.sqrt(0.8 * 0.2 / n)  # 1 - 1 / (1 + 4)
+    assert (r[~relabelled] == -1.0).all() and (done[~relabelled] == 0.0).all()  # the others as stored
+    for start, goals in later.items():
+        mine = relabelled & (o == start)
+        assert set(g[mine]) <= set(goals)  # later in its own episode, never its past or another episode
+        counts = np.array([(g[mine] == x).sum() for x in goals])
+        expected = mine.sum() / len(goals)
+        assert np.all(np.abs(counts - expected) < 5 * np.sqrt(expected) + 1), (start, counts)  # uniform over them
+        reached = mine & (g == goals[0])  # the goal is the very next state: reached, so terminal and paid 100
+        assert reached.any() and (r[reached] == 100.0).all() and (done[reached] == 1.0).all()
+        assert (r[mine & (g != goals[0])] == -1.0).all() and (done[mine & (g != goals[0])] == 0.0).all()
+
+
+def test_replay_k_stores_no_relabelled_copies_and_draws_at_every_minibatch(monkeypatch):
+    """Catches replay_k storing future's k copies as well as drawing goals at minibatch time (twice the
+    relabelling), and minibatches that never go through the minibatch-time relabelling."""
+    added, drawn = [], []
+    real_add, real_relabel = maxher.ReplayBuffer.add, maxher.future_relabel
+    monkeypatch.setattr(maxher.ReplayBuffer, "add", lambda self, b: added.append(len(b.r)) or real_add(self, b))
+    monkeypatch.setattr(maxher, "future_relabel", lambda *a: drawn.append(len(a[1])) or real_relabel(*a))
+    hist = maxher.train(Config(dim=1, strategy="future", episodes=3, batch_size=8, n_eval=0, updates=3, replay_k=4))
+    assert sum(added) == hist["train_length"].sum() and set(added) == {1}  # only the env's own transitions
+    assert drawn == [8] * 9  # 3 updates after each of 3 episodes, each a minibatch of 8
+    assert Config(dim=1, strategy="future").resolved().replay_k == 0  # the paper's tasks store future's goals
+
+
+def test_fetch_takes_baselines_recipe_and_the_other_tasks_leave_it_off():
+    """Catches a Fetch run without OpenAI baselines' choices (baselines/her/experiment/config.py, DEFAULT_PARAMS),
+    the recipe leaking into the paper's tasks or the maze, and replay_k forced on a strategy it cannot serve."""
+    baselines = dict(hidden=256, depth=3, batch_size=256, lr_actor=1e-3, lr_critic=1e-3, tau=0.05, gamma=0.98,
+                     action_l2=1.0, action_noise=0.2, eps_start=0.3, eps_min=0.3, normalise=True, norm_clip=5.0,
+                     replay_k=4)  # polyak 0.95 is tau 0.05; random_eps 0.3 is eps held at 0.3; gamma 1 - 1/T, T = 50
+    fetch = Config(env="FetchReach-v4", strategy="future").resolved()
+    assert {k: getattr(fetch, k) for k in baselines} == baselines
+    assert (fetch.updates, fetch.target_update) == (20, "episode")  # 40 steps per cycle of 2 episodes, then Eq. (7)
+    assert Config(env="FetchPush-v4", strategy="max").resolved().replay_k == 0  # max stores its goals
+    for plain in (Config(dim=1), Config(dim=2), Config(env="PointMaze_UMaze-v3", strategy="future")):
+        p = plain.resolved()
+        assert (p.normalise, p.action_noise, p.action_l2, p.updates, p.replay_k, p.eps_start) == (False, 0, 0, 0, 0, 1)
+    for bad, message in ((dict(env="FetchReach-v4", strategy="max", replay_k=4), "needs strategy 'future'"),
+                         (dict(strategy="future", replay_k=4), "replay_k needs updates > 0"),
+                         (dict(strategy="future", replay_k=-1, updates=1), "replay_k must be non-negative")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            Config(**bad)
 
 
 def test_the_recipe_fields_are_checked():

@@ -39,11 +39,18 @@ STRATEGIES = ("none", "final", "future", "max", "max-soft")
 FIRST_SEED = 3000
 
 
+def steps_to(hist, level):
+    """Environment steps of training when evaluation success first reached ``level``; None if it never did."""
+    reached = np.flatnonzero(hist["eval_success"] >= level)
+    return float(np.cumsum(hist["train_length"])[reached[0]]) if len(reached) else None
+
+
 def numbers(hist):
-    """sweep.run_numbers, plus what the maze's table and curves need."""
+    """sweep.run_numbers, plus what the maze's and Fetch's tables and curves need."""
     out = run_numbers(hist)
     out.update(wall_time=float(hist["wall_time"][-1]) if len(hist["wall_time"]) else 0.0,
-               eval_success=hist["eval_success"].tolist())
+               eval_success=hist["eval_success"].tolist(), steps_to_90=steps_to(hist, 0.9),
+               steps_to_95=steps_to(hist, 0.95))
     return out
 
 

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 
 from envs import PointGoalEnv, is_finite_number, is_integer
-from maxher import EPS_SCHEDULES, STRATEGIES, TASK_FIELDS, Strategy
+from maxher import EPS_SCHEDULES, OFF_AT_ZERO, STRATEGIES, TASK_FIELDS, Strategy
 from tooling.record import METRICS
 
 
@@ -50,8 +50,10 @@ def check_config(cfg):
     if not isinstance(STRATEGIES[cfg.strategy], Strategy):
         raise ValueError(f"STRATEGIES[{cfg.strategy!r}] must be a Strategy(relabel, goals=..., ...), got "
                          f"{STRATEGIES[cfg.strategy]!r}")
+    value = {**cfg.defaults(), **{k: getattr(cfg, k) for k in TASK_FIELDS if getattr(cfg, k) is not None}}
     for f in dataclasses.fields(cfg):  # the counts that None leaves to the task
-        if f.name in TASK_FIELDS and f.type is int and getattr(cfg, f.name) is not None and getattr(cfg, f.name) < 1:
+        given = getattr(cfg, f.name)
+        if f.name in TASK_FIELDS and f.type is int and f.name not in OFF_AT_ZERO and given is not None and given < 1:
             raise ValueError(f"{f.name} must be positive")
     if cfg.seed < 0:
         raise ValueError(f"seed must be non-negative, got {cfg.seed}")
@@ -61,23 +63,31 @@ def check_config(cfg):
         raise ValueError("tau must lie in (0, 1]")
     if not (cfg.lr_actor > 0 and (cfg.lr_critic is None or cfg.lr_critic > 0)):
         raise ValueError("learning rates must be positive")
-    if cfg.buffer_size < (cfg.batch_size or 1):
+    if cfg.buffer_size < value["batch_size"]:
         raise ValueError("buffer_size must be at least batch_size")
     if cfg.k < 1:
         raise ValueError("k must be positive")
     if cfg.alpha < 0:
         raise ValueError("alpha must be non-negative")
-    if cfg.action_l2 < 0:
+    if value["action_l2"] < 0:
         raise ValueError("action_l2 must be non-negative")
-    if cfg.action_noise < 0:
+    if value["action_noise"] < 0:
         raise ValueError("action_noise must be non-negative")
     if not cfg.norm_clip > 0:
         raise ValueError("norm_clip must be positive")
-    if cfg.updates < 0:
+    if value["updates"] < 0:
         raise ValueError("updates must be non-negative (0: one optimisation step per environment step)")
-    if cfg.target_update not in ("step", "episode"):
+    if value["target_update"] not in ("step", "episode"):
         raise ValueError("target_update must be 'step' or 'episode'")
-    if not 0 <= (cfg.eps_start if cfg.eps_min is None else cfg.eps_min) <= cfg.eps_start <= 1:
+    if value["replay_k"] < 0:
+        raise ValueError("replay_k must be non-negative (0: future stores its k goals, as the paper)")
+    if value["replay_k"] and cfg.strategy != "future":
+        raise ValueError(f"replay_k draws future's goals at minibatch time: it needs strategy 'future', not "
+                         f"{cfg.strategy!r}")
+    if value["replay_k"] and not value["updates"]:
+        raise ValueError("replay_k needs updates > 0: goals are drawn from whole episodes, so the optimisation "
+                         "steps come after each episode")
+    if not 0 <= value["eps_min"] <= value["eps_start"] <= 1:
         raise ValueError("need 0 <= eps_min <= eps_start <= 1")
     if not 0 < cfg.eps_decay <= 1:
         raise ValueError("eps_decay must lie in (0, 1]")
@@ -163,7 +173,8 @@ def memory_estimate(cfg, dims, max_steps):
     strategy = STRATEGIES[cfg.strategy]
     per_transition = strategy.goals(cfg.k)  # relabelled goals per transition, from the registry
     parts = {
-        "replay buffer": cfg.buffer_size * (row + goal) * f,  # R and the archive of achieved goals
+        "replay buffer": cfg.buffer_size * (row + goal + (goal + 1 if cfg.replay_k else 0)) * f,  # R, archive,
+        # and with replay_k each transition's achieved goal and count of later steps (ReplayBuffer(future_goals))
         "networks": 8 * params * f,  # online and target, Adam's m and v, gradients, temporaries
         "minibatch": 12 * cfg.batch_size * (row + 2 * cfg.depth * h) * f,
         "relabelled transitions": 4 * max_steps * per_transition * (row + goal + 2) * f,

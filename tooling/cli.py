@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from maxher import EPS_SCHEDULES, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env, train
+from maxher import EPS_SCHEDULES, OFF_AT_ZERO, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env, train
 from tooling import atomic_write_text, cluster, gymgoal, json_text
 from tooling.checks import check_env, check_memory, episode_limit, history_bytes, memory_estimate, recorded_paths
 from tooling.plots import plot_curves, plot_trajectories, save_figure, task_label
@@ -38,22 +38,32 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _positive_int(text):
+def _int_from(text, least, kind):
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+        raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {text!r}") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {value}")
     return value
+
+
+def _positive_int(text):
+    return _int_from(text, 1, "positive")
+
+
+def _non_negative_int(text):
+    return _int_from(text, 0, "non-negative")
 
 
 def task_defaults_help(name):
     """'; None: 100 for dim 1, 300 for dim 2, 300 for --env' for a field of TASK_FIELDS, else ''."""
     if name not in TASK_FIELDS:
         return ""
-    where = {1: "dim 1", 2: "dim 2", "gym": "--env"}
-    values = [f"{'its own' if d[name] is None else format(d[name], 'g')} for {where[t]}" for t, d in TASK_DEFAULTS.items()]
+    where = {1: "dim 1", 2: "dim 2", "gym": "--env", "fetch": "--env Fetch*"}
+    shown = {None: "its own", True: "on", False: "off"}
+    values = [f"{shown.get(v, v) if v is None or isinstance(v, (bool, str)) else format(v, 'g')} for {where[t]}"
+              for t, v in ((t, d[name]) for t, d in TASK_DEFAULTS.items())]
     return "; None: " + ", ".join(values)
 
 
@@ -64,7 +74,9 @@ def build_parser():
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Config):
         flag = "--" + f.name.replace("_", "-")
-        kind = _positive_int if f.name in TASK_FIELDS and f.type is int else f.type  # counts that None may leave open
+        kind = f.type  # counts that None may leave open are positive, or non-negative where 0 means "not used"
+        if f.name in TASK_FIELDS and f.type is int:
+            kind = _non_negative_int if f.name in OFF_AT_ZERO else _positive_int
         if f.name == "eps_schedule":
             p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
         elif f.name == "strategy":
@@ -74,7 +86,7 @@ def build_parser():
             p.add_argument(flag, type=int, choices=(1, 2), default=f.default, help=f.metadata["help"])
         elif kind is bool:
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                           help=f.metadata["help"])
+                           help=f.metadata["help"] + task_defaults_help(f.name))
         else:
             p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"] + task_defaults_help(f.name))
     p.add_argument("--preset", choices=["paper"], help="the paper's algorithm as printed: " + ", ".join(
@@ -185,7 +197,7 @@ def check_sweep(configs, n_runs, jobs):
     dims, limits, largest = {}, {}, {}
     try:
         for cfg in configs:
-            made = dataclasses.replace(cfg.resolved(), strategy="none", seed=0)  # what make_env reads of it
+            made = dataclasses.replace(cfg.resolved(), strategy="none", replay_k=0, seed=0)  # what make_env reads
             if made not in limits:
                 env = make_env(made)  # for a Gymnasium env: are the extras installed, is the id known
                 dims[task_of(cfg)], limits[made] = check_env(env), episode_limit(env, made)

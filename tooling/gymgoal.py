@@ -24,7 +24,9 @@ install.  ``GoalEnvAdapter`` turns such an env into what train() reads
 """
 
 import contextlib
+import importlib.metadata
 import io
+import traceback
 
 import numpy as np
 
@@ -66,26 +68,49 @@ def make(env_id, max_steps=None, continuing=True):
         env = gymnasium.make(env_id, **kwargs)
     except gymnasium.error.Error as err:  # an unknown id or version
         raise ValueError(f"env {env_id!r}: {err}") from None
-    except Exception as err:  # the env's own code failed: e.g. an AssertionError under another MuJoCo
-        raise ValueError(f"env {env_id!r} could not be built: {type(err).__name__}: {err} (the versions in "
-                         f"requirements-extra.txt are the ones it was tested with)") from None
+    except Exception as err:  # the env's own code failed: e.g. FetchReach's AssertionError under MuJoCo 4
+        raise ValueError(f"env {env_id!r} could not be built: {failure(err)} (requirements-extra.txt has the "
+                         f"versions it was tested with)") from None
     family = next((name for name in SPARSE_REWARDS if env_id.startswith(name)), None)
     sparse = getattr(env.unwrapped, "reward_type", None) == "sparse"
-    return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None, maze=is_maze(env_id))
+    return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None, maze=is_maze(env_id),
+                          robot=is_robot(env))
+
+
+def failure(err):
+    """'AssertionError at gymnasium_robotics/utils/mujoco_utils.py:142 (mujoco 4.1.0)': where the env's code failed."""
+    try:
+        mujoco = "mujoco " + importlib.metadata.version("mujoco")
+    except importlib.metadata.PackageNotFoundError:
+        mujoco = "mujoco not installed"
+    where = traceback.extract_tb(err.__traceback__)[-1]
+    path = where.filename.split("site-packages/")[-1]
+    return f"{type(err).__name__}{': ' + str(err) if str(err) else ''} at {path}:{where.lineno} ({mujoco})"
+
+
+def is_robot(env):
+    """Whether ``env`` is a Gymnasium-Robotics robot env (Fetch) that keeps BaseRobotEnv's compute_terminated,
+    which is False whatever the goals (gymnasium_robotics/envs/robot_env.py)."""
+    try:
+        from gymnasium_robotics.envs.robot_env import BaseRobotEnv
+    except ImportError:
+        return False
+    return getattr(type(env.unwrapped), "compute_terminated", None) is BaseRobotEnv.compute_terminated
 
 
 class GoalEnvAdapter:
     """A Gymnasium goal env as train() reads it (see the module docstring)."""
 
-    def __init__(self, env, reward_range=None, maze=False):
+    def __init__(self, env, reward_range=None, maze=False, robot=False):
         self.env = env
         self.observation_space, self.action_space, self.spec = env.observation_space, env.action_space, env.spec
         self.reward_range = reward_range  # (r_min, r_max), or None: the target is not clipped
         self.continuing = bool(getattr(env.unwrapped, "continuing_task", False))
         self.max_steps = env.spec.max_episode_steps if env.spec is not None else None
         # True for a continuing maze task, whose compute_terminated is False whatever the goals (gymnasium_robotics/
-        # envs/maze/maze_v4.py); it answers one pair at a time, which row by row cost Max HER 20 ms per 16,384 rows.
-        self.never_terminates = maze and self.continuing
+        # envs/maze/maze_v4.py), and for a robot env (Fetch), whose is always False (envs/robot_env.py); both answer
+        # one pair at a time, which row by row cost Max HER 20 ms per 16,384 rows.
+        self.never_terminates = (maze and self.continuing) or robot
 
     @staticmethod
     def _info(info):

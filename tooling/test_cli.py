@@ -176,6 +176,40 @@ def test_a_real_maze_answers_termination_for_a_batch_as_it_does_row_by_row(conti
     assert any(row_by_row) is not continuing
 
 
+def test_smoke_real_fetch_reach_trains_with_baselines_recipe_from_the_command_line(tmp_path):
+    """Runs a few episodes of `python maxher.py --env FetchReach-v4` on the real MuJoCo robot (skipped, with its
+    reason, without the extras): catches the Fetch defaults, the normaliser, minibatch-time relabelling or the
+    adapter failing on the real env, and a non-goal env or an unknown Fetch id not being one line."""
+    robotics_or_skip()
+    proc = run_cli("--env", "FetchReach-v4", "--strategy", "future", "--episodes", "3", "--n-eval", "1",
+                   "--eval-every", "1", "--updates", "2", "--batch-size", "32", "--out", tmp_path, "--quiet", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (run,) = tmp_path.iterdir()
+    hist = runs.load_history(run / "future" / "seed0")
+    assert hist["train_length"].tolist() == [50, 50, 50]
+    cfg = hist["config"]
+    assert (cfg["hidden"], cfg["depth"], cfg["replay_k"], cfg["normalise"], cfg["updates"]) == (256, 3, 4, True, 2)
+    assert np.isfinite(hist["critic_loss"]).all() and np.isfinite(hist["eval_success"]).all()
+    assert_one_line_error(run_cli("--env", "FetchReach-v9", "--out", tmp_path), "FetchReach-v9")
+    assert_one_line_error(run_cli("--env", "CartPole-v1", "--out", tmp_path), "a goal env")
+
+
+def test_a_real_fetch_env_never_terminates_as_the_adapter_says():
+    """Catches the adapter's shortcut for the robot envs (never terminated) disagreeing with the env's own answer
+    for each pair, or being taken for an env that can terminate."""
+    robotics_or_skip()
+    from tooling import gymgoal
+
+    env = gymgoal.make("FetchReach-v4")
+    assert env.never_terminates and not gymgoal.make("PointMaze_UMaze-v3", None, False).never_terminates
+    rng = np.random.default_rng(0)
+    ag = rng.uniform(1.0, 1.5, (200, 3))
+    dg = ag + rng.normal(scale=0.03, size=ag.shape)  # many within Fetch's 0.05 of the goal
+    assert not any(env.env.unwrapped.compute_terminated(a, d, {}) for a, d in zip(ag, dg))
+    assert env.compute_terminated(ag, dg, {}).tolist() == [False] * 200
+    assert (env.compute_reward(ag, dg, {}) == 0.0).any()  # reached goals, paid 0, still not terminal
+
+
 # ----------------------------------------------------------------------------
 def run_cli(*args, timeout=120, **kwargs):
     return subprocess.run([sys.executable, str(HERE / "maxher.py"), *map(str, args)], capture_output=True,
