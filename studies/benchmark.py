@@ -34,6 +34,7 @@ studies/results/against.json.
 """
 
 import argparse
+import json
 import multiprocessing
 import os
 import platform
@@ -311,6 +312,9 @@ def maze_scoring(repeats):
         score = lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds, rows=rows)  # noqa: E731
         out[f"{name}_ms"] = 1e3 * median_time(score, repeats)
         out[f"{name}_peak_mb"] = peak_memory_mb(score)
+    out["ms_by_batch_rows"] = {rows: 1e3 * median_time(lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds,
+                                                                              rows=rows), repeats)
+                               for rows in (2048, 4096, 6144, 9000, 16384)}  # why MAX_HER_ROWS is 6,144
     return out
 
 
@@ -339,6 +343,35 @@ def maze_costs(repeats):
     return {"step_ms_2x64_batch128": 1e3 * step_s(64, 2, 128), "step_ms_3x256_batch256": 1e3 * step_s(256, 3, 256),
             "evaluation_s": evaluation, "future_episode_s": episode,
             "evaluation_share": evaluation / (cfg.eval_every * episode + evaluation)}
+
+
+def fetch_costs(repeats):
+    """At Fetch's scale (T = 50, 3 x 256 networks, batch 256, FetchReach's dimensions and reward, no MuJoCo): Max HER's
+    scoring of one episode against the 20 optimisation steps every strategy takes after it (issue 20)."""
+    cfg = Config(env="FetchReach-v4", strategy="max").resolved()
+    rng = np.random.default_rng(0)
+    T, obs, act, goal = 50, 10, 4, 3
+    ep = Episode(rng.normal(size=(T + 1, obs)), rng.normal(size=(T + 1, goal)), rng.uniform(-1, 1, (T, act)),
+                 rng.normal(size=goal))
+    agent = Agent(obs, act, goal, cfg, rng)
+    env = FetchRewards()
+    bounds = maxher.target_bounds(cfg, (-1.0, 0.0))
+    batch = maxher.Batch(rng.normal(size=(256, obs)), rng.uniform(-1, 1, (256, act)), -np.ones(256),
+                         rng.normal(size=(256, obs)), rng.normal(size=(256, goal)), np.zeros(256))
+    scoring = median_time(lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds), repeats * 4)
+    step = median_time(lambda: maxher.optimise(agent, batch, cfg, bounds), repeats * 4)
+    return {"T": T, "scoring_ms": 1e3 * scoring, "step_ms": 1e3 * step, "updates_per_episode": cfg.updates,
+            "scoring_over_updates": scoring / (cfg.updates * step)}
+
+
+class FetchRewards:
+    """Fetch's sparse reward (-1 until within 0.05 of the goal, then 0), never terminal, without MuJoCo."""
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return -(np.linalg.norm(achieved_goal - desired_goal, axis=-1) > 0.05).astype(np.float64)
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        return np.zeros(achieved_goal.shape[:-1], dtype=bool)
 
 
 # ----------------------------------------------------------------------------
@@ -443,12 +476,19 @@ def main(argv=None):
     p.add_argument("--against", metavar="REV", nargs="?", const=BASELINE,
                    help=f"only time the documented commands here against commit REV (default {BASELINE}, issue 21's "
                         "baseline), back to back; written to studies/results/against.json")
+    p.add_argument("--maze-only", action="store_true",
+                   help="with --against: time only the maze's max over future again, keeping the other rows saved")
     args = p.parse_args(argv)
     reps = 2 if args.quick else 5
     if args.against:
-        result = against(args.against, 1 if args.quick else 3)
-        print_against(result)
         out = os.path.join(os.path.dirname(args.out), "against.json")
+        if args.maze_only:
+            with open(out) as f:
+                result = json.load(f)
+            result["maze"] = against(args.against, 1, commands=())["maze"]
+        else:
+            result = against(args.against, 1 if args.quick else 3)
+        print_against(result)
         atomic_write_text(out, json_text(result))
         print(f"\nwritten: {out}")
         return
@@ -496,6 +536,7 @@ def main(argv=None):
     result["max_her_at_maze_T"] = maze_scoring(reps)
     result["in_place_forward"] = in_place_forward_gain(reps)
     result["maze_costs"] = maze_costs(reps)
+    result["fetch_costs"] = fetch_costs(reps)
     print_table(result)
     atomic_write_text(args.out, json_text(result))
     print(f"\nwritten: {args.out}")
@@ -529,7 +570,8 @@ def print_table(r):
     z = r["max_her_at_maze_T"]
     print(f"\nMax HER at T = {z['T']} (PointMaze; maze networks; rewards: {z['rewards']}): in batches of "
           f"{z['rows_per_batch']} pairs {z['batches_ms']:.0f} ms and {z['batches_peak_mb']:.0f} MB peak per episode; "
-          f"one batch of {z['T'] ** 2} pairs {z['whole_ms']:.0f} ms and {z['whole_peak_mb']:.0f} MB")
+          f"one batch of {z['T'] ** 2} pairs {z['whole_ms']:.0f} ms and {z['whole_peak_mb']:.0f} MB; by pairs per batch: "
+          + ", ".join(f"{rows} {ms:.0f} ms" for rows, ms in z["ms_by_batch_rows"].items()))
     f = r["in_place_forward"]
     print(f"in-place forward against plain (z = h @ W + b): Max HER at the maze's T {f['maze_scoring_ms_in_place']:.0f} "
           f"against {f['maze_scoring_ms_plain']:.0f} ms per episode, a 2D optimisation step {f['step_us_in_place']:.0f} "
@@ -542,6 +584,10 @@ def print_table(r):
               f"{c['step_ms_3x256_batch256']:.1f} ms with baselines' 3 x 256 and batch 256; one evaluation "
               f"{c['evaluation_s']:.3f} s against {c['future_episode_s']:.3f} s for a future training episode: "
               f"{100 * c['evaluation_share']:.1f}% of a run")
+    f = r["fetch_costs"]
+    print(f"Fetch's scale (T = {f['T']}, 3 x 256, batch 256): Max HER's scoring {f['scoring_ms']:.0f} ms per episode "
+          f"against {f['updates_per_episode']} optimisation steps of {f['step_ms']:.1f} ms: "
+          f"{100 * f['scoring_over_updates']:.0f}% on top of the updates")
 
 
 if __name__ == "__main__":
