@@ -63,6 +63,26 @@ def cost_lines(runs):
     return lines
 
 
+def steps_lines(runs):
+    """Environment steps to 90% and 95% evaluation success, by strategy: median [min-max] over the seeds (a run that
+    never got there counts as never, and "never" stands where it makes the median), and how many never did."""
+    lines = ["| strategy | steps to 90% eval success, median [min-max] | steps to 95%, median [min-max] | never 95% |",
+             "|---|---|---|---|"]
+
+    def cell(values):
+        v = np.array([np.inf if x is None else x for x in values])
+        med, lo, hi = np.median(v), v.min(), v.max()
+        show = lambda x: "never" if not np.isfinite(x) else f"{x:,.0f}"  # noqa: E731
+        return f"{show(med)} [{show(lo)}-{show(hi)}]"
+
+    for s in dict.fromkeys(r["strategy"] for r in runs):
+        rs = [r for r in runs if r["strategy"] == s]
+        never = sum(r["steps_to_95"] is None for r in rs)
+        lines.append(f"| {s} | {cell([r['steps_to_90'] for r in rs])} | {cell([r['steps_to_95'] for r in rs])} | "
+                     f"{never}/{len(rs)} |")
+    return lines
+
+
 def plot_maze_curves(runs, title):
     """Evaluation success against training episode: mean over seeds, band = +-1 std."""
     import matplotlib.pyplot as plt
@@ -199,6 +219,8 @@ def main(argv=None):
         runs = train_groups({env_id: configs}, args.jobs, numbers)[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
     text = markdown(table, seeds) + "\n" + "\n".join(cost_lines(runs)) + "\n"
+    if all("steps_to_95" in r for r in runs):  # studies saved before these were recorded lack them
+        text += "\n" + "\n".join(steps_lines(runs)) + "\n"
     out = os.path.splitext(args.source)[0] if args.source else args.out
     figures = args.figures or os.path.join("docs", os.path.basename(out))
     os.makedirs(os.path.dirname(figures) or ".", exist_ok=True)

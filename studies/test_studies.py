@@ -161,6 +161,20 @@ def test_maze_add_trains_only_the_missing_strategy_on_the_saved_seeds_and_merges
 # ----------------------------------------------------------------------------
 # sweep.py: the statistics, against values worked out by hand
 # ----------------------------------------------------------------------------
+def test_steps_to_a_success_level_and_their_table_by_hand():
+    """Catches steps counted to the wrong episode (the first evaluation at or above the level), episodes of unequal
+    length summed wrongly, and a run that never got there vanishing from the median or the "never" count."""
+    from studies.maze import steps_lines, steps_to
+
+    hist = {"eval_success": np.array([0.0, 0.5, 0.92, 0.9, 0.96]), "train_length": np.array([50, 30, 50, 50, 50])}
+    assert (steps_to(hist, 0.9), steps_to(hist, 0.95), steps_to(hist, 0.99)) == (130.0, 230.0, None)
+    runs = [{"strategy": "future", "steps_to_90": a, "steps_to_95": b} for a, b in ((100, 200), (300, None), (500, None))]
+    runs += [{"strategy": "max", "steps_to_90": 1000, "steps_to_95": 1500}]
+    table = steps_lines(runs)
+    assert table[2] == "| future | 300 [100-500] | never [200-never] | 2/3 |"
+    assert table[3] == "| max | 1,000 [1,000-1,000] | 1,500 [1,500-1,500] | 0/1 |"
+
+
 def test_mann_whitney_without_ties_by_hand():
     """Catches a Mann-Whitney U or p-value that differs from the hand computation."""
     # x all below y: U_x = 0, mean n1 n2 / 2 = 4.5, variance n1 n2 (n + 1) / 12 = 5.25,
