@@ -426,6 +426,27 @@ def against(rev, repeats, commands=COMMANDS):
     return {"baseline": rev, "rows": rows, "maze": maze}
 
 
+def dask_against_pool(runs=8):
+    """A sweep of ``runs`` default 2D future runs from the command line: a local pool and a Dask LocalCluster
+    (--dask local), with 1 and 2 workers each; the overhead per run is (Dask - pool) / runs.  None without distributed."""
+    import importlib.util
+    import tempfile
+
+    if importlib.util.find_spec("distributed") is None:
+        return None
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    flags = ["--dim", "2", "--strategy", "future", "--seeds", str(runs), "--no-plot"]
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="maxher-dask-") as tmp:
+        for jobs in (1, 2):
+            for name, extra in (("pool", []), ("dask", ["--dask", "local"])):
+                out[f"{name}_{jobs}_workers_s"] = command_seconds(here, flags + ["--jobs", str(jobs), *extra],
+                                                                  os.path.join(tmp, f"{name}{jobs}"))
+    out.update(runs=runs, dask_2_over_1=out["dask_2_workers_s"] / out["dask_1_workers_s"],
+               overhead_per_run_s={j: (out[f"dask_{j}_workers_s"] - out[f"pool_{j}_workers_s"]) / runs for j in (1, 2)})
+    return out
+
+
 def maze_max_against_future(then, now, tmp, episodes=100, target=1.3):
     """A maze Max HER run's wall time over a future run's (the same seed and episodes), then and now; None without
     the extras.  Per episode the costs do not change along a run (300 steps each), so 100 episodes stand for 300."""
@@ -478,8 +499,21 @@ def main(argv=None):
                         "baseline), back to back; written to studies/results/against.json")
     p.add_argument("--maze-only", action="store_true",
                    help="with --against: time only the maze's max over future again, keeping the other rows saved")
+    p.add_argument("--dask", action="store_true", help="only time a sweep on a Dask LocalCluster against the local "
+                   "pool, 1 and 2 workers (needs distributed); written to studies/results/dask.json")
     args = p.parse_args(argv)
     reps = 2 if args.quick else 5
+    if args.dask:
+        result = dask_against_pool()
+        if result is None:
+            p.exit(2, "benchmark.py: error: --dask needs distributed: pip install -r requirements-extra.txt\n")
+        print(", ".join(f"{k} {v:.1f} s" for k, v in result.items() if k.endswith("_s")) +
+              f"; Dask 2 workers over 1: {result['dask_2_over_1']:.2f}; overhead per run against the pool: " +
+              ", ".join(f"{v:+.2f} s with {j}" for j, v in result["overhead_per_run_s"].items()))
+        out = os.path.join(os.path.dirname(args.out), "dask.json")
+        atomic_write_text(out, json_text(result))
+        print(f"written: {out}")
+        return
     if args.against:
         out = os.path.join(os.path.dirname(args.out), "against.json")
         if args.maze_only:
