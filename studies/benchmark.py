@@ -443,25 +443,29 @@ def dask_against_pool(runs=8):
                 out[f"{name}_{jobs}_workers_s"] = command_seconds(here, flags + ["--jobs", str(jobs), *extra],
                                                                   os.path.join(tmp, f"{name}{jobs}"))
     out.update(runs=runs, dask_2_over_1=out["dask_2_workers_s"] / out["dask_1_workers_s"],
-               overhead_per_run_s={j: (out[f"dask_{j}_workers_s"] - out[f"pool_{j}_workers_s"]) / runs for j in (1, 2)})
+               overhead_per_run={j: (out[f"dask_{j}_workers_s"] - out[f"pool_{j}_workers_s"]) / runs for j in (1, 2)})
     return out
 
 
-def maze_max_against_future(then, now, tmp, episodes=100, target=1.3):
-    """A maze Max HER run's wall time over a future run's (the same seed and episodes), then and now; None without
-    the extras.  Per episode the costs do not change along a run (300 steps each), so 100 episodes stand for 300."""
+def maze_max_against_future(then, now, tmp, episodes=100, target=1.3, repeats=3):
+    """A maze Max HER run's wall time over a future run's (the same seed and episodes), then and now, each the median
+    of ``repeats`` runs made in turn; None without the extras.  Per episode the costs do not change along a run (300
+    steps each), so 100 episodes stand for 300."""
     try:
         maxher.make_env(Config(env="PointMaze_UMaze-v3"))
     except ValueError:
         return None
     flags = ["--env", "PointMaze_UMaze-v3", "--episodes", str(episodes), "--seed", "100", "--no-plot"]
-    seconds = {}
-    for key, tree in (("then", then), ("now", now)):
-        for strategy in ("future", "max"):
-            seconds[key, strategy] = command_seconds(tree, flags + ["--strategy", strategy],
-                                                     os.path.join(tmp, f"maze-{key}"))
+    runs = {}
+    for r in range(repeats):
+        for key, tree in (("then", then), ("now", now)):
+            for strategy in ("future", "max"):
+                runs.setdefault((key, strategy), []).append(command_seconds(
+                    tree, flags + ["--strategy", strategy], os.path.join(tmp, f"maze-{key}-{r}")))
+    seconds = {k: statistics.median(v) for k, v in runs.items()}
     ratio = {key: seconds[key, "max"] / seconds[key, "future"] for key in ("then", "now")}
-    return {"episodes": episodes, "seconds": {f"{k} {s}": v for (k, s), v in seconds.items()},
+    return {"episodes": episodes, "runs_each": repeats, "seconds": {f"{k} {s}": v for (k, s), v in seconds.items()},
+            "all_seconds": {f"{k} {s}": v for (k, s), v in runs.items()},
             "max_over_future_then": ratio["then"], "max_over_future_now": ratio["now"], "target": target,
             "met": ratio["now"] <= target}
 
@@ -476,7 +480,8 @@ def print_against(a):
     if z is None:
         print("  maze Max HER against future: the optional extras are not installed, skipped")
     else:
-        print(f"  maze (UMaze, {z['episodes']} episodes): a max run takes {z['max_over_future_then']:.2f}x a future run "
+        print(f"  maze (UMaze, {z['episodes']} episodes, median of {z.get('runs_each', 1)} runs each): a max run takes "
+              f"{z['max_over_future_then']:.2f}x a future run "
               f"then, {z['max_over_future_now']:.2f}x now (target at most {z['target']:.2f}x: "
               f"{'met' if z['met'] else 'NOT MET'}); " + ", ".join(f"{k} {v:.0f} s" for k, v in z["seconds"].items()))
 
@@ -509,7 +514,7 @@ def main(argv=None):
             p.exit(2, "benchmark.py: error: --dask needs distributed: pip install -r requirements-extra.txt\n")
         print(", ".join(f"{k} {v:.1f} s" for k, v in result.items() if k.endswith("_s")) +
               f"; Dask 2 workers over 1: {result['dask_2_over_1']:.2f}; overhead per run against the pool: " +
-              ", ".join(f"{v:+.2f} s with {j}" for j, v in result["overhead_per_run_s"].items()))
+              ", ".join(f"{v:+.2f} s with {j}" for j, v in result["overhead_per_run"].items()))
         out = os.path.join(os.path.dirname(args.out), "dask.json")
         atomic_write_text(out, json_text(result))
         print(f"written: {out}")
