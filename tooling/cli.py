@@ -19,7 +19,8 @@ import time
 
 import numpy as np
 
-from maxher import EPS_SCHEDULES, OFF_AT_ZERO, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env, train
+from maxher import (EPS_SCHEDULES, OFF_AT_ZERO, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env,
+                    train)
 from tooling import atomic_write_text, cluster, gymgoal, json_text
 from tooling.checks import check_env, check_memory, episode_limit, history_bytes, memory_estimate, recorded_paths
 from tooling.plots import plot_curves, plot_trajectories, save_figure, task_label
@@ -57,14 +58,20 @@ def _non_negative_int(text):
 
 
 def task_defaults_help(name):
-    """'; None: 100 for dim 1, 300 for dim 2, 300 for --env' for a field of TASK_FIELDS, else ''."""
+    """'; None: 100 for dim 1, 300 for dim 2, 300 for other --env, 200 for --env Fetch*' for a field of TASK_FIELDS,
+    else ''."""
     if name not in TASK_FIELDS:
         return ""
-    where = {1: "dim 1", 2: "dim 2", "gym": "--env", "fetch": "--env Fetch*"}
-    shown = {None: "its own", True: "on", False: "off"}
-    values = [f"{shown.get(v, v) if v is None or isinstance(v, (bool, str)) else format(v, 'g')} for {where[t]}"
-              for t, v in ((t, d[name]) for t, d in TASK_DEFAULTS.items())]
-    return "; None: " + ", ".join(values)
+    where = {1: "dim 1", 2: "dim 2", "gym": "other --env", "fetch": "--env Fetch*"}
+
+    def shown(value):
+        if value is None:
+            return "its own"
+        if isinstance(value, bool):
+            return "on" if value else "off"
+        return value if isinstance(value, str) else format(value, "g")
+
+    return "; None: " + ", ".join(f"{shown(d[name])} for {where[task]}" for task, d in TASK_DEFAULTS.items())
 
 
 def build_parser():

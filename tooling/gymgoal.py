@@ -19,7 +19,8 @@ install.  ``GoalEnvAdapter`` turns such an env into what train() reads
     Bellman target can be clipped (maxher.target_bounds); other envs, and dense
     rewards, are not clipped;
   * compute_terminated is vectorised when the env's is not (PointMaze's returns
-    one bool for a whole batch), and ``info["success"]`` is also given as
+    one bool for a whole batch), and answered at once where it is False whatever the
+    goals (a continuing maze, Fetch); ``info["success"]`` is also given as
     ``info["is_success"]``, the key train() and evaluate() read.
 """
 
