@@ -396,11 +396,16 @@ class Episode:
         return len(self.actions)
 
 
-def relabelled_transitions(ep, t, goals, env):
-    """Transitions t of ``ep`` with new goals, as a Batch: reward *and* done recomputed for them."""
-    ag2 = ep.ag[t + 1]
+def hindsight_outcome(ag2, goals, env):
+    """r^_t and done^_t of transitions that achieved ``ag2``, for new ``goals``: (M, goal_dim) each -> (M,), (M,)."""
     r_hat = env.compute_reward(ag2, goals, {})  # r^_t for the new goal
     done_hat = env.compute_terminated(ag2, goals, {}).astype(np.float64)  # reached the new goal: terminal
+    return r_hat, done_hat
+
+
+def relabelled_transitions(ep, t, goals, env):
+    """Transitions t of ``ep`` with new goals, as a Batch: reward *and* done recomputed for them."""
+    r_hat, done_hat = hindsight_outcome(ep.ag[t + 1], goals, env)
     return Batch(ep.obs[t], ep.actions[t], r_hat, ep.obs[t + 1], goals, done_hat)
 
 
@@ -413,9 +418,8 @@ def future_relabel(buffer, i, batch, rng, p, env):
     her = rng.random(len(i)) < p  # which transitions are replayed with a new goal
     j = (i + rng.integers(0, buffer.left[i] + 1)) % buffer.size  # transition t' in {t..T-1}: its ag_{t'+1}
     g = np.where(her[:, None], buffer.ag2[j], batch.g)
-    r = np.where(her, env.compute_reward(buffer.ag2[i], g, {}), batch.r)  # r^_t for the new goal
-    done = np.where(her, env.compute_terminated(buffer.ag2[i], g, {}), batch.done)  # reached the new goal: terminal
-    return batch._replace(g=g, r=r, done=done.astype(np.float64))
+    r_hat, done_hat = hindsight_outcome(buffer.ag2[i], g, env)
+    return batch._replace(g=g, r=np.where(her, r_hat, batch.r), done=np.where(her, done_hat, batch.done))
 
 
 @dataclass(kw_only=True)
