@@ -25,7 +25,7 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import PAPER, Config
-from studies.sweep import bootstrap_ci, load_saved, study_configs, train_groups, write_results
+from studies.sweep import bootstrap_ci, load_saved, progress_path, study_configs, train_groups, write_results
 
 STRATEGIES = ("none", "final", "future", "max")
 DEFAULTS = {k: getattr(Config(), k) for k in PAPER}
@@ -118,21 +118,21 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.add and not args.source:
         p.error("--add needs --from")
+    out = os.path.splitext(args.source)[0] if args.source else args.out
     if args.source:
         saved = load_saved(args.source)
         runs, seeds, seed0 = saved["runs"], saved["seeds"], saved.get("seed0", 5000)
         if args.add:
             groups = {setting: study_configs(Config(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,
                                              range(seed0, seed0 + seeds)) for setting in args.add}
-            runs.update(train_groups(groups, args.jobs, run_numbers))
+            runs.update(train_groups(groups, args.jobs, run_numbers, progress_path(out)))
             runs = {k: runs[k] for k in SETTINGS if k in runs}
     else:
         seeds, seed0 = args.seeds, args.seed0
         groups = {setting: study_configs(Config(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,
                                          range(seed0, seed0 + seeds)) for setting in args.settings}
-        runs = train_groups(groups, args.jobs, run_numbers)
+        runs = train_groups(groups, args.jobs, run_numbers, progress_path(out))
     table = analyse(runs, np.random.default_rng(0))
-    out = os.path.splitext(args.source)[0] if args.source else args.out
     saved = {"seeds": seeds, "runs": runs, "table": table}
     if seed0 != 5000:  # not the default: say where the seeds start
         saved["seed0"] = seed0

@@ -32,7 +32,8 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import STRATEGIES, Config
-from studies.sweep import bootstrap_ci, bootstrap_diff_ci, load_saved, study_configs, train_groups, write_results
+from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, load_saved, progress_path, study_configs, train_groups,
+                           write_results)
 from tooling import atomic_write
 from tooling.plots import COLOURS
 from tooling.runs import run_many
@@ -258,7 +259,7 @@ def main(argv=None):
         first = 2000 if args.seed0 is None else args.seed0
         base = {task: Config(dim=1 if task == "1D" else 2, episodes=args.episodes, ground_truth=True) for task in args.tasks}
         groups = {task: study_configs(base[task], args.strategies, range(first, first + seeds)) for task in args.tasks}
-        runs = train_groups(groups, args.jobs, run_numbers)
+        runs = train_groups(groups, args.jobs, run_numbers, progress_path(args.out))
     at = {task: [e for e in AT[task] if e in runs[task][0]["episode"]] for task in runs}
     table = analyse(runs, at, np.random.default_rng(0))
     out = os.path.splitext(args.source)[0] if args.source else args.out

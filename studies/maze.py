@@ -31,7 +31,8 @@ import numpy as np
 
 import maxher
 from maxher import Config
-from studies.sweep import analyse, load_saved, markdown, run_numbers, study_configs, train_groups, write_results
+from studies.sweep import (analyse, load_saved, markdown, progress_path, run_numbers, study_configs, train_groups,
+                           write_results)
 from tooling import atomic_write
 from tooling.plots import COLOURS, draw_walls, save_figure
 
@@ -199,6 +200,7 @@ def main(argv=None):
         p.error("--strategies must include future, the baseline")
     if args.add and not args.source:
         p.error("--add needs --from")
+    out = os.path.splitext(args.source)[0] if args.source else args.out
     if args.source:
         saved = load_saved(args.source)
         runs, seeds, env_id, seed0 = saved["runs"], saved["seeds"], saved["env"], saved.get("seed0", FIRST_SEED)
@@ -206,7 +208,7 @@ def main(argv=None):
         new = [s for s in args.add if s not in {r["strategy"] for r in runs}]
         if new:  # the same seeds and episodes as the saved runs; listed in registry order
             configs = study_configs(base, new, range(seed0, seed0 + seeds))
-            runs += train_groups({env_id: configs}, args.jobs, numbers)[env_id]
+            runs += train_groups({env_id: configs}, args.jobs, numbers, progress_path(out))[env_id]
             runs.sort(key=lambda r: list(maxher.STRATEGIES).index(r["strategy"]))
     else:
         seeds, env_id, seed0 = args.seeds, args.env, args.seed0
@@ -216,12 +218,11 @@ def main(argv=None):
         except ValueError as err:  # the extras are missing, or the id is unknown
             p.exit(2, f"maze.py: error: {err}\n")
         configs = study_configs(base, args.strategies, range(seed0, seed0 + seeds))
-        runs = train_groups({env_id: configs}, args.jobs, numbers)[env_id]
+        runs = train_groups({env_id: configs}, args.jobs, numbers, progress_path(out))[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
     text = markdown(table, seeds) + "\n" + "\n".join(cost_lines(runs)) + "\n"
     if all("steps_to_95" in r for r in runs):  # studies saved before these were recorded lack them
         text += "\n" + "\n".join(steps_lines(runs)) + "\n"
-    out = os.path.splitext(args.source)[0] if args.source else args.out
     figures = args.figures or os.path.join("docs", os.path.basename(out))
     os.makedirs(os.path.dirname(figures) or ".", exist_ok=True)
     saved = {"env": env_id, "seeds": seeds, "runs": runs, "table": table}

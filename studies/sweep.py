@@ -24,6 +24,8 @@ import dataclasses
 import json
 import math
 import os
+import signal
+import sys
 
 import tooling
 
@@ -34,7 +36,7 @@ import numpy as np
 
 from maxher import Config
 from tooling import atomic_write_text, finite_or_none
-from tooling.runs import run_many
+from tooling.runs import code_digest, run_many, stop_on_signals
 
 VARIANTS = ("future", "episode", "max", "max-soft", "max-future", "future+max")  # episode: max-soft at alpha = 0
 
@@ -109,13 +111,80 @@ def study_configs(base, strategies, seeds):
     return [dataclasses.replace(base, strategy=s, seed=k) for s in strategies for k in seeds]
 
 
-def train_groups(groups, jobs, numbers):
-    """{group: [Config, ...]} -> {group: [numbers(history), ...]}, each group trained with run_many."""
-    runs = {}
-    for name, configs in groups.items():
-        runs[name] = [numbers(h) for h in run_many(configs, jobs)]
-        print(f"{name}: {len(configs)} runs done", flush=True)
+def train_groups(groups, jobs, numbers, progress=None):
+    """{group: [Config, ...]} -> {group: [numbers(history), ...]}, each group trained with run_many.
+
+    With ``progress`` (a path: progress_path(out)), each run's numbers are appended there as the run
+    ends, and a run found there (same group, config and algorithm files, from a study that was
+    stopped or killed) is not trained again: running the same command resumes the study.  Ctrl-C or
+    SIGTERM stops it (the runs cut short are not kept), and so does a run that failed once the others
+    have ended: one line, and SystemExit with 128 + the signal's number or 1."""
+    done = read_progress(progress) if progress else {}
+    if done:
+        print(f"resuming: {len(done)} finished runs read from {progress}", flush=True)
+    runs, failed = {}, []
+    with stop_on_signals() as stop:
+        for name, configs in groups.items():
+            keys = [progress_key(name, cfg) for cfg in configs]
+            todo = [cfg for cfg, key in zip(configs, keys) if key not in done]
+
+            def keep(_, hist, name=name):
+                if hist["interrupted"]:
+                    return
+                key, row = progress_key(name, Config(**hist["config"])), numbers(hist)
+                done[key] = row
+                if progress:
+                    append_line(progress, json.dumps({"key": key, "numbers": row}))
+
+            if todo:
+                run_many(todo, jobs, on_done=keep, should_stop=stop.is_set,
+                         on_fail=lambda cfg, why: failed.append(f"{cfg.strategy} seed {cfg.seed}: {why}"))
+            if stop.is_set() or failed:
+                how = f"stopped by {signal.Signals(stop.signum).name}" if stop.is_set() else \
+                    f"{len(failed)} of {len(todo)} runs failed ({'; '.join(failed)})"
+                kept = f"{len(done)} finished runs are kept in {progress}; the same command resumes the study" \
+                    if progress else "nothing is kept"
+                print(f"{how}: {kept}", file=sys.stderr, flush=True)
+                raise SystemExit(128 + stop.signum if stop.is_set() else 1)
+            runs[name] = [done[key] for key in keys]
+            print(f"{name}: {len(configs)} runs done", flush=True)
     return runs
+
+
+def progress_path(out):
+    """Where a study keeps its finished runs until OUT.json is written (write_results removes it)."""
+    return out + ".partial.jsonl"
+
+
+def progress_key(group, cfg):
+    """A run's identity in a progress file: its group, its resolved config and the algorithm files' digest."""
+    return json.dumps([group, dataclasses.asdict(cfg.resolved()), code_digest()], sort_keys=True)
+
+
+def read_progress(path):
+    """{key: numbers} of a progress file; {} if there is none.  A line cut short (the study was killed while
+    writing it) is skipped: that run is trained again."""
+    try:
+        with open(path) as f:
+            lines = f.read().splitlines()
+    except FileNotFoundError:
+        return {}
+    done = {}
+    for line in lines:
+        try:
+            entry = json.loads(line)
+            done[entry["key"]] = entry["numbers"]
+        except (ValueError, KeyError, TypeError):
+            continue
+    return done
+
+
+def append_line(path, line):
+    """One line appended and flushed to disk before the next run is kept."""
+    with open(path, "a") as f:
+        f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def load_saved(path):
@@ -129,6 +198,8 @@ def write_results(out, saved, text):
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     atomic_write_text(out + ".json", json.dumps(finite_or_none(saved), indent=1, allow_nan=False))  # strict JSON
     atomic_write_text(out + ".md", text)
+    if os.path.exists(progress_path(out)):  # its runs are all in OUT.json now
+        os.remove(progress_path(out))
     print(text)
 
 
@@ -232,7 +303,7 @@ def main(argv=None):
         groups = {task: study_configs(dataclasses.replace(base, episodes=args.episodes), args.strategies,
                                       range(args.seed0, args.seed0 + seeds))
                   for task, base in task_configs(args).items() if task in args.tasks}
-        runs = train_groups(groups, args.jobs, run_numbers)
+        runs = train_groups(groups, args.jobs, run_numbers, progress_path(args.out))
     table = analyse(runs, np.random.default_rng(0))
     out = os.path.splitext(args.source)[0] if args.source else args.out
     saved = {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table}

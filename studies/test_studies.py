@@ -7,6 +7,11 @@ Run:  python -m pytest -q      (from the repository's top folder, as CI does)
 import dataclasses
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +146,7 @@ def test_maze_add_trains_only_the_missing_strategy_on_the_saved_seeds_and_merges
 
     asked = []
 
-    def fake_train_groups(groups, jobs, numbers):
+    def fake_train_groups(groups, jobs, numbers, progress=None):
         (configs,) = groups.values()
         asked.extend(configs)
         return {k: [fake_run(c.strategy, c.seed, 0.5) for c in configs] for k in groups}
@@ -221,6 +226,68 @@ def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
     assert "| max |" in text and "Mann-Whitney" in text
     sweep.main(["--from", str(tmp_path / "s.json")])
     assert (tmp_path / "s.md").read_text() == text  # the same tables from the saved numbers
+    assert not (tmp_path / "s.partial.jsonl").exists()  # its runs are in s.json
+
+
+def test_a_killed_study_resumes_from_its_progress_file_to_the_same_numbers(tmp_path, monkeypatch):
+    """Catches a study that loses its finished runs when it is killed, trains them again when rerun, resumes
+    into numbers that differ from an unbroken study, trusts a line cut short or runs of other code, or keeps
+    its progress file once OUT.json is written."""
+    groups = {"1D": [Config(dim=1, episodes=3, n_eval=2, strategy=s, seed=k) for s in ("future", "max")
+                     for k in (0, 1)]}
+    whole = sweep.train_groups(groups, 1, sweep.run_numbers)
+    progress = str(tmp_path / "s.partial.jsonl")
+    kept = []
+
+    def killed_at_the_third(hist):
+        if len(kept) == 2:
+            raise KeyboardInterrupt  # as Ctrl-C or a killed study: the third run is never kept
+        kept.append(hist["config"]["seed"])
+        return sweep.run_numbers(hist)
+
+    with pytest.raises(KeyboardInterrupt):
+        sweep.train_groups(groups, 1, killed_at_the_third, progress)
+    assert len(Path(progress).read_text().splitlines()) == 2
+    with open(progress, "a") as f:
+        f.write('{"key": "[\\"1D\\", {\\"alg')  # a line cut short by a kill in the middle of writing it
+    trained, run_many = [], sweep.run_many
+    monkeypatch.setattr(sweep, "run_many", lambda configs, *a, **k: trained.extend(configs) or run_many(configs, *a, **k))
+    assert sweep.train_groups(groups, 1, sweep.run_numbers, progress) == whole  # bit for bit
+    assert trained == groups["1D"][2:]  # only the two that were not kept
+    monkeypatch.setattr(sweep, "code_digest", lambda: "other code")
+    trained.clear()
+    assert sweep.train_groups(groups, 1, sweep.run_numbers, progress) == whole
+    assert trained == groups["1D"]  # what other code trained is not reused
+    sweep.write_results(str(tmp_path / "s"), {"runs": whole}, "tables")
+    assert not Path(progress).exists()
+
+
+def test_ctrl_c_stops_a_study_with_one_line_and_the_same_command_finishes_it_bit_for_bit(tmp_path):
+    """Catches a study that prints a traceback on Ctrl-C, ends with status 0, keeps a run cut short, or
+    whose rerun trains again what was kept or gives other numbers than an unbroken study."""
+    def command(out):
+        return [sys.executable, "-m", "studies.sweep", "--tasks", "1D", "--strategies", "future", "--seeds", "4",
+                "--episodes", "80", "--jobs", "2", "--out", str(out)]
+
+    proc = subprocess.Popen(command(tmp_path / "cut"), cwd=HERE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    progress = tmp_path / "cut.partial.jsonl"
+    while not progress.exists() or not progress.read_text().endswith("\n"):  # one run kept, the next ones running
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    (line,) = err.strip().splitlines()
+    assert line.startswith("stopped by SIGINT: ") and "the same command resumes the study" in line
+    kept = len(progress.read_text().splitlines())
+    assert 1 <= kept < 4 and f"{kept} finished runs are kept" in line  # what finished, not what was cut short
+    resumed = subprocess.run(command(tmp_path / "cut"), cwd=HERE, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0 and f"resuming: {kept} finished runs" in resumed.stdout, resumed.stderr
+    whole = subprocess.run(command(tmp_path / "whole"), cwd=HERE, capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr
+    assert (tmp_path / "cut.json").read_text() == (tmp_path / "whole.json").read_text()
+    assert not progress.exists()
 
 
 def test_spearman_by_hand():
