@@ -197,6 +197,12 @@ def task_of(cfg):
     return cfg.env, cfg.dim
 
 
+def env_fields(cfg):
+    """The fields of a config that make_env reads: configs alike in them build the same env."""
+    cfg = cfg.resolved()
+    return cfg.env, cfg.dim, cfg.dt, cfg.max_steps, cfg.tolerance, cfg.continuing
+
+
 def check_sweep(configs, n_runs, jobs):
     """UsageError unless a sweep of ``n_runs`` runs of the ``configs``' kinds can start: each of their envs
     builds and keeps Gymnasium's goal-env contract, and the runs fit in memory, as many at once as there are
@@ -204,10 +210,10 @@ def check_sweep(configs, n_runs, jobs):
     dims, limits, largest = {}, {}, {}
     try:
         for cfg in configs:
-            made = dataclasses.replace(cfg.resolved(), strategy="none", replay_k=0, seed=0)  # what make_env reads
+            made = env_fields(cfg)
             if made not in limits:
-                env = make_env(made)  # for a Gymnasium env: are the extras installed, is the id known
-                dims[task_of(cfg)], limits[made] = check_env(env), episode_limit(env, made)
+                env = make_env(cfg)  # for a Gymnasium env: are the extras installed, is the id known
+                dims[task_of(cfg)], limits[made] = check_env(env), episode_limit(env, cfg)
             parts = memory_estimate(cfg, dims[task_of(cfg)], limits[made])
             largest = max(largest, parts, key=lambda p: sum(p.values()))
         check_memory(largest, copies=workers_for(jobs, n_runs), extra=n_runs * history_bytes(configs[0]))
