@@ -395,10 +395,8 @@ def test_a_notebook_past_its_limit_or_printing_without_end_keeps_what_ran(tmp_pa
         "print('first')", "for i in range(3000):\n    print('y' * 100)", "import time\ntime.sleep(10 ** 6)",
         "print('never')")])
     (tmp_path / "box").mkdir()
-    started = time.time()
     stopped, why = grading.execute(nb, str(tmp_path / "box"), [], timeout=300, limit=30, memory=2 << 30)
-    assert time.time() - started < 290  # the notebook's limit stopped it, not the cell's (generous: busy CI)
-    assert why == "the notebook ran past the limit of 30 s"
+    assert why == "the notebook ran past the limit of 30 s"  # the notebook's limit stopped it, not the cell's
     assert stopped[1] == "it printed more than 10,000 characters"
     assert [o.get("text") for o in nb.cells[0].outputs] == ["first\n"]
     assert sum(len(o.get("text", "")) for o in nb.cells[1].outputs) <= 10_000

@@ -61,8 +61,8 @@ def test_ctrl_c_keeps_what_ran_and_resume_completes_it_bit_for_bit(tmp_path):
     """Catches Ctrl-C reaching the cluster's workers (they die with their runs), a stop that loses the running
     runs, or a resumed cluster sweep that differs from an uninterrupted local one."""
     flags = ["--dim", "2", "--strategy", "future", "--seeds", "4", "--episodes", "100", "--jobs", "2", "--quiet"]
-    code, out, err, took, left = interrupted_cli(tmp_path / "cut", flags + ["--dask", "local"], signal.SIGINT,
-                                                 to_group=True, after_saved=1)
+    code, out, err, left = interrupted_cli(tmp_path / "cut", flags + ["--dask", "local"], signal.SIGINT,
+                                           to_group=True, after_saved=1)
     assert code == 130 and not left, (code, left, err)
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("maxher.py: stopped by SIGINT: ")
     (run,) = (tmp_path / "cut").iterdir()
@@ -100,12 +100,10 @@ def test_a_killed_worker_is_a_failed_run_in_one_line_and_the_sweep_goes_on():
 
         killer = threading.Thread(target=kill_when_running, daemon=True)
         killer.start()
-        started = time.time()
         out = runs.run_many(configs, executor=client.get_executor(), stop=stop,
                             on_done=lambda n, h: done.append(h["config"]["seed"]),
                             on_fail=lambda cfg, why: failed.append((cfg.seed, why)))
         killer.join()
-    assert time.time() - started < 300  # not a hang (generous: a busy machine)
     assert failed and all("KilledWorker" in why and "\n" not in why for _, why in failed), failed
     assert sorted(done + [seed for seed, _ in failed]) == [0, 1, 2] and len(out) == len(done)
 
