@@ -120,7 +120,8 @@ def train_groups(groups, jobs, numbers, progress=None):
     SIGTERM stops it (the runs cut short are not kept), and so does a run that failed once the others
     have ended: one line, and SystemExit with 128 + the signal's number or 1."""
     done = read_progress(progress) if progress else {}
-    if done:
+    if progress and os.path.exists(progress):  # rewritten whole: a line cut short would swallow the next one
+        atomic_write_text(progress, "".join(progress_line(key, row) for key, row in done.items()))
         print(f"resuming: {len(done)} finished runs read from {progress}", flush=True)
     runs, failed = {}, []
     with stop_on_signals() as stop:
@@ -134,7 +135,7 @@ def train_groups(groups, jobs, numbers, progress=None):
                 key, row = progress_key(name, Config(**hist["config"])), numbers(hist)
                 done[key] = row
                 if progress:
-                    append_line(progress, json.dumps({"key": key, "numbers": row}))
+                    append_line(progress, progress_line(key, row))
 
             if todo:
                 run_many(todo, jobs, on_done=keep, should_stop=stop.is_set,
@@ -161,6 +162,10 @@ def progress_key(group, cfg):
     return json.dumps([group, dataclasses.asdict(cfg.resolved()), code_digest()], sort_keys=True)
 
 
+def progress_line(key, numbers):
+    return json.dumps({"key": key, "numbers": numbers}) + "\n"
+
+
 def read_progress(path):
     """{key: numbers} of a progress file; {} if there is none.  A line cut short (the study was killed while
     writing it) is skipped: that run is trained again."""
@@ -182,7 +187,7 @@ def read_progress(path):
 def append_line(path, line):
     """One line appended and flushed to disk before the next run is kept."""
     with open(path, "a") as f:
-        f.write(line + "\n")
+        f.write(line)
         f.flush()
         os.fsync(f.fileno())
 

@@ -254,6 +254,7 @@ def test_a_killed_study_resumes_from_its_progress_file_to_the_same_numbers(tmp_p
     monkeypatch.setattr(sweep, "run_many", lambda configs, *a, **k: trained.extend(configs) or run_many(configs, *a, **k))
     assert sweep.train_groups(groups, 1, sweep.run_numbers, progress) == whole  # bit for bit
     assert trained == groups["1D"][2:]  # only the two that were not kept
+    assert len(sweep.read_progress(progress)) == 4  # and the line cut short did not swallow the next one
     monkeypatch.setattr(sweep, "code_digest", lambda: "other code")
     trained.clear()
     assert sweep.train_groups(groups, 1, sweep.run_numbers, progress) == whole
