@@ -123,16 +123,16 @@ def train_groups(groups, jobs, numbers, progress=None):
     if progress and os.path.exists(progress):  # rewritten whole: a line cut short would swallow the next one
         atomic_write_text(progress, "".join(progress_line(key, row) for key, row in done.items()))
         print(f"resuming: {len(done)} finished runs read from {progress}", flush=True)
-    runs, failed = {}, []
+    runs, failed, digest = {}, [], code_digest()
     with stop_on_signals() as stop:
         for name, configs in groups.items():
-            keys = [progress_key(name, cfg) for cfg in configs]
+            keys = [progress_key(name, cfg, digest) for cfg in configs]
             todo = [cfg for cfg, key in zip(configs, keys) if key not in done]
 
             def keep(_, hist, name=name):
                 if hist["interrupted"]:
                     return
-                key, row = progress_key(name, Config(**hist["config"])), numbers(hist)
+                key, row = progress_key(name, Config(**hist["config"]), digest), numbers(hist)
                 done[key] = row
                 if progress:
                     append_line(progress, progress_line(key, row))
@@ -157,9 +157,9 @@ def progress_path(out):
     return out + ".partial.jsonl"
 
 
-def progress_key(group, cfg):
+def progress_key(group, cfg, digest):
     """A run's identity in a progress file: its group, its resolved config and the algorithm files' digest."""
-    return json.dumps([group, dataclasses.asdict(cfg.resolved()), code_digest()], sort_keys=True)
+    return json.dumps([group, dataclasses.asdict(cfg.resolved()), digest], sort_keys=True)
 
 
 def progress_line(key, numbers):
