@@ -1,43 +1,48 @@
 """DDPG + Hindsight Experience Replay with the paper's Max HER goal selection.
 
-Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience
-Replay", in reading order:
+Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience Replay", in reading order:
 
-    Config ............ every hyperparameter, documented         (Sec. IV, README)
-    Agent ............. actor mu(s, g), critic Q(s, a, g), targets (Sec. II-B, II-C)
+    Config ............ every hyperparameter, documented: the paper's, then the recipe's   (Sec. IV, README)
+    Agent ............. actor mu(s, g), critic Q(s, a, g), targets                         (Sec. II-B, II-C)
     ReplayBuffer ...... preallocated ring of (s, a, r, s', g, done)
-    compute_loss_q .... Bellman target and critic loss            Eq. (4), (5)
-    compute_loss_pi ... deterministic policy gradient             Eq. (6)
-    optimise .......... one optimisation step + soft update       Eq. (7)
-    STRATEGIES ........ none, final, future, episode, random, max;
-                        beyond the paper: max-soft, max-future, future+max
-    max_her_scores .... Max HER's delta(g^) for every candidate   Eq. (8)-(10)
+    compute_loss_q .... Bellman target and critic loss                                      Eq. (4), (5)
+    compute_loss_pi ... deterministic policy gradient                                       Eq. (6)
+    optimise .......... one optimisation step + soft update                                 Eq. (7)
+    STRATEGIES ........ none, final, future, episode, random, max; beyond the paper: max-soft, max-future, future+max
+    max_her_scores .... Max HER's delta(g^) for every candidate                              Eq. (8)-(10)
+    Schedule .......... when the agent learns: Alg. 1's step, or OpenAI baselines' recipe; the stop poll
     train ............. the episode loop of Algorithm 1, line by line
+    Recorder .......... metrics by name, the paper's evaluation, Q-landscape snapshots
+    main .............. python maxher.py --dim 1 --strategy max: runs over seeds, table, CSV, figure
 
-Everything else -- Config's validation, pre-flight checks, recording metrics,
-evaluation, run folders, plots and the command line (python maxher.py --dim 1
---strategy max) -- is in tooling/.
-
-Where the paper is wrong or silent, a comment says so and points to the
+This file, nets.py and envs.py stand alone (NumPy, and matplotlib for figures).  The repository's tooling/
+builds on them -- run folders, --resume, --eval, Dask, Gymnasium envs, the env guard -- and main() hands the
+command line to it when it is there.  Where the paper is wrong or silent, a comment says so and points to the
 README's "Errata" and "Choices the paper leaves open".
 """
 
-import tooling
+import os
 
-if __name__ == "__main__":
-    tooling.quiet_interrupts("maxher.py")  # Ctrl-C while the imports run: one line, no traceback
-    tooling.one_blas_thread()  # before NumPy is imported
+if __name__ == "__main__":  # before NumPy is imported: one BLAS thread per process (tiny matrices, one run per core)
+    for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_name, "1")
 
+import argparse
 import dataclasses
 import functools
 import math
+import multiprocessing
+import signal
+import sys
+import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
 import numpy as np
 
-from envs import PointGoalEnv
-from nets import MLP, Adam, InputNorm, RunningNorm, soft_update
+from envs import PointGoalEnv, is_finite_number, is_integer
+from nets import MLP, Adam, InputNorm, RunningNorm, atomic_write, atomic_write_text, soft_update
 
 
 # ----------------------------------------------------------------------------
@@ -57,9 +62,8 @@ PAPER = dict(eps_schedule="episode", max_her_critic="online", clip_target=False,
 class Config:
     """Every hyperparameter of a run.  ``None`` means "the default for this task" (TASK_DEFAULTS)."""
 
+    # -- The paper's algorithm and tasks (Sec. IV-V) --
     dim: int = _field(1, "task: 1 = the line [-5, 5], 2 = the 3x3 square (Sec. V)")
-    env: str = _field("point", "'point': the paper's task of --dim; or a Gymnasium goal env such as "
-                      "PointMaze_UMaze-v3 (needs requirements-extra.txt; studies/README.md, 'On a real benchmark')")
     strategy: str = _field("max", "goal-selection strategy, a key of STRATEGIES")
     episodes: int = _field(None, "training episodes")
     seed: int = _field(0, "seed of every random number generator in the run")
@@ -67,7 +71,6 @@ class Config:
     depth: int = _field(None, "hidden layers of actor and critic (Sec. IV-A: one)")
     dt: float = _field(0.1, "time step of s' = s + a dt (paper silent)")
     max_steps: int = _field(None, "steps before an episode is truncated (paper silent; a Gymnasium env: its own limit)")
-    continuing: bool = _field(True, "maze envs: Gymnasium-Robotics' continuing_task, no termination on success")
     tolerance: float = _field(0.05, "goal reached within this distance (Sec. V)")
     gamma: float = _field(0.98, "discount factor (paper silent)")
     tau: float = _field(0.05, "soft-update rate of Eq. (7), tau << 1 (paper silent)")
@@ -79,13 +82,27 @@ class Config:
                               "(the paper's tasks never fill it; a maze run with future writes 450k) (paper silent)")
     k: int = _field(4, "relabelled goals per transition of the strategies that use k (max-future: candidates "
                     "per transition) (HER paper's 4)")
-    alpha: float = _field(1.0, "max-soft: P(goal) proportional to delta(goal)^alpha (0: episode; large: max)")
     eps_start: float = _field(None, "initial exploration factor epsilon (Sec. IV-B)")
     eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
     eps_min: float = _field(None, "floor of epsilon (Sec. IV-B for the paper's tasks)")
     eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (see README errata)")
     clip_target: bool = _field(True, "clip the Bellman target to the attainable range of Q, [r_min / (1 - gamma), "
                                "r_max] for the paper's tasks (target_bounds)")
+    terminal_in_target: bool = _field(True, "no bootstrap past a reached goal, y = r + gamma (1 - done) Q' (False: "
+                                      "Alg. 1 as printed, erratum 5)")
+    max_her_critic: str = _field("target", "critic inside Max HER's target: 'target' (theta^Q') or 'online' "
+                                 "(theta^Q, as printed, erratum 3)")
+    printed_target_update: bool = _field(False, "theta^Q' <- tau theta^Q + (1 - tau) theta^Q as printed (erratum 1): "
+                                         "the target critic is the online one")
+    n_eval: int = _field(10, "noise-free evaluation episodes after every eval_every-th training episode (Sec. VI-A)")
+    eval_every: int = _field(None, "training episodes between evaluations, which the episodes between repeat "
+                             "(Sec. VI-A: every episode)")
+    snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also after the first and last; 0: none")
+    # -- Beyond the paper: other tasks, max-soft, OpenAI baselines' recipe (docs/reference.md), the ground truth --
+    env: str = _field("point", "'point': the paper's task of --dim; or a Gymnasium goal env such as "
+                      "PointMaze_UMaze-v3 (needs requirements-extra.txt; studies/README.md, 'On a real benchmark')")
+    continuing: bool = _field(True, "maze envs: Gymnasium-Robotics' continuing_task, no termination on success")
+    alpha: float = _field(1.0, "max-soft: P(goal) proportional to delta(goal)^alpha (0: episode; large: max)")
     action_l2: float = _field(None, "actor penalty action_l2 * mean(a^2), as OpenAI baselines' HER (not in the paper)")
     action_noise: float = _field(None, "std of Gaussian noise added to the actor's action, as a share of the action "
                                  "range's half-width, before the clip (OpenAI baselines' HER: noise_eps 0.2; not in "
@@ -100,23 +117,12 @@ class Config:
     replay_k: int = _field(None, "future only: store no relabelled copies, but give each sampled transition, with "
                            "probability 1 - 1/(1 + replay_k), a goal achieved later in its episode, drawn at minibatch "
                            "time (OpenAI baselines' HER: 4); needs updates > 0; 0: future as the paper (k stored goals)")
-    terminal_in_target: bool = _field(True, "no bootstrap past a reached goal, y = r + gamma (1 - done) Q' (False: "
-                                      "Alg. 1 as printed, erratum 5)")
-    max_her_critic: str = _field("target", "critic inside Max HER's target: 'target' (theta^Q') or 'online' "
-                                 "(theta^Q, as printed, erratum 3)")
-    printed_target_update: bool = _field(False, "theta^Q' <- tau theta^Q + (1 - tau) theta^Q as printed (erratum 1): "
-                                         "the target critic is the online one")
-    n_eval: int = _field(10, "noise-free evaluation episodes after every eval_every-th training episode (Sec. VI-A)")
-    eval_every: int = _field(None, "training episodes between evaluations, which the episodes between repeat "
-                             "(Sec. VI-A: every episode)")
-    snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also after the first and last; 0: none")
     ground_truth: bool = _field(False, "at each snapshot, also measure the critic against the optimal Q* and the "
-                                "policy's steps beyond the fewest (the paper's tasks; studies/groundtruth.py)")
+                                "policy's steps beyond the fewest (the paper's tasks; needs the repository's "
+                                "tooling/record.py: studies/groundtruth.py)")
 
     def __post_init__(self):
-        from tooling.checks import check_config  # plain ifs on every field; ValueError naming the field
-
-        check_config(self)
+        check_config(self)  # plain ifs on every field; ValueError naming the field
 
     @property
     def task(self):
@@ -152,6 +158,60 @@ TASK_DEFAULTS = {
 }
 TASK_FIELDS = tuple(TASK_DEFAULTS[1])
 OFF_AT_ZERO = ("updates", "replay_k")  # the counts among them for which 0 means "not used"
+KINDS = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string"}
+IS_KIND = {bool: lambda v: isinstance(v, bool), int: is_integer, float: is_finite_number, str: lambda v: isinstance(v, str)}
+
+
+def require(*rules):
+    """ValueError with the message of the first (holds, message) that does not hold."""
+    for holds, message in rules:
+        if not holds:
+            raise ValueError(message)
+
+
+def check_config(cfg):
+    """ValueError naming the first field of ``cfg`` whose type or value is out of range."""
+    for f in dataclasses.fields(cfg):  # types first: booleans are booleans, counts are integers, nan is no number
+        value = getattr(cfg, f.name)
+        if not (value is None and f.name in TASK_FIELDS or IS_KIND[f.type](value)):
+            raise ValueError(f"{f.name} must be {KINDS[f.type]}, got {value!r}")
+        if isinstance(value, np.generic):  # a NumPy scalar: keep the Python number (JSON, repr)
+            object.__setattr__(cfg, f.name, value.item())
+        if f.name in TASK_FIELDS and f.type is int and f.name not in OFF_AT_ZERO and value is not None and value < 1:
+            raise ValueError(f"{f.name} must be positive")
+    require((cfg.dim in (1, 2), f"dim must be 1 or 2, got {cfg.dim!r}"),
+            (cfg.env == "point" or cfg.env.strip() == cfg.env != "", f"env must be 'point' or a Gymnasium env id, "
+             f"got {cfg.env!r}"),
+            (cfg.strategy in STRATEGIES, f"strategy must be one of {', '.join(STRATEGIES)}, got {cfg.strategy!r}"),
+            (isinstance(STRATEGIES.get(cfg.strategy), Strategy), f"STRATEGIES[{cfg.strategy!r}] must be a "
+             f"Strategy(relabel, goals=..., ...), got {STRATEGIES.get(cfg.strategy)!r}"))
+    value = {**cfg.defaults(), **{k: getattr(cfg, k) for k in TASK_FIELDS if getattr(cfg, k) is not None}}
+    require(
+        (cfg.seed >= 0, f"seed must be non-negative, got {cfg.seed}"),
+        (0 < cfg.gamma < 1, "gamma must lie in (0, 1)"),
+        (0 < cfg.tau <= 1, "tau must lie in (0, 1]"),
+        (cfg.lr_actor > 0 and (cfg.lr_critic is None or cfg.lr_critic > 0), "learning rates must be positive"),
+        (cfg.buffer_size >= value["batch_size"], "buffer_size must be at least batch_size"),
+        (cfg.k >= 1, "k must be positive"),
+        (cfg.alpha >= 0, "alpha must be non-negative"),
+        (value["action_l2"] >= 0, "action_l2 must be non-negative"),
+        (value["action_noise"] >= 0, "action_noise must be non-negative"),
+        (cfg.norm_clip > 0, "norm_clip must be positive"),
+        (value["updates"] >= 0, "updates must be non-negative (0: one optimisation step per environment step)"),
+        (value["target_update"] in ("step", "episode"), "target_update must be 'step' or 'episode'"),
+        (value["replay_k"] >= 0, "replay_k must be non-negative (0: future stores its k goals, as the paper)"),
+        (not value["replay_k"] or cfg.strategy == "future", "replay_k draws future's goals at minibatch time: it "
+         f"needs strategy 'future', not {cfg.strategy!r}"),
+        (not value["replay_k"] or value["updates"], "replay_k needs updates > 0: goals are drawn from whole "
+         "episodes, so the optimisation steps come after each episode"),
+        (0 <= value["eps_min"] <= value["eps_start"] <= 1, "need 0 <= eps_min <= eps_start <= 1"),
+        (0 < cfg.eps_decay <= 1, "eps_decay must lie in (0, 1]"),
+        (cfg.eps_schedule in EPS_SCHEDULES, "eps_schedule must be 'step' or 'episode'"),
+        (cfg.max_her_critic in ("target", "online"), "max_her_critic must be 'target' or 'online'"),
+        (cfg.n_eval >= 0, "n_eval must be non-negative"),
+        (cfg.snapshot_every >= 0, "snapshot_every must be non-negative"))
+    if cfg.env == "point":
+        PointGoalEnv(cfg.dim, dt=cfg.dt, tolerance=cfg.tolerance)  # checks dt and tolerance
 
 
 # ----------------------------------------------------------------------------
@@ -256,15 +316,15 @@ class ReplayBuffer:
         i = ring_slots(self.ptr - ep.T, ep.T, self.size)
         self.ag2[i], self.left[i] = ep.ag[1:], np.arange(ep.T)[::-1]
 
-    def sample(self, batch_size, rng, her=None):
+    def sample(self, batch_size, rng, future=None):
         """A uniform minibatch of N transitions (with replacement), as a Batch.
 
-        ``her = (p, env)``: each goes to minibatch-time relabelling (future_relabel) with probability p.
+        ``future``, a MinibatchFuture: each is relabelled at minibatch time (relabel_minibatch_future).
         """
         i = rng.integers(0, self.n, size=batch_size)  # sample a random minibatch of N transitions from R
         # x.take(i, axis=0) is x[i], the rows i
         batch = Batch(*(x.take(i, axis=0) for x in (self.o, self.a, self.r, self.o2, self.g, self.done)))
-        return batch if her is None else future_relabel(self, i, batch, rng, *her)
+        return batch if future is None else relabel_minibatch_future(self, i, batch, rng, future)
 
 
 class GoalArchive:
@@ -364,7 +424,7 @@ def optimise(agent, batch, cfg, bounds):
         agent.critic_opt.step(grads_q)  # update the critic by minimising L (Eq. 3's step, by gradient descent)
         loss_pi, grads_pi = compute_loss_pi(agent, batch.o, batch.g, cfg.action_l2, out=agent.actor_grads)  # Eq. (6)
         agent.actor_opt.step(grads_pi)  # one step of gradient ascent on J
-        if cfg.target_update == "step":  # (not, with target_update "episode": train() does it once per episode)
+        if cfg.target_update == "step":  # (with target_update "episode", Schedule.after_episode does it once)
             update_targets(agent, cfg)
     if not (math.isfinite(loss_q) and math.isfinite(loss_pi)):
         raise Diverged(f"critic {loss_q}, actor {loss_pi}")
@@ -409,16 +469,25 @@ def relabelled_transitions(ep, t, goals, env):
     return Batch(ep.obs[t], ep.actions[t], r_hat, ep.obs[t + 1], goals, done_hat)
 
 
-def future_relabel(buffer, i, batch, rng, p, env):
-    """``future`` at minibatch time (OpenAI baselines' replay_k): stored transitions i, as ``batch``, each given with
-    probability p a goal ag[j], j uniform in {t+1, ..., T} of its own episode, with r^ and done^ recomputed.
+class MinibatchFuture(NamedTuple):
+    """``future`` drawn at minibatch time (Config.replay_k): the probability of a new goal, and the env that
+    computes its reward."""
+
+    p: float  # 1 - 1 / (1 + replay_k): OpenAI baselines' future_p
+    env: object
+
+
+def relabel_minibatch_future(buffer, i, batch, rng, future):
+    """``future`` at minibatch time (OpenAI baselines' replay_k), not stored as relabel_future's k copies are:
+    stored transitions i, as ``batch``, each given with probability future.p a goal ag[j], j uniform in
+    {t+1, ..., T} of its own episode, with r^ and done^ recomputed.
 
     The transitions after slot i in the ring are the rest of its episode (stored in order, overwritten oldest first).
     """
-    her = rng.random(len(i)) < p  # which transitions are replayed with a new goal
+    her = rng.random(len(i)) < future.p  # which transitions are replayed with a new goal
     j = (i + rng.integers(0, buffer.left[i] + 1)) % buffer.size  # transition t' in {t..T-1}: its ag_{t'+1}
     g = np.where(her[:, None], buffer.ag2[j], batch.g)
-    r_hat, done_hat = hindsight_outcome(buffer.ag2[i], g, env)
+    r_hat, done_hat = hindsight_outcome(buffer.ag2[i], g, future.env)
     return batch._replace(g=g, r=np.where(her, r_hat, batch.r), done=np.where(her, done_hat, batch.done))
 
 
@@ -578,7 +647,7 @@ class Strategy:
     """A registry entry: the relabel function and everything the rest of the code needs to know about it."""
 
     relabel: Callable  # relabel(ep, ctx) -> (t, goals)
-    goals: Callable  # goals(k): relabelled goals per transition (the memory estimate, tooling/checks.py)
+    goals: Callable  # goals(k): relabelled goals per transition (the memory estimate of tooling/checks.py)
     uses_k: bool = False  # reads ctx.k (the CLI refuses --k otherwise)
     uses_alpha: bool = False  # reads ctx.alpha (the CLI refuses --alpha otherwise)
     scored_pairs: Callable = None  # scored_pairs(T, k): (transition, goal) pairs scored by the critic at once
@@ -676,18 +745,8 @@ class EpisodeRecorder:
         self.over = terminated or truncated
 
     def episode(self):
-        """E as arrays (float64, whatever the env's dtype)."""
+        """E as an Episode of arrays (float64, whatever the env's dtype)."""
         return Episode(*(np.array(x, dtype=np.float64) for x in (self.obs, self.ag, self.actions, self.goal)))
-
-
-def make_env(cfg):
-    """The task of this config: the paper's, or a Gymnasium env (tooling/gymgoal.py, the optional extra)."""
-    cfg = cfg.resolved()
-    if cfg.env == "point":
-        return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
-    from tooling import gymgoal  # imports Gymnasium-Robotics only now
-
-    return gymgoal.make(cfg.env, cfg.max_steps, cfg.continuing)
 
 
 class Interrupted(Exception):
@@ -698,88 +757,714 @@ def never():
     return False
 
 
+class Schedule:
+    """When and on what the agent learns, called by train() at Algorithm 1's points.
+
+    Alg. 1 (the paper's tasks): one optimisation step after every environment step, the relabelled
+    transitions stored in R.  OpenAI baselines' recipe (Fetch; docs/reference.md), by Config: ``updates``
+    steps after each episode instead, the targets once after them (``target_update``), ``future``'s goals
+    drawn at minibatch time instead of stored (``replay_k``), the input statistics updated with what is
+    stored (``normalise``).  ``should_stop`` is polled after every environment step and before each
+    of the per-episode updates, so a stop reaches them too.
+    """
+
+    def __init__(self, cfg, agent, buffer, env, rng, bounds, should_stop=never):
+        self.cfg, self.agent, self.buffer, self.rng, self.bounds, self.should_stop = cfg, agent, buffer, rng, bounds, should_stop
+        self.future = MinibatchFuture(1 - 1 / (1 + cfg.replay_k), env) if cfg.replay_k else None
+        self.steps_in_episode = 0  # optimisation steps since the episode began
+
+    def poll(self):
+        """Interrupted once ``should_stop()`` is true."""
+        if self.should_stop():
+            raise Interrupted
+
+    def optimise(self):
+        """One optimisation step on a minibatch from R: (critic loss, actor loss)."""
+        self.steps_in_episode += 1
+        return optimise(self.agent, self.buffer.sample(self.cfg.batch_size, self.rng, self.future), self.cfg,
+                        self.bounds)
+
+    def after_step(self):
+        """Alg. 1's step of optimisation after each environment step, once R holds a minibatch: its losses."""
+        self.poll()
+        return [self.optimise()] if self.buffer.n >= self.cfg.batch_size and not self.cfg.updates else []
+
+    def store(self, episode, new):
+        """Store the relabelled transitions in R (with replay_k: mark the episode, whose goals each minibatch
+        draws), and add what is stored to the input statistics (normalise)."""
+        if self.cfg.replay_k:
+            self.buffer.end_episode(episode)
+        else:
+            self.buffer.add(new)
+        if self.cfg.normalise:  # the states and goals stored: the original transitions and the relabelled ones
+            self.agent.observe(episode.obs[:-1], np.repeat(episode.goal[None], episode.T, axis=0))
+            self.agent.observe(new.o, new.g)
+
+    def after_episode(self):
+        """OpenAI baselines' ``updates`` optimisation steps after the episode, then (target_update "episode")
+        Eq. (7) once if the episode had any step: the losses.  Nothing under Alg. 1."""
+        n = self.cfg.updates if self.buffer.n >= self.cfg.batch_size else 0
+        losses = []
+        for _ in range(n):
+            self.poll()
+            losses.append(self.optimise())
+        if self.cfg.target_update == "episode" and self.steps_in_episode:  # after this episode's steps, if any
+            update_targets(self.agent, self.cfg)
+        self.steps_in_episode = 0
+        return losses
+
+
+def relabel_context(cfg, rng, agent, env, bounds, archive):
+    """What the strategies may read this episode (RelabelContext), from the run's config."""
+    return RelabelContext(rng=rng, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma, bounds=bounds, seen=archive.seen(),
+                          alpha=cfg.alpha, terminal=cfg.terminal_in_target, critic=cfg.max_her_critic)
+
+
+def make_env(cfg):
+    """The paper's task of this config.  Other envs (Gymnasium's) come from the caller's ``env_factory``: the
+    repository's tooling/gymgoal.py builds them by name, and tooling/checks.py's checked_train guards them."""
+    cfg = cfg.resolved()
+    if cfg.env != "point":
+        raise ValueError(f"env {cfg.env!r} is a Gymnasium env: train it through the repository's support code "
+                         "(python maxher.py --env ... in the repository, or tooling.checks.checked_train)")
+    return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
+
+
+def dims_of(env):
+    """(obs_dim, act_dim, goal_dim) of a goal env."""
+    space = env.observation_space
+    return space["observation"].shape[0], env.action_space.shape[0], space["desired_goal"].shape[0]
+
+
 def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None):
     """Train one agent by Algorithm 1; returns the history (a dict of arrays, docs/reference.md).
 
-    ``env_factory()`` builds a goal environment: the paper's task for ``cfg`` by
-    default, or any env with Gymnasium's goal-env API (tooling/checks.py).
-    ``callback(episode, row)`` is called after every episode with its metrics.
-    ``should_stop()`` is polled every step: once it is true, training stops, the
-    unfinished episode is dropped and the history is marked "interrupted".
-    ``recorder`` is the recording hook (default tooling.record.Recorder): built as
-    recorder(cfg, env, eval_envs, eval_rng), called once at the end of each episode.
+    ``env_factory()`` builds a goal environment: the paper's task for ``cfg`` by default, or any env
+    with Gymnasium's goal-env API (checked at every call by the repository's tooling.checks.checked_train).
+    ``callback(episode, row)`` is called after every episode with its metrics.  ``should_stop()`` is
+    polled before every optimisation step and environment step: once it is true, training stops, the
+    unfinished episode is dropped and the history is marked "interrupted".  ``recorder`` is built as
+    recorder(cfg, env, eval_envs, eval_rng) (default Recorder) and called once at the end of each episode.
     """
-    from tooling import checks, record  # not Alg. 1; imported here because both import this file
-
     if not isinstance(cfg, Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
     cfg = cfg.resolved()
     rng = RunGenerators.from_seed(cfg.seed)
-    make = checks.guarded(env_factory or functools.partial(make_env, cfg), cfg)  # every reset and step checked
+    make = env_factory or functools.partial(make_env, cfg)
     env = make()
-    obs_dim, act_dim, goal_dim = checks.preflight(cfg, env)  # the env's contract and the memory, up front
+    obs_dim, act_dim, goal_dim = dims_of(env)
     relabel = STRATEGIES[cfg.strategy].relabel
     bounds = target_bounds(cfg, getattr(env, "reward_range", None), getattr(env, "continuing", False))
     agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
-    # line 3: initialise replay buffer R (with replay_k, it also keeps what future_relabel draws from)
-    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size, future_goals=cfg.replay_k > 0)
-    her = (1 - 1 / (1 + cfg.replay_k), env) if cfg.replay_k else None  # not Alg. 1: future at minibatch time
+    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size, future_goals=cfg.replay_k > 0)  # line 3: R
+    schedule = Schedule(cfg, agent, buffer, env, rng.replay, bounds, should_stop)
     explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
     archive = GoalArchive(goal_dim, cfg.buffer_size)  # every achieved goal so far, for `random`
-    log = (recorder or record.Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
+    log = (recorder or Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
     env_seed = int(rng.env.integers(2 ** 63))
     try:
-        for episode in range(1, cfg.episodes + 1):  # for episode = 1, M
-            E = EpisodeRecorder(env.reset(seed=env_seed if episode == 1 else None)[0])  # E = []; reset: s_t, g
+        for m in range(1, cfg.episodes + 1):  # for episode = 1, M
+            E = EpisodeRecorder(env.reset(seed=env_seed if m == 1 else None)[0])  # E = []; reset: s_t and g
             o, g = E.obs[0], E.goal
             while not E.over:  # for t = 1, T
                 a = explore.action(agent, o, g)  # select a_t by the exploration factor and the actor
                 obs, r, terminated, truncated, info = env.step(a)  # execute a_t, observe r_t and s_{t+1}
                 buffer.add(Batch.one(o, a, r, obs["observation"], g, terminated))  # store (s_t,a_t,r_t,s_t+1,g) in R
                 E.add(a, obs, r, terminated, truncated, info)  # add (s_t, a_t, s_{t+1}) to E
-                if buffer.n >= cfg.batch_size and not cfg.updates:  # perform one step of optimisation, Eq. (4)-(7)
-                    E.losses.append(optimise(agent, buffer.sample(cfg.batch_size, rng.replay, her), cfg, bounds))
+                E.losses += schedule.after_step()  # perform one step of optimisation, Eq. (4)-(7)
                 explore.decay("step")  # decay the exploration factor, if per step (the default; erratum 4)
                 o = obs["observation"]
-                if should_stop():  # not Alg. 1: Ctrl-C or SIGTERM
-                    raise Interrupted
-            ep = E.episode()
-            archive.add(ep.ag[1:])
-            ctx = RelabelContext(rng=rng.relabel, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma, bounds=bounds,
-                                 seen=archive.seen(), alpha=cfg.alpha, terminal=cfg.terminal_in_target,
-                                 critic=cfg.max_her_critic)
-            t, goals = relabel(ep, ctx)  # the strategy's new goals (Max HER: g_new = arg max delta(g^), Eq. 9-10)
-            new = relabelled_transitions(ep, t, goals, env)  # compute r^_t (and done^_t) for the new goals
-            if cfg.replay_k:  # not Alg. 1: `new` is not stored, each minibatch draws its own goals (baselines' HER)
-                buffer.end_episode(ep)
-            else:
-                buffer.add(new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
-            if cfg.normalise:  # not Alg. 1: the running statistics of the states and goals stored (baselines' HER)
-                agent.observe(ep.obs[:-1], np.repeat(ep.goal[None], ep.T, axis=0))
-                agent.observe(new.o, new.g)
-            n = cfg.updates if buffer.n >= cfg.batch_size else 0  # not Alg. 1: baselines' schedule, n steps now
-            E.losses += [optimise(agent, buffer.sample(cfg.batch_size, rng.replay, her), cfg, bounds) for _ in range(n)]
-            if cfg.target_update == "episode" and E.losses:  # not Alg. 1: Eq. (7) once, after the episode's steps
-                update_targets(agent, cfg)
+            episode = E.episode()
+            archive.add(episode.ag[1:])
+            ctx = relabel_context(cfg, rng.relabel, agent, env, bounds, archive)
+            t, goals = relabel(episode, ctx)  # the strategy's new goals (Max HER: g_new = arg max delta, Eq. 9-10)
+            new = relabelled_transitions(episode, t, goals, env)  # compute r^_t (and done^_t) for the new goals
+            schedule.store(episode, new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
+            E.losses += schedule.after_episode()  # (OpenAI baselines' recipe: its updates; none in Alg. 1)
             explore.decay("episode")  # decay the exploration factor, if per episode (--eps-schedule episode)
-            row = log.record(episode, E, ep, new, agent, explore.eps)  # metrics, evaluation, Q snapshots
+            row = log.record(m, E, episode, new, agent, explore.eps)  # metrics, evaluation, Q snapshots
             if callback is not None:
-                callback(episode, row)
+                callback(m, row)
     except Diverged as err:
-        log.diverged = f"non-finite loss at episode {episode}, step {len(E.actions)} ({err})"
+        log.diverged = log.failed = f"non-finite loss at episode {m}, step {len(E.actions)} ({err})"
     except Interrupted:
         log.interrupted = True
     return log.history(agent)
 
 
 # ----------------------------------------------------------------------------
+# What train() records besides learning: metrics, the paper's evaluation, Q-landscape snapshots
+# ----------------------------------------------------------------------------
+# A critic whose mean squared Bellman error stays above (DIVERGED_SPAN x the width of Q's attainable
+# range)^2 for DIVERGED_EPISODES episodes has diverged, though its numbers are finite (the paper's
+# algorithm as printed: |Q| near 1e8).  A run that reached 0.9 evaluation success and ends below
+# COLLAPSED_BELOW has collapsed (studies/README.md, "Why 1D runs collapse").
+DIVERGED_SPAN, DIVERGED_EPISODES, COLLAPSED_BELOW = 100.0, 5, 0.6
+
+METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
+           "actor_loss", "eval_success", "eval_return", "relabel_success", "relabel_time",
+           "relabel_distance", "relabel_spread", "wall_time")
+
+
+class Recorder:
+    """train()'s recording hook: per-episode metrics by name (METRICS), the paper's evaluation and
+    Q-landscape snapshots.  A replacement passed as ``train(cfg, recorder=...)`` is built the same way and
+    needs the same ``record``, ``history``, ``diverged``, ``failed`` and ``interrupted``.
+    """
+
+    measures_q_star = False  # Config.ground_truth needs a recorder that does (tooling.record.GroundTruthRecorder)
+
+    def __init__(self, cfg, env, eval_envs, eval_rng):
+        if cfg.ground_truth and not self.measures_q_star:
+            raise ValueError("ground_truth needs the repository's tooling.record.GroundTruthRecorder (the closed-"
+                             "form Q*): pass it as train(cfg, recorder=...), or use python maxher.py there")
+        self.cfg, self.env, self.eval_envs, self.eval_rng = cfg, env, eval_envs, eval_rng
+        self.rows = {m: [] for m in METRICS}
+        self.snapshots = {"episode": [], "q": [], "axes": None, "truth": []}
+        self.diverged = self.failed = None  # failed: why the run could not complete (a non-finite loss)
+        self.interrupted = False
+        self.above = 0  # consecutive episodes with the critic loss beyond what Q's range allows
+        reward_range = getattr(env, "reward_range", None)
+        if reward_range is None:
+            self.loss_limit = np.inf  # no range to judge by
+        else:
+            lo, hi = target_bounds(dataclasses.replace(cfg, clip_target=True), reward_range,
+                                   getattr(env, "continuing", False))
+            self.loss_limit = (DIVERGED_SPAN * (hi - lo)) ** 2
+        self.start = time.perf_counter()
+
+    def record(self, episode, E, ep, relabelled, agent, eps):
+        """Record episode ``episode`` (1-based); returns its row of metrics."""
+        row = {"train_return": E.ret, "train_success": E.success, "train_length": ep.T, "epsilon": eps}
+        row["critic_loss"], row["actor_loss"] = np.mean(E.losses, axis=0) if E.losses else (np.nan, np.nan)
+        every = self.cfg.snapshot_every
+        snapshot = every and (episode % every == 0 or episode in (1, self.cfg.episodes))
+        row["eval_success"] = row["eval_return"] = np.nan
+        ev = None
+        due = (episode - 1) % self.cfg.eval_every == 0 or episode == self.cfg.episodes  # the first, every k-th, the last
+        if self.eval_envs and due:
+            ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
+                          record=snapshot and self.measures_q_star)  # the paths only against_q_star reads
+            row["eval_success"], row["eval_return"] = ev["success"].mean(), ev["return"].mean()
+        elif self.eval_envs:  # between evaluations: the latest one
+            row["eval_success"], row["eval_return"] = self.rows["eval_success"][-1], self.rows["eval_return"][-1]
+        (row["relabel_success"], row["relabel_time"], row["relabel_distance"],
+         row["relabel_spread"]) = relabel_stats(ep, relabelled.g, relabelled.done)
+        row["wall_time"] = time.perf_counter() - self.start
+        self.watch_divergence(episode, row["critic_loss"])
+        for m in METRICS:
+            self.rows[m].append(row[m])
+        if snapshot:
+            land = q_landscape(agent.critic, self.env)
+            if land is not None:
+                self.snapshots["episode"].append(episode)
+                self.snapshots["q"].append(land[0])
+                self.snapshots["axes"] = land[1:]
+                self.snapshots["truth"].append(self.against_q_star(agent, ev))
+        return row
+
+    def watch_divergence(self, episode, critic_loss):
+        """Mark the run diverged once its critic loss has stayed beyond loss_limit for DIVERGED_EPISODES."""
+        self.above = self.above + 1 if critic_loss > self.loss_limit else 0
+        if self.above == DIVERGED_EPISODES and self.diverged is None:
+            self.diverged = (f"the critic diverged though its numbers stay finite: its loss has been above "
+                             f"{self.loss_limit:.3g}, a Bellman error {DIVERGED_SPAN:g} times the width of Q's "
+                             f"attainable range, since episode {episode - DIVERGED_EPISODES + 1}")
+
+    def against_q_star(self, agent, ev):
+        """(RMS of Q - Q* on a grid, RMS on the states visited, steps beyond the fewest): NaN here; the
+        repository's tooling.record.GroundTruthRecorder measures them (Config.ground_truth)."""
+        return np.nan, np.nan, np.nan
+
+    def history(self, agent):
+        """The history dict of the run: every metric as an array, plus summaries and the agent."""
+        out = {"config": dataclasses.asdict(self.cfg), "diverged": self.diverged, "failed": self.failed,
+               "interrupted": self.interrupted}
+        for m in METRICS:
+            out[m] = np.array(self.rows[m], dtype=np.float64)
+        out["episode"] = np.arange(1, len(out["train_return"]) + 1)
+        out["train_success_last10"] = trailing_mean(out["train_success"])
+        out["train_return_last10"] = trailing_mean(out["train_return"])
+        out["episodes_to_90_eval"] = first_reach(out["eval_success"])
+        out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
+        out["episodes_to_sustained_90_eval"] = sustained_from(out["eval_success"])
+        out["collapsed"] = collapse(out["eval_success"], out["episodes_to_90_eval"])
+        truth = np.array(self.snapshots["truth"], dtype=np.float64).reshape(-1, 3)
+        out["q_snapshots"] = {"episode": np.array(self.snapshots["episode"]),
+                              "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"],
+                              "critic_rms_grid": truth[:, 0], "critic_rms_visited": truth[:, 1],
+                              "optimality_gap": truth[:, 2]}
+        out["agent"] = agent
+        return out
+
+
+def collapse(eval_success, reached):
+    """'reached 0.9 ... ended at 0.29' if a run that reached 0.9 evaluation success ends below COLLAPSED_BELOW
+    (the mean of its last 10 episodes), else None."""
+    if reached is None or len(eval_success) == 0:
+        return None
+    final = float(np.mean(eval_success[-10:]))
+    if not final < COLLAPSED_BELOW:
+        return None
+    return f"it reached 0.9 evaluation success at episode {reached} but ended at {final:.2f}"
+
+
+def first_reach(curve, level=0.9):
+    """1-based index of the first episode where ``curve`` >= level, or None."""
+    hits = np.flatnonzero(np.asarray(curve) >= level)
+    return int(hits[0]) + 1 if len(hits) else None
+
+
+def sustained_from(curve, level=0.9):
+    """1-based index of the first episode from which ``curve`` stays >= level to the end, or None."""
+    below = np.flatnonzero(~(np.asarray(curve) >= level))
+    start = below[-1] + 2 if len(below) else 1
+    return int(start) if start <= len(curve) else None
+
+
+def trailing_mean(x, window=10):
+    """Mean of the last ``window`` entries at every episode; NaN until the window is full."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.full(len(x), np.nan)
+    if len(x) >= window:
+        c = np.cumsum(np.concatenate([[0.0], x]))
+        out[window - 1:] = (c[window:] - c[:-window]) / window
+    return out
+
+
+def relabel_stats(ep, goals, done):
+    """What the relabelling added: (fraction of successful transitions, mean time of the
+    goal in the episode as j / T for goal = ag[j] (NaN if from elsewhere), mean
+    distance of the goal to the episode's true goal, spread of the goals = RMS distance
+    from their mean).  NaNs when nothing was added."""
+    if len(goals) == 0:
+        return np.nan, np.nan, np.nan, np.nan
+    match = np.all(goals[:, None, :] == ep.ag[None, 1:, :], axis=2)  # (M, T): goal == ag[j]
+    j = np.where(match.any(axis=1), match.argmax(axis=1) + 1.0, np.nan)
+    when = float(np.nanmean(j)) / ep.T if np.isfinite(j).any() else np.nan
+    distance = np.sqrt(np.sum((goals - ep.goal) ** 2, axis=1))
+    spread = np.sqrt(np.mean(np.sum((goals - goals.mean(axis=0)) ** 2, axis=1)))
+    return float(np.mean(done)), when, float(np.mean(distance)), float(spread)
+
+
+def evaluate(actor, envs, seeds, record=False):
+    """Run one noise-free episode in each env (reset with its seed), in lockstep.
+
+    Returns success (n,), return (n,) and, if ``record``, each episode's
+    achieved goals (list of (T_i+1, goal_dim)) and desired goal.
+    """
+    obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
+    if one_point_task(envs):
+        return evaluate_point(actor, envs[0], obs, record)
+    n = len(envs)
+    success, ret = np.zeros(n, dtype=bool), np.zeros(n)
+    paths = [[o["achieved_goal"]] for o in obs]
+    goals = [o["desired_goal"] for o in obs]
+    active = list(range(n))
+    while active:
+        o = np.stack([obs[i]["observation"] for i in active])
+        g = np.stack([obs[i]["desired_goal"] for i in active])
+        a, _ = policy(actor, o, g)  # (n_active, act_dim)
+        still = []
+        for row, i in enumerate(active):
+            obs[i], r, terminated, truncated, info = envs[i].step(a[row])
+            ret[i] += r
+            success[i] |= bool(info.get("is_success", terminated))
+            if record:
+                paths[i].append(obs[i]["achieved_goal"])
+            if not (terminated or truncated):
+                still.append(i)
+        active = still
+    out = {"success": success, "return": ret}
+    if record:
+        out["paths"] = [np.array(p) for p in paths]
+        out["goals"] = np.array(goals)
+    return out
+
+
+def one_point_task(envs):
+    """Whether ``envs`` are PointGoalEnvs of one task (the same dim, dt, tolerance, step limit and rewards)."""
+    task = lambda e: (type(e), e.dim, e.dt, e.tolerance, e.max_steps, e.goal_reward, e.step_reward)  # noqa: E731
+    return all(type(e) is PointGoalEnv for e in envs) and len({task(e) for e in envs}) == 1
+
+
+def evaluate_point(actor, env, obs, record):
+    """evaluate() for PointGoalEnvs of one task, just reset to ``obs``: every episode moved in one batch per step
+    with env.move, compute_terminated and compute_reward, the numbers of stepping each env (tested) at a
+    fraction of the cost (evaluation was about 45% of a default 2D run).  The envs themselves are not stepped."""
+    pos = np.stack([o["observation"] for o in obs])  # (n, dim): the position is the observation here
+    goal = np.stack([o["desired_goal"] for o in obs])
+    n = len(obs)
+    success, ret = np.zeros(n, dtype=bool), np.zeros(n)
+    paths = [[o["achieved_goal"]] for o in obs]
+    active, t = np.arange(n), 0
+    while active.size:
+        here, there = pos[active], goal[active]
+        a, _ = policy(actor, here, there)  # (n_active, act_dim)
+        here = pos[active] = env.move(here, a)
+        reached = env.compute_terminated(here, there, {})
+        ret[active] += np.where(reached, env.goal_reward, env.step_reward)  # env.compute_reward, from `reached`
+        success[active] |= reached
+        t += 1
+        if record:
+            for i in active:
+                paths[i].append(pos[i].copy())
+        active = active[~reached & (t < env.max_steps)]  # terminated, or truncated by the step limit
+    out = {"success": success, "return": ret}
+    if record:
+        out["paths"] = [np.array(p) for p in paths]
+        out["goals"] = goal
+    return out
+
+
+def q_landscape(critic, env, n=41):
+    """Fig. 5 / Fig. 6 grids with the goal fixed at 0.
+
+    1-D state: Q(s, a, g=0) over s (columns) x a (rows).
+    2-D state: Q(s=[x, y], a=0, g=0) over x (columns) x y (rows).
+    Returns (grid (rows, cols), column axis, row axis), or None for other shapes.
+    """
+    box, act = env.observation_space["observation"], env.action_space
+    if box.shape == (1,) and act.shape == (1,):
+        xs = np.linspace(box.low[0], box.high[0], n)
+        ys = np.linspace(act.low[0], act.high[0], n)
+        s, a = np.meshgrid(xs, ys)  # (n, n) each
+        o, a = s.reshape(-1, 1), a.reshape(-1, 1)
+    elif box.shape == (2,):
+        xs = np.linspace(box.low[0], box.high[0], n)
+        ys = np.linspace(box.low[1], box.high[1], n)
+        x, y = np.meshgrid(xs, ys)
+        o = np.stack([x.ravel(), y.ravel()], axis=1)
+        a = np.zeros((n * n,) + act.shape)
+    else:
+        return None
+    g = np.zeros((n * n, env.observation_space["desired_goal"].shape[0]))
+    q, _ = q_value(critic, o, a, g)
+    return q.reshape(n, n), xs, ys
+
+
+# ----------------------------------------------------------------------------
 # The command line: python maxher.py --dim 1 --strategy max
 # ----------------------------------------------------------------------------
-def main(argv=None):
-    """python maxher.py ...: the command line, in tooling/cli.py."""
-    from tooling import cli
+# One colour per strategy in every figure of the project (notebook, READMEs, studies); others take the cycle.
+COLOURS = {"none": "tab:gray", "final": "tab:blue", "future": "tab:orange", "episode": "tab:green",
+           "random": "tab:brown", "max": "tab:red", "max-soft": "tab:purple", "max-future": "tab:pink",
+           "future+max": "tab:olive"}
+PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "success rate", 1, 1),
+          ("eval_return", "average return, 10 evaluation episodes", "return", 2, 1),
+          ("train_success_last10", "success rate, last 10 training episodes", "success rate", 3, 2),
+          ("train_return_last10", "average return, last 10 training episodes", "return", 4, 2))
+# (history key, title, y label, the paper's figure number, the task that figure is of): the paper
+# shows the evaluation measure only for 1D (Fig. 1-2) and the training measure only for 2D (Fig. 3-4).
+NEEDS_REPOSITORY = {"env": "any env but 'point'", "ground_truth": "on"}  # flags that need tooling/ (main)
 
+
+def task_defaults_help(name):
+    """'; None: 100 for dim 1, 300 for dim 2, 300 for other --env, 200 for --env Fetch*' for a field of TASK_FIELDS."""
+    if name not in TASK_FIELDS:
+        return ""
+    where = {1: "dim 1", 2: "dim 2", "gym": "other --env", "fetch": "--env Fetch*"}
+    shown = lambda v: "its own" if v is None else ("on" if v else "off") if isinstance(v, bool) else (  # noqa: E731
+        v if isinstance(v, str) else format(v, "g"))
+    return "; None: " + ", ".join(f"{shown(d[name])} for {where[task]}" for task, d in TASK_DEFAULTS.items())
+
+
+def count_type(least):
+    """An argparse type: an integer of at least ``least``, else a one-line error."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < least:
+            raise argparse.ArgumentTypeError(f"expected a {'positive' if least else 'non-negative'} integer, "
+                                             f"got {text!r}")
+        return value
+    return parse
+
+
+def config_flags(parser, note=lambda name: ""):
+    """One flag per Config field, generated from its type, default and help (the repository's CLI adds more)."""
+    for f in dataclasses.fields(Config):
+        flag, help = "--" + f.name.replace("_", "-"), f.metadata["help"] + task_defaults_help(f.name) + note(f.name)
+        kind = f.type  # counts that None may leave open are positive, or non-negative where 0 means "not used"
+        if f.name in TASK_FIELDS and f.type is int:
+            kind = count_type(0 if f.name in OFF_AT_ZERO else 1)
+        choices = {"eps_schedule": EPS_SCHEDULES, "strategy": [*STRATEGIES, "all"], "dim": (1, 2)}.get(f.name)
+        if f.name == "strategy":
+            help += "; 'all' trains every one"
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help)
+        else:
+            parser.add_argument(flag, type=int if f.name == "dim" else kind, choices=choices, default=f.default, help=help)
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        """One line, exit status 2: ``maxher.py: error: ...`` (no usage block, no traceback)."""
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def by_strategy(histories):
+    """Group histories into {strategy: [history, ...]} in registry order."""
+    groups = {}
+    for h in histories:
+        groups.setdefault(h["config"]["strategy"], []).append(h)
+    return {s: groups[s] for s in STRATEGIES if s in groups}
+
+
+def run_notes(hists):
+    """'' or '1 diverged, 2 interrupted' for a group of runs."""
+    counts = (("diverged", sum(bool(h["diverged"]) for h in hists)),
+              ("collapsed", sum(bool(h.get("collapsed")) for h in hists)),
+              ("interrupted", sum(bool(h["interrupted"]) for h in hists)))
+    return ", ".join(f"{n} {what}" for what, n in counts if n)
+
+
+def summary_table(groups):
+    """Per strategy: median and range of episodes to the first 90% (both protocols) and to 90%
+    sustained to the end (evaluation), and the final success."""
+    width = max(len("strategy"), *map(len, groups))
+    runs = {s: f"{len(h)} ({run_notes(h)})" if run_notes(h) else f"{len(h)}" for s, h in groups.items()}
+    rw = max(4, *map(len, runs.values()))
+    keys = ("episodes_to_90_eval", "episodes_to_sustained_90_eval", "episodes_to_90_train")
+    heads = ("first 90% (eval) median [min-max]", "sustained 90% (eval)", "first 90% (last 10 train)")
+    cols = [max(len(h), 24) for h in heads]
+    lines = [f"{'strategy':{width}s} {'runs':>{rw}s}  " + "  ".join(f"{h:>{c}s}" for h, c in zip(heads, cols))
+             + f"  {'final eval':>10s}  {'final train':>11s}"]
+    for strategy, hists in groups.items():
+        cells = []
+        for key in keys:
+            hits = [h[key] for h in hists if h[key] is not None]
+            missed = len(hists) - len(hits)
+            cell = (f"{np.median(hits):g} [{min(hits)}-{max(hits)}]" if hits else "never")
+            cells.append(cell + (f", {missed} never" if hits and missed else ""))
+        done = [h for h in hists if len(h["episode"])]
+        fe = np.mean([np.mean(h["eval_success"][-10:]) for h in done]) if done else np.nan
+        ft = np.mean([np.mean(h["train_success"][-10:]) for h in done]) if done else np.nan
+        lines.append(f"{strategy:{width}s} {runs[strategy]:>{rw}s}  " + "  ".join(f"{x:>{c}s}" for x, c in zip(cells, cols))
+                     + f"  {fe:10.2f}  {ft:11.2f}")
+    return "\n".join(lines)
+
+
+def plot_curves(groups, title="", dim=None):
+    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std (clipped to the data's range).
+
+    Runs of different lengths (one that diverged or was interrupted) are padded with NaN, so the mean at
+    each episode is over the runs that got there; an x marks where a diverged run stopped.
+    """
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    for ax, (key, label, ylabel, figure, paper_dim) in zip(axes.ravel(), PANELS):
+        tag = f" (the paper's Fig. {figure})" if dim == paper_dim else " (not in the paper for this task)"
+        for strategy, hists in groups.items():
+            n = max(len(h[key]) for h in hists)
+            if n == 0:
+                continue
+            ys = np.full((len(hists), n), np.nan)
+            for row, h in zip(ys, hists):
+                row[:len(h[key])] = h[key]
+            with np.errstate(all="ignore"), warnings.catch_warnings():  # all-NaN columns (before a full window)
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+                lo, hi = np.nanmin(ys), np.nanmax(ys)  # keep the band within the values the seeds took
+            notes = run_notes(hists)
+            line, = ax.plot(np.arange(1, n + 1), mean, color=COLOURS.get(strategy), lw=1.6,
+                            label=f"{strategy} ({len(hists)} seeds{', ' + notes if notes else ''})")
+            ax.fill_between(np.arange(1, n + 1), np.clip(mean - std, lo, hi), np.clip(mean + std, lo, hi),
+                            color=line.get_color(), alpha=0.1, lw=0)  # light: overlapping bands stay apart
+            for h in hists:
+                if h["diverged"] and len(h[key]):
+                    ax.plot(len(h[key]), h[key][-1], "x", color=line.get_color(), ms=8)
+        ax.set_title(label + (tag if dim else ""), fontsize=9)
+        ax.set(ylabel=ylabel)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("training episode")
+    if axes[0, 0].lines:
+        axes[0, 0].legend(fontsize=8)
+    marked = any(h["diverged"] for hists in groups.values() for h in hists)
+    fig.suptitle(title + "  (line: mean over seeds; band: +-1 std" + ("; x: a run that diverged)" if marked else ")"),
+                 fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig, path):
+    """Write a matplotlib figure as PNG, atomically."""
+    import matplotlib.pyplot as plt
+
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    plt.close(fig)
+
+
+def median_run(hists):
+    """The run whose final evaluation success (mean of its last 10 episodes) is its group's median: a typical run."""
+    order = np.argsort([np.mean(h["eval_success"][-10:]) for h in hists], kind="stable")
+    return hists[order[len(hists) // 2]]
+
+
+def landscape_grid(groups, dim, episodes, strategies):
+    """Fig. 5 (1D) or Fig. 6 (2D) from each strategy's median run: a row per strategy, a column per episode.
+
+    2D: Q(s = [x, y], a = 0, g = 0), as the paper draws it.  1D: Q(s, a, g = 0) - Q(s, 0, 0), the effect of
+    the action alone; Q itself changes with s far more than with a (one step moves s by 0.1 on a line 10
+    long), so at its own colour scale the paper's Fig. 5 shows only vertical bands.
+    """
+    import matplotlib.pyplot as plt
+
+    rows = [median_run(groups[s]) for s in strategies]
+    fig, axes = plt.subplots(len(rows), len(episodes), figsize=(2.6 * len(episodes), 2.1 * len(rows)),
+                             sharex=True, sharey=True, squeeze=False)
+    for row, hist in zip(axes, rows):
+        snaps = hist["q_snapshots"]
+        xs, ys = snaps["axes"]
+        for ax, e in zip(row, episodes):
+            k = int(np.argmin(np.abs(snaps["episode"] - e)))
+            q = snaps["q"][k]
+            if dim == 1:  # rows are actions: subtract the row of a = 0
+                q = q - q[np.argmin(np.abs(ys))][None, :]
+            style = dict(cmap="RdBu_r", vmin=-3, vmax=3) if dim == 1 else dict(cmap="viridis", vmin=-50, vmax=100)
+            image = ax.imshow(q, origin="lower", extent=(xs[0], xs[-1], ys[0], ys[-1]), aspect="auto", **style)
+            ax.set_title(f"{hist['config']['strategy']} (seed {hist['config']['seed']}), ep. {snaps['episode'][k]}",
+                         fontsize=9)
+    for ax in axes[-1]:
+        ax.set_xlabel("s" if dim == 1 else "x")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("a" if dim == 1 else "y")
+    fig.suptitle("Fig. 5 redrawn: Q(s, a, g=0) - Q(s, 0, 0), the action's effect" if dim == 1
+                 else "Fig. 6: Q(s=[x, y], a=0, g=0)")
+    fig.tight_layout()
+    fig.colorbar(image, ax=axes, shrink=0.6, label="Q(s, a, 0) - Q(s, 0, 0)" if dim == 1
+                 else "Q (colour range -50 to 100, the attainable range)")
+    return fig
+
+
+def metrics_csv(hist):
+    """One run's per-episode metrics as CSV text: a row per episode, a column per metric."""
+    rows = [",".join(["episode", *METRICS])]
+    rows += [",".join([str(e), *(repr(float(hist[m][i])) for m in METRICS)]) for i, e in enumerate(hist["episode"])]
+    return "\n".join(rows) + "\n"
+
+
+def train_stoppable(cfg):
+    """train(cfg), stopped by SIGINT or SIGTERM at its last finished episode (a task of run_seeds' workers)."""
+    stop = []
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda signum, frame: stop.append(signum))
+    return train(cfg, should_stop=lambda: bool(stop))
+
+
+def ignore_signals():
+    """A worker between tasks outlives SIGINT and SIGTERM: the stop is for its task (train_stoppable)."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+
+
+def usable_cpus():
+    """The CPUs this process may run on (its affinity: `taskset -c 0` gives 1), else the machine's count."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
+    """Train every config, in at most ``jobs`` worker processes (never more than the runs or usable CPUs), and
+    return the histories in input order.  A run seeds itself from its config, so ``jobs`` changes no number.
+    Once ``should_stop()``, no run starts and the running ones stop at their last finished episode."""
+    workers, histories = max(1, min(jobs, len(configs), usable_cpus())), {}
+    if workers == 1:
+        for i, cfg in enumerate(configs):
+            if not should_stop():
+                histories[i] = train(cfg, should_stop=should_stop)
+                on_done(histories[i])
+        return [histories[i] for i in sorted(histories)]
+    import concurrent.futures
+
+    with concurrent.futures.ProcessPoolExecutor(workers, initializer=ignore_signals) as pool:
+        pending, stopping = {pool.submit(train_stoppable, cfg): i for i, cfg in enumerate(configs)}, False
+        while pending:
+            done, _ = concurrent.futures.wait(pending, timeout=0.2, return_when="FIRST_COMPLETED")
+            for future in done:
+                histories[pending.pop(future)] = future.result()  # a dead worker: BrokenProcessPool
+                on_done(future.result())
+            if should_stop() and not stopping:  # queued runs never start; running ones get SIGTERM
+                stopping = True
+                pending = {f: i for f, i in pending.items() if not f.cancel()}
+                for worker in multiprocessing.active_children():
+                    worker.terminate()
+    return [histories[i] for i in sorted(histories)]
+
+
+def main(argv=None):
+    """python maxher.py ...: the repository's command line (tooling/cli.py) where it is there, else this one."""
+    try:
+        from tooling import cli  # run folders, --resume, --eval, --dask, Gymnasium envs: the repository's
+    except ModuleNotFoundError as err:
+        if err.name != "tooling":
+            raise
+        return standalone_main(argv)
     return cli.main(argv)
+
+
+def standalone_main(argv=None):
+    """The command line of the six files alone: train over seeds in parallel, print the table, write each run's
+    metrics as CSV and the curves as PNG.  Exit 0 when every run completed (a collapse is a warning), 1 when one
+    could not, 128 + the signal when stopped (what finished is kept), 2 for a bad flag."""
+    p = Parser(prog="maxher.py", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+               description="DDPG + HER with Max HER goal selection on the paper's 1D and 2D tasks.  This is the "
+               "command line of the six design files alone; flags marked 'needs the repository' and its modes "
+               "(run folders, --resume, --eval, --dask) come with the repository's tooling/.")
+    config_flags(p, lambda name: f" (other than {Config.__dataclass_fields__[name].default}: needs the repository)"
+                 if name in NEEDS_REPOSITORY else "")
+    p.add_argument("--seeds", type=count_type(1), default=1, help="repeat over seeds seed, seed+1, ...")
+    p.add_argument("--jobs", type=count_type(1), default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--out", default="runs", help="folder in which the run's folder is made")
+    p.add_argument("--no-plot", action="store_true", help="write no PNG")
+    args = p.parse_args(argv)
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    for name, which in NEEDS_REPOSITORY.items():
+        if fields[name] != Config.__dataclass_fields__[name].default:
+            p.error(f"--{name.replace('_', '-')} {which} needs the repository's tooling/ (only the six files are here)")
+    try:
+        configs = [Config(**{**fields, "strategy": s, "seed": args.seed + i}) for s in
+                   (STRATEGIES if args.strategy == "all" else [args.strategy]) for i in range(args.seeds)]
+        folder = os.path.join(args.out, f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}D_{args.strategy}_seed{args.seed}"
+                              + (f"x{args.seeds}" if args.seeds > 1 else ""))
+        os.makedirs(folder)
+        atomic_write_text(os.path.join(folder, "summary.txt"), "training\n")  # a write probe, before any training
+    except (ValueError, OSError) as err:
+        p.error(str(err))
+    stopped = []
+    for s in (signal.SIGINT, signal.SIGTERM):  # stop every run at its last finished episode, keep what finished
+        signal.signal(s, lambda signum, frame: stopped.append(signum))
+    save = lambda h: atomic_write_text(os.path.join(folder, f"{h['config']['strategy']}_seed{h['config']['seed']}.csv"),
+                                       metrics_csv(h))  # noqa: E731
+    try:
+        histories, failed = run_seeds(configs, args.jobs, on_done=save, should_stop=lambda: bool(stopped)), []
+    except Exception as err:  # a dead worker (BrokenProcessPool), a broken env: the run could not complete
+        histories, failed = [], [f"{type(err).__name__}: {err}"]
+    failed += [f"{h['config']['strategy']} seed {h['config']['seed']}: {h['failed']}" for h in histories if h["failed"]]
+    groups = by_strategy([h for h in histories if len(h["episode"])])
+    table = summary_table(groups) if groups else "no run finished an episode"
+    atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
+    if groups and not args.no_plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        save_figure(plot_curves(groups, f"{args.dim}D task", args.dim), os.path.join(folder, "curves.png"))
+    print(f"{table}\nresults: {folder}")
+    for h in histories:
+        for what in ("diverged", "collapsed"):
+            if h[what] and not h["failed"]:
+                print(f"maxher.py: warning: {h['config']['strategy']} seed {h['config']['seed']} {what}: {h[what]}",
+                      file=sys.stderr)
+    for line in failed:
+        print(f"maxher.py: failed: {line}", file=sys.stderr)
+    if stopped:
+        print(f"maxher.py: stopped by {signal.Signals(stopped[0]).name}: the finished episodes of each run are in "
+              f"{folder}", file=sys.stderr)
+        return 128 + stopped[0]
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

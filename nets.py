@@ -8,6 +8,7 @@ Everything here is NumPy, float64, and written to be read beside the paper:
     Adam(params).step(grads)                   Kingma & Ba, in place
     soft_update(target, source, tau)           Eq. (7)
     numerical_grad(f, x)                       centred finite differences, to check every backward
+    atomic_write(path, write)                  a file that no reader ever sees half-written (save, and the CLI's)
 
 A network's parameters live in one flat vector; ``params["W1"]`` etc. are
 *views* into it.  That changes nothing in the maths -- ``params`` reads as an
@@ -17,11 +18,11 @@ handful of whole-vector operations instead of a Python loop over layers.
 
 import functools
 import math
+import os
+import tempfile
 import zipfile
 
 import numpy as np
-
-from tooling import atomic_write
 
 
 @functools.lru_cache(maxsize=None)
@@ -302,3 +303,35 @@ def numerical_grad(f, x, h=1e-6):
 def rel_error(a, b):
     """The largest relative difference |a - b| / (|a| + |b|) over the entries (1e-8 keeps 0 / 0 at 0)."""
     return np.max(np.abs(a - b) / np.maximum(1e-8, np.abs(a) + np.abs(b)))
+
+
+def atomic_write(path, write):
+    """Call ``write(file)`` on a temporary file beside ``path``, then rename it over ``path`` (os.replace).
+
+    A reader, a crash, an interrupt or a full disk never leaves a half-written ``path``: it holds the old
+    contents or the new ones, and the temporary file is removed if ``write`` fails.  An OSError names ``path``.
+    """
+    path = os.fspath(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".tmp-",
+                                   suffix=os.path.basename(path))
+    except OSError as err:  # an unwritable folder: name the file being written, not the temporary one
+        raise OSError(err.errno, err.strerror, path) from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode of a new file
+        os.replace(tmp, path)
+    except OSError as err:  # a full disk, say: name the file being written, not the temporary one
+        os.unlink(tmp)
+        raise OSError(err.errno, err.strerror, path) from None
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path, text):
+    """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`atomic_write`."""
+    atomic_write(path, lambda f: f.write(text.encode()))

@@ -1,34 +1,45 @@
-"""Tests for the tutorial's files: nets.py, envs.py, maxher.py, experiments.ipynb and the README.
+"""Tests of the core: nets.py, envs.py, maxher.py and experiments.ipynb.  They import nothing but the core.
 
 Each compares the code with something independent of it: centred finite differences,
-values worked out by hand, or a plain re-derivation.  The support code's tests are in
-tooling/test_cli.py, the studies' in studies/test_studies.py, the classroom's in
-course/test_classroom.py.
+values worked out by hand, or a plain re-derivation.  The support code's tests are beside it
+(tooling/test_*.py, with the repository's own in tooling/test_repository.py), the studies' in
+studies/test_studies.py, the classroom's in course/test_classroom.py.
 
-Run:  python -m pytest -q
+Run:  python -m pytest -q test_maxher.py      (the six design files alone)
+      python -m pytest -q                     (the repository: every test)
 """
 
+import contextlib
 import dataclasses
+import inspect
 import json
+import os
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import maxher
-from course.classroom import constant_critic_agent
+import nets
 from envs import Box, PointGoalEnv
 from maxher import (STRATEGIES, Agent, Batch, Config, Episode, RelabelContext, bellman_target,
-                    compute_loss_pi, compute_loss_q, max_her_scores, policy, q_value,
-                    relabelled_transitions, train)
+                    compute_loss_pi, compute_loss_q, first_reach, max_her_scores, policy, q_value,
+                    relabel_stats, relabelled_transitions, run_seeds, trailing_mean, train)
 from nets import MLP, Adam, numerical_grad, rel_error, soft_update
-from tooling import checks, gymgoal, record
-from tooling.record import first_reach, relabel_stats, trailing_mean
-from tooling.runs import run_many
 
 HERE = Path(__file__).resolve().parent
+
+
+def constant_critic_agent(c, gamma=0.5):
+    """A 1D agent whose critic and target critic output the constant c everywhere (for by-hand values)."""
+    agent = Agent(1, 1, 1, Config(hidden=3, gamma=gamma).resolved(), np.random.default_rng(0))
+    for net in (agent.critic, agent.critic_targ):
+        net.params.flat[:] = 0.0
+        net.params["b2"] = [c]
+    return agent
 
 
 # ----------------------------------------------------------------------------
@@ -650,7 +661,7 @@ def test_train_runs_every_strategy_on_a_duck_typed_env(strategy):
     eval_rng = maxher.RunGenerators.from_seed(0).eval
     for _ in range(6):
         seeds = eval_rng.integers(2 ** 63, size=2)
-    again = record.evaluate(hist["agent"].actor, [TinyGoalEnv(), TinyGoalEnv()], seeds)
+    again = maxher.evaluate(hist["agent"].actor, [TinyGoalEnv(), TinyGoalEnv()], seeds)
     assert hist["eval_success"][-1] == again["success"].mean()
     assert hist["eval_return"][-1] == again["return"].mean()
     assert (strategy == "none") == bool(np.all(np.isnan(hist["relabel_success"])))
@@ -660,7 +671,7 @@ def test_recording_is_a_hook_that_train_calls_once_per_episode():
     """Catches train() that records by itself instead of through its recorder, or calls it out of step."""
     calls = []
 
-    class Counting(record.Recorder):
+    class Counting(maxher.Recorder):
         def record(self, episode, *args):
             calls.append(episode)
             return super().record(episode, *args)
@@ -678,13 +689,13 @@ def test_batched_evaluation_gives_the_numbers_of_stepping_each_env(dim):
 
     actor = train(Config(dim=dim, strategy="max", episodes=40 if dim == 1 else 80, seed=3, n_eval=0))["agent"].actor
     seeds = np.random.default_rng(dim).integers(2 ** 63, size=10)
-    batched = record.evaluate(actor, [PointGoalEnv(dim) for _ in seeds], seeds, record=True)
-    stepped = record.evaluate(actor, [Stepped(dim) for _ in seeds], seeds, record=True)
-    assert record.one_point_task([PointGoalEnv(dim)] * 3) and not record.one_point_task([Stepped(dim)])
+    batched = maxher.evaluate(actor, [PointGoalEnv(dim) for _ in seeds], seeds, record=True)
+    stepped = maxher.evaluate(actor, [Stepped(dim) for _ in seeds], seeds, record=True)
+    assert maxher.one_point_task([PointGoalEnv(dim)] * 3) and not maxher.one_point_task([Stepped(dim)])
     assert 0 < batched["success"].sum() and np.array_equal(batched["success"], stepped["success"])
     assert np.array_equal(batched["return"], stepped["return"]) and np.array_equal(batched["goals"], stepped["goals"])
     assert all(np.array_equal(p, q) for p, q in zip(batched["paths"], stepped["paths"]))
-    assert not np.array_equal(batched["return"], record.evaluate(actor, [PointGoalEnv(dim) for _ in seeds],
+    assert not np.array_equal(batched["return"], maxher.evaluate(actor, [PointGoalEnv(dim) for _ in seeds],
                                                                  seeds + 1)["return"])  # the seeds matter
 
 
@@ -736,8 +747,8 @@ def test_same_seed_same_numbers_bit_for_bit():
 def test_paper_task_is_reproducible_and_parallel_runs_match_sequential():
     """Catches results that depend on the number of worker processes."""
     cfgs = [Config(dim=d, strategy=s, episodes=3, seed=1) for d in (1, 2) for s in ("future", "max")]
-    seq = run_many(cfgs, jobs=1)
-    par = run_many(cfgs, jobs=2)
+    seq = run_seeds(cfgs, jobs=1)
+    par = run_seeds(cfgs, jobs=2)
     for h1, h2 in zip(seq, par):
         assert h1["config"] == h2["config"]
         for k in ("train_return", "eval_return", "critic_loss", "epsilon"):
@@ -766,10 +777,10 @@ def test_first_reach_and_trailing_mean_by_hand():
 
 def test_sustained_success_by_hand():
     """Catches a 'sustained' measure that counts a run that reaches 90% once and falls back."""
-    assert record.sustained_from([0.1, 0.95, 0.3, 0.9, 1.0]) == 4
-    assert record.sustained_from([0.95, 0.3]) is None
-    assert record.sustained_from([1.0, 1.0]) == 1
-    assert record.sustained_from([np.nan, 1.0]) == 2
+    assert maxher.sustained_from([0.1, 0.95, 0.3, 0.9, 1.0]) == 4
+    assert maxher.sustained_from([0.95, 0.3]) is None
+    assert maxher.sustained_from([1.0, 1.0]) == 1
+    assert maxher.sustained_from([np.nan, 1.0]) == 2
 
 
 def test_relabel_stats_by_hand():
@@ -819,100 +830,6 @@ def test_config_keeps_numpy_scalars_as_python_numbers():
 
 
 # -- the env contract, checked before training ---------------------------------
-class BrokenRewardEnv(TinyGoalEnv):
-    """compute_reward is not vectorised: one number for the whole batch."""
-
-    def compute_reward(self, ag, g, info):
-        return float(np.sum(super().compute_reward(ag, g, info)))
-
-
-class WideActionEnv(TinyGoalEnv):
-    def __init__(self):
-        super().__init__()
-        self.action_space = Box([-2.0], [2.0])
-
-
-def test_train_checks_the_env_contract_up_front():
-    """Catches a custom env's wrong shapes failing deep inside NumPy (after building Max HER's 10^8-row batch)."""
-    with pytest.raises(ValueError, match=re.escape("compute_reward(achieved_goal, desired_goal, info) on (3, 1) "
-                                                   "goals must return shape (3,), got ()")):
-        train(Config(strategy="max", **TINY), env_factory=BrokenRewardEnv)
-    with pytest.raises(ValueError, match=re.escape("action_space must be a 1-D box [-1, 1]")):
-        train(Config(**TINY), env_factory=WideActionEnv)
-    env = TinyGoalEnv()
-    env.observation_space = {"observation": env.observation_space["observation"]}
-    with pytest.raises(ValueError, match="observation_space must map 'observation', 'achieved_goal'"):
-        checks.check_env(env)
-    assert checks.check_env(TinyGoalEnv()) == (2, 1, 1)
-
-
-class Broken(TinyGoalEnv):
-    """TinyGoalEnv with one method broken as a real env might break it (``how``), from its ``after``-th call on."""
-
-    def __init__(self, how, after=1):
-        super().__init__()
-        self.how, self.after, self.steps = how, after, 0
-
-    def reset(self, seed=None):
-        obs, info = super().reset(seed)
-        if self.how == "reset returns the observation only":
-            return obs
-        if self.how == "an observation whose shape differs from its space":
-            obs = {**obs, "observation": np.zeros(3)}
-        return obs, info
-
-    def step(self, a):
-        obs, r, terminated, truncated, info = super().step(a)
-        self.steps += 1
-        if self.steps < self.after:
-            return obs, r, terminated, truncated, info
-        broken = {"step returns a 4-tuple (the old Gym API)": lambda: (obs, r, terminated or truncated, info),
-                  "a reward of [r]": lambda: (obs, [r], terminated, truncated, info),
-                  "a reward that is a str": lambda: (obs, "-1", terminated, truncated, info),
-                  "a reward of None": lambda: (obs, None, terminated, truncated, info),
-                  "achieved_goal changing shape mid-episode":
-                      lambda: ({**obs, "achieved_goal": np.zeros(2)}, r, terminated, truncated, info),
-                  "an episode that runs past its declared limit": lambda: (obs, r, False, False, info)}
-        return broken.get(self.how, lambda: (obs, r, terminated, truncated, info))()
-
-    def compute_terminated(self, ag, g, info):
-        out = super().compute_terminated(ag, g, info)
-        return out.tolist() if self.how == "compute_terminated returning a list" else out
-
-
-@pytest.mark.parametrize("how, fragment", [
-    ("reset returns the observation only", "reset() must return (observation, info)"),
-    ("an observation whose shape differs from its space", "reset() returned observation of shape (3,); its "
-     "observation_space says (2,)"),
-    ("step returns a 4-tuple (the old Gym API)", "step() must return (observation, reward, terminated, truncated, "
-     "info) as Gymnasium's API does, got a tuple of length 4"),
-    ("a reward of [r]", "step() must return a number as its reward, got a list of length 1"),
-    ("a reward that is a str", "step() must return a number as its reward, got '-1' (str)"),
-    ("a reward of None", "step() must return a number as its reward, got None (NoneType)"),
-    ("achieved_goal changing shape mid-episode", "step() returned achieved_goal of shape (2,); its observation_space "
-     "says (1,)"),
-    ("compute_terminated returning a list", None),  # of the right length: taken as the array it means
-    ("an episode that runs past its declared limit", "has run 7 steps without ending, past the 6 it declares"),
-])
-def test_a_broken_env_is_a_value_error_naming_the_method_and_what_it_returned(how, fragment):
-    """Catches an env that breaks Gymnasium's API (at any step, not only the first) surfacing as a KeyError, an
-    unpack error or a broadcast error from inside train(), or looping forever past its declared time limit."""
-    after = 3 if how == "achieved_goal changing shape mid-episode" else 1
-
-    class Declared(Broken):
-        max_steps = 6  # what the memory estimate reads; TinyGoalEnv's episodes end by then unless broken
-
-        def step(self, a):
-            if self.how == "an episode that runs past its declared limit":
-                self.t = 0  # never lets its own time limit end the episode
-            return super().step(a)
-
-    if fragment is None:
-        hist = train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
-        assert len(hist["episode"]) == TINY["episodes"] and np.all(np.isfinite(hist["relabel_success"]))
-        return
-    with pytest.raises(ValueError, match=re.escape(fragment)):
-        train(Config(strategy="none", **TINY), env_factory=lambda: Declared(how, after))
 
 
 def test_train_takes_a_config():
@@ -1006,82 +923,7 @@ def test_gymnasium_style_goal_env_trains_as_it_is(strategy):
     assert np.array_equal(hist["critic_loss"], again["critic_loss"], equal_nan=True)
 
 
-def test_a_real_gymnasium_goal_env_trains_when_gymnasium_is_installed():
-    """The same as above on a real gymnasium.Env with real gymnasium.spaces (skipped without Gymnasium,
-    which is not a dependency: the stand-in above copies the parts of its API that train() touches)."""
-    gym = pytest.importorskip("gymnasium", reason="gymnasium is not installed (optional)")
-
-    class RealMaze(GymLikeMaze, gym.Env):
-        def __init__(self):
-            box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-            self.observation_space = gym.spaces.Dict({"observation": gym.spaces.Box(-np.inf, np.inf, (4,)),
-                                                      "achieved_goal": box, "desired_goal": box})
-            self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-
-        def reset(self, *, seed=None, options=None):
-            gym.Env.reset(self, seed=seed)
-            return GymLikeMaze.reset(self, seed=None)
-
-    hist = train(Config(strategy="max", hidden=8, episodes=3, batch_size=8, n_eval=1), env_factory=RealMaze)
-    assert hist["train_length"].tolist() == [12] * 3 and hist["diverged"] is None
-
-
 # ----------------------------------------------------------------------------
-# tooling/gymgoal.py, without MuJoCo: a stand-in with Gymnasium-Robotics' quirks --------
-class StandInPointMaze(GymLikeMaze):
-    """What gymgoal.GoalEnvAdapter must cope with in Gymnasium-Robotics' PointMaze (maze_v4.py): a
-    compute_terminated that returns *one* bool for a whole batch (False for a continuing task, else
-    whether the *batch's* norm is within the radius), info["success"] (not "is_success"), no
-    reward_range, continuing_task, reward_type, and a maze with maze_map and cell_rowcol_to_xy."""
-
-    def __init__(self, continuing_task=True, max_episode_steps=12):
-        super().__init__()
-        self.continuing_task, self.reward_type = continuing_task, "sparse"
-        self.spec = type("Spec", (), {"max_episode_steps": max_episode_steps})()
-        self.maze = type("Maze", (), {"maze_map": [[1, 1, 1], [1, 0, 1], [1, 1, 1]], "maze_size_scaling": 1.0,
-                                      "cell_rowcol_to_xy": staticmethod(lambda rc: np.array([rc[1] - 1.0, 1.0 - rc[0]]))})()
-
-    @property
-    def unwrapped(self):
-        return self
-
-    def reset(self, *, seed=None, options=None):
-        obs, _ = super().reset(seed=seed, options=options)
-        return obs, {"success": False}
-
-    def step(self, action):
-        obs, reward, _, truncated, _ = super().step(action)
-        terminated = self.compute_terminated(obs["achieved_goal"], obs["desired_goal"], {})
-        return obs, reward, terminated, truncated or self.t >= self.spec.max_episode_steps, {"success": reward == 1.0}
-
-    def compute_terminated(self, achieved_goal, desired_goal, info):
-        if self.continuing_task:
-            return False
-        return bool(np.linalg.norm(np.asarray(achieved_goal) - desired_goal) <= 0.3)
-
-
-def adapted_stand_in(continuing=True):
-    """The stand-in maze as gymgoal.make returns a sparse PointMaze: adapted, reward range (0, 1)."""
-    return gymgoal.GoalEnvAdapter(StandInPointMaze(continuing_task=continuing), (0.0, 1.0))
-
-
-def test_adapter_vectorises_compute_terminated_and_reads_success():
-    """Catches a batch of relabelled goals all getting one terminal flag (PointMaze's compute_terminated
-    is not vectorised), and success never being seen because PointMaze calls it info["success"]."""
-    ag = np.array([[0.0, 0.0], [0.5, 0.0], [0.1, 0.1]])
-    g = np.zeros((3, 2))
-    episodic = adapted_stand_in(continuing=False)
-    assert episodic.compute_terminated(ag, g, {}).tolist() == [True, False, True]  # row by row
-    assert episodic.compute_reward(ag, g, {}).tolist() == [1.0, 0.0, 1.0]
-    continuing = adapted_stand_in()
-    assert continuing.compute_terminated(ag, g, {}).tolist() == [False] * 3 and continuing.continuing
-    assert not episodic.continuing and continuing.max_steps == 12
-    assert checks.check_env(continuing) == (4, 2, 2)
-    obs, info = continuing.reset(seed=0)
-    continuing.env.goal = obs["achieved_goal"].astype(np.float64)  # put the goal under the robot
-    assert continuing.step(np.zeros(2))[4]["is_success"] is True
-    centres, size = continuing.walls()
-    assert size == 1.0 and len(centres) == 8 and [0.0, 0.0] not in centres.tolist()  # the open centre cell
 
 
 def test_target_bounds_for_continuing_and_terminal_tasks_by_hand():
@@ -1095,66 +937,16 @@ def test_target_bounds_for_continuing_and_terminal_tasks_by_hand():
     assert maxher.target_bounds(Config(clip_target=False), (0.0, 1.0), True) == (-np.inf, np.inf)
 
 
-def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
-    """Catches --continuing or --max-steps not reaching gymnasium.make, a dense-reward maze clipped as if
-    sparse, or an unknown id raising something other than a ValueError (the CLI's one line)."""
-    made = []
-
-    class FakeGymnasium:
-        class error:
-            class Error(Exception):
-                pass
-
-        @classmethod
-        def make(cls, env_id, **kwargs):
-            if "Nope" in env_id:
-                raise cls.error.Error(f"Environment `{env_id}` doesn't exist.")
-            if "Push" in env_id:  # what FetchReach did under MuJoCo 4: an assertion inside Gymnasium-Robotics
-                raise AssertionError("")
-            made.append((env_id, kwargs))
-            env = StandInPointMaze(continuing_task=kwargs.get("continuing_task", False))
-            env.reward_type = "dense" if "Dense" in env_id else "sparse"
-            return env
-
-    monkeypatch.setattr(gymgoal, "_import_robotics", lambda env_id: FakeGymnasium)
-    env = gymgoal.make("PointMaze_UMaze-v3", max_steps=50, continuing=False)
-    assert made[-1] == ("PointMaze_UMaze-v3", {"continuing_task": False, "max_episode_steps": 50})
-    assert env.reward_range == (0.0, 1.0) and not env.continuing
-    assert gymgoal.make("PointMaze_UMazeDense-v3").reward_range is None
-    assert made[-1][1] == {"continuing_task": True}  # the env's own time limit
-    assert gymgoal.make("FetchReach-v4").reward_range == (-1.0, 0.0) and made[-1][1] == {}  # baselines' clip
-    assert gymgoal.make("FetchReachDense-v4").reward_range is None
-    with pytest.raises(ValueError, match="env 'PointMaze_Nope-v3': Environment `PointMaze_Nope-v3` doesn't exist"):
-        gymgoal.make("PointMaze_Nope-v3")
-    with pytest.raises(ValueError, match=r"env 'FetchPush-v4' could not be built: AssertionError.* at .*:\d+ \(mujoco .*requirements-extra"):
-        gymgoal.make("FetchPush-v4")
-
-
-@pytest.mark.parametrize("continuing", [True, False])
-def test_maze_stand_in_trains_with_the_right_terminal_flags(continuing):
-    """Catches a continuing task storing terminal transitions (its Bellman targets would stop bootstrapping
-    at a reached goal it never leaves) or an episodic maze losing them; and success read from info."""
-    hist = train(Config(strategy="final", hidden=8, depth=2, episodes=30, batch_size=8, n_eval=2, seed=3),
-                 env_factory=lambda: adapted_stand_in(continuing))
-    assert hist["diverged"] is None and hist["agent"].critic.sizes == [8, 8, 8, 1]
-    if continuing:  # final's goal is reached by the last transition, but that is never terminal
-        assert hist["train_length"].tolist() == [12] * 30 and np.all(hist["relabel_success"] == 0)
-    else:
-        assert np.all(hist["relabel_success"] > 0) and np.all(hist["train_length"] <= 12)
-    lucky = hist["train_success"].astype(bool)
-    assert lucky.any() and np.all(hist["train_return"][lucky] > 0)  # success comes from info["success"]
-
-
 def test_eval_every_k_evaluates_the_first_every_kth_and_last_episode(monkeypatch):
     """Catches evaluations on the wrong episodes, or a curve with holes between them."""
     calls = []
-    real = record.evaluate
+    real = maxher.evaluate
 
     def counting(actor, envs, seeds, record=False):
         calls.append(len(calls))
         return real(actor, envs, seeds, record)
 
-    monkeypatch.setattr(record, "evaluate", counting)
+    monkeypatch.setattr(maxher, "evaluate", counting)
     hist = train(Config(strategy="future", hidden=8, episodes=8, batch_size=8, n_eval=2, eval_every=3),
                  env_factory=GymLikeMaze)
     assert len(calls) == 4  # episodes 1, 4, 7 and 8
@@ -1169,25 +961,13 @@ def test_max_her_in_batches_equals_one_batch_and_leaves_t_100_whole():
     T = 300
     ep = Episode(rng.normal(size=(T + 1, 4)), rng.normal(size=(T + 1, 2)), rng.uniform(-1, 1, (T, 2)), rng.normal(size=2))
     agent = Agent(4, 2, 2, Config(env="PointMaze_UMaze-v3").resolved(), rng)
-    env = adapted_stand_in()
+    env = PointGoalEnv(dim=2, tolerance=0.5)  # goals are 2-D points; about a tenth of the pairs reach theirs
     whole = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=T * T)
     for rows in (1, 1000, maxher.MAX_HER_ROWS):
         parts = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=rows)
         np.testing.assert_allclose(parts[1], whole[1], rtol=1e-12)
         assert np.array_equal(parts[0], whole[0])
     assert maxher.max_her_rows(100) == 100 * 100 and maxher.max_her_rows(300) == maxher.MAX_HER_ROWS < 300 * 300
-
-
-def test_maze_defaults_are_documented_and_used():
-    """Catches the maze defaults drifting from the README's table, or leaking into the paper's tasks."""
-    maze = Config(env="PointMaze_UMaze-v3").resolved()
-    readme = (HERE / "studies" / "README.md").read_text()
-    for name, value in maxher.TASK_DEFAULTS["gym"].items():
-        assert getattr(maze, name) == value
-        if value is not None and name not in maxher.PLAIN:  # the recipe's fields: off, as for the paper's tasks
-            assert f"| `--{name.replace('_', '-')}` | {value:g} |" in readme, name
-    assert Config(dim=2).resolved().hidden == 20 and Config(dim=2).resolved().depth == 1
-    assert Agent(4, 2, 2, maze, np.random.default_rng(0)).actor.sizes == [6, 64, 64, 2]
 
 
 # ----------------------------------------------------------------------------
@@ -1330,7 +1110,7 @@ def test_minibatch_future_draws_each_later_goal_of_its_own_episode_uniformly():
     later = {o: goals for o, goals in stored[-buffer.n:]}  # what survives in the ring of 8: the goals after each t
     assert len(later) == 8 and 0.0 not in later and 1.0 not in later and 2.0 in later  # A's last one survives
     rng = np.random.default_rng(0)
-    draws = [buffer.sample(256, rng, her=(0.8, env)) for _ in range(80)]
+    draws = [buffer.sample(256, rng, maxher.MinibatchFuture(0.8, env)) for _ in range(80)]
     o, g, r, done = (np.concatenate([getattr(b, f) for b in draws]) for f in ("o", "g", "r", "done"))
     o, g = o[:, 0], g[:, 0]
     relabelled = g != 50.0
@@ -1352,9 +1132,9 @@ def test_replay_k_stores_no_relabelled_copies_and_draws_at_every_minibatch(monke
     """Catches replay_k storing future's k copies as well as drawing goals at minibatch time (twice the
     relabelling), and minibatches that never go through the minibatch-time relabelling."""
     added, drawn = [], []
-    real_add, real_relabel = maxher.ReplayBuffer.add, maxher.future_relabel
+    real_add, real_relabel = maxher.ReplayBuffer.add, maxher.relabel_minibatch_future
     monkeypatch.setattr(maxher.ReplayBuffer, "add", lambda self, b: added.append(len(b.r)) or real_add(self, b))
-    monkeypatch.setattr(maxher, "future_relabel", lambda *a: drawn.append(len(a[1])) or real_relabel(*a))
+    monkeypatch.setattr(maxher, "relabel_minibatch_future", lambda *a: drawn.append(len(a[1])) or real_relabel(*a))
     hist = maxher.train(Config(dim=1, strategy="future", episodes=3, batch_size=8, n_eval=0, updates=3, replay_k=4))
     assert sum(added) == hist["train_length"].sum() and set(added) == {1}  # only the env's own transitions
     assert drawn == [8] * 9  # 3 updates after each of 3 episodes, each a minibatch of 8
@@ -1432,114 +1212,238 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
     assert path.stat().st_size <= 2 ** 20  # 1 MB: small enough to review a re-run's diff
 
 
-def test_ci_runs_the_readme_test_command():
-    """Catches CI running a different test command from the README's."""
-    readme = (HERE / "README.md").read_text()
-    ci = (HERE / ".ci" / "run").read_text()
-    command = "python -m pytest -q"
-    assert f"pip install -r requirements.txt && {command}" in readme.split("## The paper in the code")[0]  # first
-    assert ci.strip().splitlines()[-1] == command
-    assert "pip install" in ci and "-r requirements.txt" in ci
+# ----------------------------------------------------------------------------
+# Algorithm 1's lines and order: what experiments.ipynb shows (section 4), checked here too
+# ----------------------------------------------------------------------------
+ALGORITHM_1 = [  # (the paper's line, a fragment of the train() line that implements it)
+    ("Randomly initialize critic Q and actor mu; Q' <- Q, mu' <- mu", "agent = Agent("),
+    ("Initialize replay buffer R", "buffer = ReplayBuffer("),
+    ("for episode = 1, M do", "for m in range(1, cfg.episodes + 1)"),
+    ("  Initialize E = []; reset env, get s_t and goal g", "E = EpisodeRecorder(env.reset("),
+    ("  for t = 1, T do", "while not E.over"),
+    ("    Select a_t by exploration factor and actor", "a = explore.action(agent, o, g)"),
+    ("    Execute a_t, observe r_t and s_{t+1}", "env.step(a)"),
+    ("    Store (s_t, a_t, r_t, s_{t+1}, g) in R", "buffer.add(Batch.one("),
+    ("    Add (s_t, a_t, s_{t+1}) to E", "E.add(a, obs"),
+    ("    Perform one step of optimization (Eq. 4-7)", "E.losses += schedule.after_step()"),
+    ("  For each g^ in E: delta(g^); g_new = arg max", "t, goals = relabel(episode, ctx)"),
+    ("  Compute r^_t for all transitions in E using g_new", "new = relabelled_transitions("),
+    ("  Store (s_t, a_t, r^_t, s_{t+1}, g_new) in R", "schedule.store(episode, new)"),
+    ("  Decay exploration factor", 'explore.decay("episode")'),
+]
 
 
-def test_readme_points_at_the_lines_that_implement_the_paper():
-    """Catches the README's map from Algorithm 1 and Eq. (1)-(10) to the code going stale: every row names the
-    text that must stand at its file:line, and every line of Algorithm 1's box and every equation has a row."""
-    readme = (HERE / "README.md").read_text()
-    section = readme.split("## The paper in the code")[1].split("\n## ")[0]
-    rows = re.findall(r"^\| (.+?) \| `(.+?)` \| \[([\w/.]+):(\d+)\]\(([\w/.]+)#L(\d+)\) \|$", section, re.M)
-    assert len(rows) >= 30, "the table lost its rows, or their form"
-    for label, anchor, path, line, link, link_line in rows:
-        assert (path, line) == (link, link_line), f"{label}: the text says {path}:{line}, the link {link}#L{link_line}"
-        lines = (HERE / path).read_text().splitlines()
-        now = [i + 1 for i, text in enumerate(lines) if anchor in text]
-        assert anchor in lines[int(line) - 1], f"{label}: `{anchor}` is no longer at {path}:{line} (now at {now})"
-    labels = " ".join(r[0] for r in rows)
-    for eq in ["(1)", "(2)", "(3)", "(4)", "(5)", "(6)", "(7)", "(8)", "(9)–(10)"]:
-        assert f"Eq. {eq}:" in labels, f"no row for Eq. {eq}"
-    for step in ("initialise replay buffer R", "for episode = 1, M", "for t = 1, T", "sample a random minibatch",
-                 "set y_t", "update the critic", "gradient ascent", "update the target networks", "for ĝ ∈ E",
-                 "δ_E", "g_new ← ĝ", "compute r̂_t", "store the new transitions", "decay exploration factor"):
-        assert step in labels, f"no row for Algorithm 1's {step!r}"
-
-
-def test_readme_fits_three_readers_and_links_the_rest():
-    """Catches the README growing back into the manual: 250 lines at most, and a link to each folder's README."""
-    readme = (HERE / "README.md").read_text()
-    assert len(readme.splitlines()) <= 250
-    for target in ("studies/README.md", "course/README.md", "docs/reference.md"):
-        assert f"]({target})" in readme and (HERE / target).is_file(), target
-    assert readme.index("## Start here") < readme.index("## The paper in the code") < readme.index("## Results") \
-        < readme.index("## Errata") < readme.index("## Choices the paper leaves open")
-
-
-def test_the_top_level_holds_the_six_files_of_the_design():
-    """Catches a module or script added at the top level instead of in the folder that says what it is."""
-    files = {p.name for p in HERE.iterdir() if p.is_file() and not p.name.startswith(".")}
-    tracked = set(subprocess.run(["git", "ls-files"], cwd=HERE, capture_output=True, text=True).stdout.split())
-    files &= tracked or files  # what the repository holds (not a stray file of a local run)
-    design = {"README.md", "maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py"}
-    assert files == design | {"requirements.txt", "requirements-extra.txt", "pytest.ini"}, files
-
-
-def test_default_runs_are_bit_for_bit_the_saved_ones():
-    """Catches a change that moves the numbers of a default run, by one bit anywhere: four default runs (1D and 2D,
-    max and future) against the digests saved before the layout redesign (python -m studies.reference_runs)."""
-    from studies import reference_runs
-
-    saved = json.loads(Path(reference_runs.PATH).read_text())
-    if saved["platform"] != reference_runs.platform_id():
-        pytest.skip(f"the digests were made with another NumPy, BLAS or processor: {saved['platform']}; "
-                    "python -m studies.reference_runs --write records this machine's")
-    assert reference_runs.differences(saved["runs"], reference_runs.current()) == []
-
-
-def quoted_numbers(text):
-    """The decimal numbers (0.85, 36.5, −0.036) and percentages (72%) a text quotes, as (value, decimals, percent)."""
+def algorithm_beside_train():
+    """[(Alg. 1's line, the line of train() that implements it)], each found exactly once, in the paper's order
+    (AssertionError otherwise)."""
+    source = inspect.getsource(maxher.train).splitlines()
     found = []
-    for m in re.finditer(r"(?<![\w.^])[−-]?\d+\.\d+%?|(?<![\w.^])\d+%", text):
-        s = m.group(0).replace("−", "-")
-        pct = s.endswith("%")
-        s = s.rstrip("%")
-        found.append((float(s), len(s.split(".")[1]) if "." in s else 0, pct))
-    return found
+    for step, fragment in ALGORITHM_1:
+        lines = [i for i, line in enumerate(source) if fragment in line]
+        assert len(lines) == 1, f"{fragment!r} is on {len(lines)} lines of train(), not one"
+        found.append(lines[0])
+    assert found == sorted(found), "train() does not follow Alg. 1's order"
+    return [(step, source[i].split("#")[0].strip()) for (step, _), i in zip(ALGORITHM_1, found)]
 
 
-def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_cites():
-    """Catches a sentence of the notebook's experiments (sections 5-9 and the summary) quoting a number that
-    neither the outputs of its own section nor the READMEs or saved results it cites hold (a number left
-    behind when the runs moved)."""
-    import nbformat
+@contextlib.contextmanager
+def spies(events):
+    """Within the block, the functions train() updates through append one event each to ``events``."""
+    spied = []
 
-    nb = nbformat.read(HERE / "experiments.ipynb", as_version=4)
-    sections, current = {}, None
-    for c in nb.cells:
-        if c.cell_type == "markdown" and c.source.startswith("## "):
-            current = c.source.split("\n")[0]
-        sections.setdefault(current, []).append(c)
-    def outputs_of(cells):
-        return " ".join(printed(c) + "".join(o.get("data", {}).get("text/markdown", "") for o in c.get("outputs", []))
-                        for c in cells if c.cell_type == "code")
+    def spy(owner, name, log):
+        original = getattr(owner, name)
+        spied.append((owner, name, original))
 
-    by_number = {title.split(".")[0][3:]: cells for title, cells in sections.items() if title}
-    readmes = (HERE / "README.md").read_text() + (HERE / "studies" / "README.md").read_text()
-    constants = repr(Config()) + f" {json.loads((HERE / 'studies' / 'results' / 'sweep.json').read_text())['hard_tolerance']}"
-    results = {p.stem: p.read_text() for p in (HERE / "studies" / "results").glob("*.md")}
-    checked = 0
-    for title, cells in sections.items():
-        if not title or not re.match(r"## ([5-9]|11)\.", title):
-            continue
-        outputs = outputs_of(cells)
-        for c in cells:
-            if c.cell_type != "markdown":
-                continue
-            cited = " ".join(outputs_of(by_number.get(n, [])) for n in re.findall(r"§(\d+)", c.source))
-            named = " ".join(text for stem, text in results.items() if f"results/{stem}." in c.source)
-            evidence = outputs + cited + named + constants + (readmes if "README" in c.source else "")
-            values = quoted_numbers(evidence)
-            for value, decimals, pct in quoted_numbers(c.source):
-                checked += 1
-                assert any(round(v * (100 if p < pct else 1), decimals) == round(value, decimals)
-                           for v, d, p in values), \
-                    f"{value:g}{'%' if pct else ''} in {title!r} ('{c.source[:50]}...') is printed nowhere it cites"
-    assert checked > 50  # the sections still quote their numbers
+        def wrapper(*args, **kwargs):
+            out = original(*args, **kwargs)
+            events.append(log(*args, **kwargs))
+            return out
+
+        setattr(owner, name, wrapper)
+
+    spy(maxher, "compute_loss_q", lambda agent, *a, **k: ("critic loss", agent.critic.params.flat.copy()))
+    spy(maxher, "compute_loss_pi", lambda agent, *a, **k: ("actor loss", agent.critic.params.flat.copy()))
+    spy(nets.Adam, "step", lambda opt, grads: ("adam", opt.params, opt.params.flat.copy()))
+    spy(maxher, "soft_update", lambda target, source, tau: ("soft update", target))
+    spy(maxher.ReplayBuffer, "add", lambda buf, batch: ("store", len(batch.r)))
+    entry = STRATEGIES["max"]
+    STRATEGIES["max"] = dataclasses.replace(
+        entry, relabel=lambda ep, ctx: (events.append(("relabel", ep.T)), entry.relabel(ep, ctx))[1])
+    try:
+        yield
+    finally:
+        STRATEGIES["max"] = entry
+        for owner, attr, original in reversed(spied):
+            setattr(owner, attr, original)
+
+
+def watch_update_order(cfg=None):
+    """Train Max HER for a few 1D episodes with every update watched, and check Alg. 1's order: in each
+    optimisation step the critic, then the actor on the *updated* critic, then both targets; every real
+    transition stored as it happens; the relabelling after the episode, its transitions stored after it.
+    Returns {"events", "steps", "lengths"}; AssertionError where the order is wrong."""
+    cfg = cfg or Config(dim=1, strategy="max", episodes=3, batch_size=16, n_eval=0, seed=0)
+    events = []
+    with spies(events):
+        run = train(cfg)
+    agent = run["agent"]
+    who = {id(agent.critic.params): "critic", id(agent.actor.params): "actor",
+           id(agent.critic_targ): "critic'", id(agent.actor_targ): "actor'"}
+    steps, k = 0, 0
+    while k < len(events):
+        if events[k][0] in ("critic loss", "actor loss"):  # one optimisation step: six events
+            assert [e[0] for e in events[k:k + 6]] == ["critic loss", "adam", "actor loss", "adam", "soft update",
+                                                       "soft update"], "not Alg. 1's order of updates"
+            (_, _), (_, p1, after), (_, critic_seen), (_, p2, _), (_, t1), (_, t2) = events[k:k + 6]
+            assert (who[id(p1)], who[id(p2)], who[id(t1)], who[id(t2)]) == ("critic", "actor", "critic'", "actor'")
+            assert np.array_equal(critic_seen, after), "the actor must use the critic after its update"
+            steps, k = steps + 1, k + 6
+        else:
+            k += 1
+    order = [e[0] if e[0] != "store" else f"store {e[1]}" for e in events if e[0] in ("store", "relabel")]
+    lengths = run["train_length"].astype(int).tolist()
+    expected = []
+    for T in lengths:
+        expected += ["store 1"] * T + ["relabel", f"store {T}"]  # Max HER relabels the whole episode
+    assert order == expected, "transitions are not stored as Alg. 1 stores them"
+    stored, expected_steps = 0, 0
+    for e in order:  # one optimisation per env step once R holds N transitions
+        if e.startswith("store"):
+            stored += int(e.split()[1])
+            expected_steps += e == "store 1" and stored >= cfg.resolved().batch_size
+    assert steps == expected_steps, "not one optimisation step per environment step"
+    return {"events": len(events), "steps": steps, "lengths": lengths}
+
+
+def test_algorithm_beside_train_finds_every_line_in_order_and_fails_out_of_order(monkeypatch):
+    """Catches a listing that passes whatever train() does: reorder two of its lines and it must fail."""
+    pairs = algorithm_beside_train()
+    assert len(pairs) == len(ALGORITHM_1) and pairs[0][1].startswith("agent = Agent(")
+    source = inspect.getsource(maxher.train).splitlines()
+    store = next(i for i, line in enumerate(source) if "schedule.store(episode, new)" in line)
+    relabel = next(i for i, line in enumerate(source) if "t, goals = relabel(episode, ctx)" in line)
+    source[store], source[relabel] = source[relabel], source[store]
+    monkeypatch.setattr(inspect, "getsource", lambda obj: "\n".join(source))
+    with pytest.raises(AssertionError, match="does not follow Alg. 1's order"):
+        algorithm_beside_train()
+
+
+def test_train_is_algorithm_1_in_at_most_60_lines():
+    """Catches train() growing plumbing again: at most 60 lines without its docstring and blank lines, and every
+    line of its episode loop one of Alg. 1's or a call at its end (metrics, the callback)."""
+    tree = __import__("ast").parse(inspect.getsource(maxher.train))
+    fn = tree.body[0]
+    doc = set(range(fn.body[0].lineno, fn.body[0].end_lineno + 1))
+    lines = inspect.getsource(maxher.train).splitlines()
+    assert sum(1 for i, line in enumerate(lines, 1) if line.strip() and i not in doc) <= 60
+
+
+def test_watch_update_order_passes_alg_1_and_catches_the_actor_updated_first(monkeypatch):
+    """Catches a watcher that cannot fail: an optimisation step that updates the actor before the critic."""
+    seen = watch_update_order()
+    assert seen["steps"] > 0 and len(seen["lengths"]) == 3
+    assert maxher.compute_loss_q.__name__ == "compute_loss_q"  # the spies were taken off again
+
+    def actor_first(agent, batch, cfg, bounds):
+        loss_pi, grads_pi = maxher.compute_loss_pi(agent, batch.o, batch.g)
+        agent.actor_opt.step(grads_pi)
+        loss_q, grads_q = maxher.compute_loss_q(agent, batch, cfg.gamma, bounds)
+        agent.critic_opt.step(grads_q)
+        maxher.soft_update(agent.critic_targ, agent.critic, cfg.tau)
+        maxher.soft_update(agent.actor_targ, agent.actor, cfg.tau)
+        return loss_q, loss_pi
+
+    monkeypatch.setattr(maxher, "optimise", actor_first)
+    with pytest.raises(AssertionError):
+        watch_update_order()
+
+
+def test_a_stop_reaches_the_updates_after_an_episode():
+    """Catches a stop that waits for every one of OpenAI baselines' per-episode updates (a typo of --updates
+    could make them hours): the stop is polled before each."""
+    calls = []
+
+    def stop_after_three():
+        calls.append(1)
+        return len(calls) > 3 + 3 * 5  # 5 steps of the first episode polled, then three updates
+
+    class Five(PointGoalEnv):
+        def __init__(self):
+            super().__init__(dim=1, max_steps=5)
+
+    hist = train(Config(dim=1, strategy="final", episodes=2, updates=10 ** 9, batch_size=4, n_eval=0, seed=0),
+                 env_factory=Five, should_stop=stop_after_three)
+    assert hist["interrupted"] and len(hist["episode"]) == 0
+
+
+def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure(tmp_path):
+    """Catches a failed write (a full disk) that leaves a half-written file, a temp file, or an error naming neither."""
+    import errno
+
+    path = tmp_path / "out.txt"
+    nets.atomic_write_text(path, "old")
+
+    def fails(f):
+        f.write(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError, match="No space left on device") as info:
+        nets.atomic_write(path, fails)
+    assert info.value.filename == str(path) and info.value.errno == errno.ENOSPC
+    assert path.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # the usual mode of a new file, not mkstemp's 0600
+
+
+# ----------------------------------------------------------------------------
+# The six files' own command line (python maxher.py where tooling/ is absent)
+# ----------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, fragment", [
+    (["--episodes", "0"], "--episodes: expected a positive integer, got '0'"),
+    (["--strategy", "bogus"], "--strategy: invalid choice"),
+    (["--env", "PointMaze_UMaze-v3"], "--env any env but 'point' needs the repository's tooling/"),
+    (["--ground-truth"], "--ground-truth on needs the repository's tooling/"),
+    (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
+    (["--dask", "local"], "unrecognized arguments: --dask local"),
+])
+def test_the_standalone_command_line_refuses_a_bad_flag_in_one_line_with_status_2(argv, fragment, tmp_path, capsys):
+    """Catches a bad flag that trains anyway, prints a traceback, or exits with another status."""
+    with pytest.raises(SystemExit) as info:
+        maxher.standalone_main([*argv, "--out", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and fragment in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "runs").exists()  # refused before any run folder is made
+
+
+def test_the_standalone_command_line_writes_csv_and_png_and_exits_0_even_for_a_collapsed_run(tmp_path, capsys,
+                                                                                           monkeypatch):
+    """Catches the mission's command losing its CSV or figure, a CSV that is not the history, and a completed
+    run that learned poorly ("collapsed") counted as a failure (exit 1) instead of a warning."""
+    monkeypatch.setattr(maxher, "collapse", lambda curve, reached: "it reached 0.9 but ended at 0.10 (forced)")
+    code = maxher.standalone_main(["--dim", "1", "--strategy", "final", "--episodes", "12", "--seeds", "2",
+                                   "--jobs", "1", "--out", str(tmp_path)])
+    out, err = capsys.readouterr()
+    (folder,) = tmp_path.iterdir()
+    assert code == 0 and "warning: final seed 0 collapsed" in err and f"results: {folder}" in out
+    rows = (folder / "final_seed1.csv").read_text().splitlines()
+    hist = train(Config(dim=1, strategy="final", episodes=12, seed=1))
+    assert rows[0].split(",") == ["episode", *maxher.METRICS] and len(rows) == 13
+    assert float(rows[12].split(",")[1 + maxher.METRICS.index("eval_success")]) == hist["eval_success"][-1]
+    assert (folder / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "final" in (folder / "summary.txt").read_text()
+
+
+def test_the_standalone_command_line_reports_a_run_that_could_not_complete_and_exits_1(tmp_path, capsys, monkeypatch):
+    """Catches a non-finite loss (a run that could not complete) reported as a success."""
+    real = maxher.optimise
+
+    def explodes(agent, batch, cfg, bounds):
+        real(agent, batch, cfg, bounds)
+        raise maxher.Diverged("critic nan, actor nan")
+
+    monkeypatch.setattr(maxher, "optimise", explodes)
+    code = maxher.standalone_main(["--episodes", "3", "--jobs", "1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 1 and "failed: max seed 0: non-finite loss at episode 1" in err

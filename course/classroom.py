@@ -303,7 +303,7 @@ def release(source, out):
     (copies of handout_files()) and ``experiments.ipynb``, the walk-through the exercises cite (§N)."""
     import nbformat
 
-    from tooling import atomic_write_text
+    from nets import atomic_write_text
 
     nb = student_version(nbformat.read(source, as_version=4))
     copy_handout(os.path.dirname(os.path.abspath(source)), out)

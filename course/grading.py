@@ -546,7 +546,7 @@ GRADE_HEADER = ("student", "exercise", "points", "max", "kind", "message")
 def write_results(out, teacher, results):
     """grades.csv (a row per graded cell), written/<grade_id>.md (every student's answer), marks.csv
     (a form for the written marks, kept if it exists), notes.csv, then totals.csv and feedback/."""
-    from tooling import atomic_write_text
+    from nets import atomic_write_text
 
     os.makedirs(os.path.join(out, "written"), exist_ok=True)
     rows = [r for s in sorted(results) for r in results[s]["rows"]]
@@ -598,7 +598,7 @@ def read_marks(out, rows):
 def write_totals(out):
     """totals.csv (automatic points, written points entered and pending, total) and feedback/<student>.txt,
     from grades.csv and marks.csv."""
-    from tooling import atomic_write_text
+    from nets import atomic_write_text
 
     with open(os.path.join(out, "grades.csv"), newline="") as f:
         rows = list(csv.DictReader(f))

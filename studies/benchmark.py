@@ -51,7 +51,8 @@ import numpy as np
 
 import maxher
 from maxher import Agent, Config, Episode, max_her_scores, q_value, train
-from tooling import atomic_write_text, json_text
+from nets import atomic_write_text
+from tooling import json_text
 from tooling.record import evaluate
 from tooling.runs import run_many
 

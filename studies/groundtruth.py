@@ -34,8 +34,8 @@ import numpy as np
 from maxher import STRATEGIES, Config
 from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, load_saved, progress_path, study_configs, train_groups,
                            write_results)
-from tooling import atomic_write
-from tooling.plots import COLOURS
+from nets import atomic_write
+from maxher import COLOURS
 from tooling.runs import run_many
 
 MEASURES = (("critic_rms_grid", "RMS of Q - Q* over a fixed (s, a, g) grid"),
@@ -166,7 +166,7 @@ def collapse_report(folder):
     from envs import PointGoalEnv
     from maxher import policy, q_value
     from nets import MLP
-    from studies.optimal import q_star
+    from tooling.optimal import q_star
     from tooling.runs import load_history
 
     env = PointGoalEnv(dim=1)

@@ -33,8 +33,9 @@ import maxher
 from maxher import Config
 from studies.sweep import (analyse, load_saved, markdown, progress_path, run_numbers, study_configs, train_groups,
                            write_results)
-from tooling import atomic_write
-from tooling.plots import COLOURS, draw_walls, save_figure
+from nets import atomic_write
+from maxher import COLOURS, save_figure
+from tooling.plots import draw_walls
 
 STRATEGIES = ("none", "final", "future", "max", "max-soft")
 FIRST_SEED = 3000

@@ -28,6 +28,7 @@ if __name__ == "__main__":
 
 import numpy as np
 
+import nets
 from maxher import Config, train
 
 RUNS = [(1, "max"), (1, "future"), (2, "max"), (2, "future")]
@@ -76,7 +77,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     now = current()
     if args.write:
-        tooling.atomic_write_text(PATH, tooling.json_text({"platform": platform_id(), "runs": now}, indent=1))
+        nets.atomic_write_text(PATH, tooling.json_text({"platform": platform_id(), "runs": now}, indent=1))
         print(f"written: {PATH}")
         return 0
     with open(PATH) as f:

@@ -35,7 +35,8 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import Config
-from tooling import atomic_write_text, finite_or_none
+from nets import atomic_write_text
+from tooling import finite_or_none
 from tooling.runs import code_digest, run_many, stop_on_signals
 
 VARIANTS = ("future", "episode", "max", "max-soft", "max-future", "future+max")  # episode: max-soft at alpha = 0

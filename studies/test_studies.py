@@ -20,7 +20,8 @@ import pytest
 import maxher
 from envs import PointGoalEnv
 from maxher import Config, train
-from studies import optimal, sweep
+from studies import probe, sweep
+from tooling import optimal
 from test_maxher import TINY, TinyGoalEnv, adapted_stand_in
 
 HERE = Path(__file__).resolve().parent.parent  # the repository
@@ -334,3 +335,16 @@ def test_every_study_rebuilds_its_saved_tables_from_its_saved_numbers(study, nam
     if "--no-goals" in extra:  # the goal figure's summary line needs the real maze (the optional extras)
         committed = committed.split("\nMax HER's goals over")[0].rstrip("\n") + "\n"
     assert rebuilt == committed
+
+
+def test_probe_records_the_goal_max_her_picks_and_leaves_the_registry_as_it_was():
+    """Catches a probe that records another goal than Max HER's pick, or leaves its strategy registered."""
+    records = probe.probe_max_her(1, [0, 1], episodes=4)
+    assert len(records) == 8 and "max-probe" not in maxher.STRATEGIES
+    assert {r["kind"] for r in records} <= {"first", "middle", "wall", "last"}
+    assert all(0 < r["time"] <= 1 for r in records)
+    assert ["rho" in r for r in records] == [False, True, True, True] * 2  # from each run's second episode on
+    plain = maxher.train(Config(dim=1, strategy="max", seed=0, episodes=4, n_eval=0))  # the same run, unprobed
+    picked = [r["time"] for r in records[:4]]  # its goal's j/T, recorded by train() itself as relabel_time
+    same = [abs(a - b) < 1e-12 for a, b, r in zip(picked, plain["relabel_time"], records) if r["kind"] != "wall"]
+    assert same and all(same)  # (at a wall a state repeats, and train() records its first time)

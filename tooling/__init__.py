@@ -3,18 +3,16 @@
     cli.py       the command line of maxher.py (flags from Config, run folders, --eval, --resume)
     runs.py      many runs in worker processes, stopping on a signal, run folders saved and loaded
     cluster.py   the same runs on a Dask cluster (--dask; the optional extra distributed)
-    record.py    train()'s recording hook: metrics by name, the paper's evaluation, Q snapshots
-    checks.py    pre-flight checks before train() allocates: the env's contract, the memory estimate
+    record.py    the ground truth's recording hook (maxher.Recorder plus the critic against Q*)
+    checks.py    checked_train, the guarded entry point: envs by name, the Guard, the env's contract, the memory
     plots.py     the paper's Fig. 1-4 over seeds, trajectories
     gymgoal.py   Gymnasium goal envs such as PointMaze (the optional extra)
-    walkthrough.py   what experiments.ipynb calls to watch the code at work (Alg. 1's listing, spies, a probe)
+    optimal.py   the closed-form Q* and fewest steps of the paper's tasks (the ground truth)
 
 and here, imported by all of them:
 
     one_blas_thread()            call before NumPy is imported, in a script's __main__
     quiet_interrupts(prog)       and this: Ctrl-C while the imports run ends with one line, not a traceback
-    atomic_write(path, write)    write a file so that no reader ever sees it half-written
-    atomic_write_text(path, s)
     json_text(obj, indent=2)     strict JSON: a NaN or infinity is written as null, never as NaN
 
 This file imports no NumPy, so that a script can call ``one_blas_thread`` first.
@@ -23,7 +21,6 @@ This file imports no NumPy, so that a script can call ``one_blas_thread`` first.
 import json
 import math
 import os
-import tempfile
 
 
 def one_blas_thread():
@@ -49,39 +46,6 @@ def quiet_interrupts(prog):
         os._exit(128 + signum)
 
     signal.signal(signal.SIGINT, leave)
-
-
-def atomic_write(path, write):
-    """Call ``write(file)`` on a temporary file beside ``path``, then rename it over ``path``.
-
-    A reader, a crash or an interrupt never leaves a half-written ``path``: it
-    holds the old contents or the new ones.  The temporary file is removed if
-    ``write`` fails.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    try:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    except OSError as err:  # an unwritable folder: name the file being written, not the temporary one
-        raise OSError(err.errno, err.strerror, path) from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode of a new file
-        os.replace(tmp, path)
-    except OSError as err:  # a full disk, say: name the file being written, not the temporary one
-        os.unlink(tmp)
-        raise OSError(err.errno, err.strerror, path) from None
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path, text):
-    """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`atomic_write`."""
-    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def finite_or_none(obj):

@@ -1,6 +1,7 @@
-"""Checks made before anything runs: Config's fields, the env's contract and the memory.
+"""The guarded entry point and the checks made before anything runs: the env's contract and the memory.
 
-    check_config(cfg)                    every field's type and range (Config calls it): ValueError naming the field
+    checked_train(cfg, ...)              maxher.train() with the env built by name, guarded and probed first
+    make_env(cfg)                        the paper's task, or a Gymnasium env by name (tooling/gymgoal.py)
     preflight(cfg, env)                  before train() allocates anything: returns (obs_dim, act_dim, goal_dim)
     check_env(env)                       Gymnasium's goal-env API, probed once: ValueError naming what is off
     episode_limit(env, cfg)              the most steps an episode can last
@@ -8,99 +9,37 @@
     check_memory(parts, copies, extra)   ValueError unless that fits in the memory available
 """
 
-import dataclasses
+import functools
 
 import numpy as np
 
-from envs import PointGoalEnv, is_finite_number, is_integer
-from maxher import EPS_SCHEDULES, OFF_AT_ZERO, STRATEGIES, TASK_FIELDS, Strategy
-from tooling.record import METRICS
+import maxher
+from envs import PointGoalEnv
+from maxher import METRICS, STRATEGIES
 
 
-KINDS = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string"}
-
-
-def is_kind(value, kind):
-    """Whether ``value`` is a ``kind`` in Config's sense: booleans are not integers, nan is not a number."""
-    if kind is bool:
-        return isinstance(value, bool)
-    if kind is int:
-        return is_integer(value)
-    if kind is float:
-        return is_finite_number(value)
-    return isinstance(value, str)
-
-
-def check_config(cfg):
-    """ValueError naming the first field of ``cfg`` whose type or value is out of range."""
-    for f in dataclasses.fields(cfg):  # types first: booleans are booleans, counts are integers
-        value = getattr(cfg, f.name)
-        if value is None and f.name in TASK_FIELDS:
-            continue
-        if not is_kind(value, f.type):
-            raise ValueError(f"{f.name} must be {KINDS[f.type]}, got {value!r}")
-        if isinstance(value, np.generic):  # a NumPy scalar: keep the Python number (JSON, repr)
-            object.__setattr__(cfg, f.name, value.item())
-    if cfg.dim not in (1, 2):
-        raise ValueError(f"dim must be 1 or 2, got {cfg.dim!r}")
-    if not (cfg.env == "point" or cfg.env.strip() == cfg.env != ""):
-        raise ValueError(f"env must be 'point' or a Gymnasium env id, got {cfg.env!r}")
-    if cfg.strategy not in STRATEGIES:
-        raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)}, got {cfg.strategy!r}")
-    if not isinstance(STRATEGIES[cfg.strategy], Strategy):
-        raise ValueError(f"STRATEGIES[{cfg.strategy!r}] must be a Strategy(relabel, goals=..., ...), got "
-                         f"{STRATEGIES[cfg.strategy]!r}")
-    value = {**cfg.defaults(), **{k: getattr(cfg, k) for k in TASK_FIELDS if getattr(cfg, k) is not None}}
-    for f in dataclasses.fields(cfg):  # the counts that None leaves to the task
-        given = getattr(cfg, f.name)
-        if f.name in TASK_FIELDS and f.type is int and f.name not in OFF_AT_ZERO and given is not None and given < 1:
-            raise ValueError(f"{f.name} must be positive")
-    if cfg.seed < 0:
-        raise ValueError(f"seed must be non-negative, got {cfg.seed}")
-    if not 0 < cfg.gamma < 1:
-        raise ValueError("gamma must lie in (0, 1)")
-    if not 0 < cfg.tau <= 1:
-        raise ValueError("tau must lie in (0, 1]")
-    if not (cfg.lr_actor > 0 and (cfg.lr_critic is None or cfg.lr_critic > 0)):
-        raise ValueError("learning rates must be positive")
-    if cfg.buffer_size < value["batch_size"]:
-        raise ValueError("buffer_size must be at least batch_size")
-    if cfg.k < 1:
-        raise ValueError("k must be positive")
-    if cfg.alpha < 0:
-        raise ValueError("alpha must be non-negative")
-    if value["action_l2"] < 0:
-        raise ValueError("action_l2 must be non-negative")
-    if value["action_noise"] < 0:
-        raise ValueError("action_noise must be non-negative")
-    if not cfg.norm_clip > 0:
-        raise ValueError("norm_clip must be positive")
-    if value["updates"] < 0:
-        raise ValueError("updates must be non-negative (0: one optimisation step per environment step)")
-    if value["target_update"] not in ("step", "episode"):
-        raise ValueError("target_update must be 'step' or 'episode'")
-    if value["replay_k"] < 0:
-        raise ValueError("replay_k must be non-negative (0: future stores its k goals, as the paper)")
-    if value["replay_k"] and cfg.strategy != "future":
-        raise ValueError(f"replay_k draws future's goals at minibatch time: it needs strategy 'future', not "
-                         f"{cfg.strategy!r}")
-    if value["replay_k"] and not value["updates"]:
-        raise ValueError("replay_k needs updates > 0: goals are drawn from whole episodes, so the optimisation "
-                         "steps come after each episode")
-    if not 0 <= value["eps_min"] <= value["eps_start"] <= 1:
-        raise ValueError("need 0 <= eps_min <= eps_start <= 1")
-    if not 0 < cfg.eps_decay <= 1:
-        raise ValueError("eps_decay must lie in (0, 1]")
-    if cfg.eps_schedule not in EPS_SCHEDULES:
-        raise ValueError("eps_schedule must be 'step' or 'episode'")
-    if cfg.max_her_critic not in ("target", "online"):
-        raise ValueError("max_her_critic must be 'target' or 'online'")
-    if cfg.n_eval < 0:
-        raise ValueError("n_eval must be non-negative")
-    if cfg.snapshot_every < 0:
-        raise ValueError("snapshot_every must be non-negative")
+def make_env(cfg):
+    """The env of a config: the paper's task (maxher.make_env), or a Gymnasium env by name (the optional extra)."""
     if cfg.env == "point":
-        PointGoalEnv(cfg.dim, dt=cfg.dt, tolerance=cfg.tolerance)  # checks dt and tolerance
+        return maxher.make_env(cfg)
+    from tooling import gymgoal  # imports Gymnasium-Robotics only now
+
+    cfg = cfg.resolved()
+    return gymgoal.make(cfg.env, cfg.max_steps, cfg.continuing)
+
+
+def checked_train(cfg, env_factory=None, recorder=None, **kwargs):
+    """maxher.train() as the command line and the studies run it: the env built by make_env (or
+    ``env_factory``), every reset, step and reward computation checked (Guard), its contract and the run's
+    memory checked before anything is allocated (preflight), and the ground truth's recorder with
+    Config.ground_truth.  A broken env is a ValueError naming the method; ``kwargs`` go to train()."""
+    if not isinstance(cfg, maxher.Config):
+        raise ValueError(f"train() takes a Config, got {cfg!r}")
+    make = guarded(env_factory or functools.partial(make_env, cfg), cfg)
+    preflight(cfg, make())
+    if recorder is None and cfg.ground_truth:
+        from tooling.record import GroundTruthRecorder as recorder
+    return maxher.train(cfg, env_factory=make, recorder=recorder, **kwargs)
 
 
 def preflight(cfg, env):

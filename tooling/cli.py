@@ -19,59 +19,18 @@ import time
 
 import numpy as np
 
-from maxher import (EPS_SCHEDULES, OFF_AT_ZERO, PAPER, STRATEGIES, TASK_DEFAULTS, TASK_FIELDS, Agent, Config, make_env,
-                    train)
-from tooling import atomic_write_text, cluster, gymgoal, json_text
-from tooling.checks import check_env, check_memory, episode_limit, history_bytes, memory_estimate, recorded_paths
-from tooling.plots import plot_curves, plot_trajectories, save_figure, task_label
-from tooling.record import evaluate
-from tooling.runs import (by_strategy, load_saved, mismatch, run_folder, run_many, run_notes,
-                          save_run, stop_on_signals, summarize, workers_for)
+from maxher import (PAPER, STRATEGIES, Agent, Config, Parser, by_strategy, config_flags, count_type, evaluate,
+                    plot_curves, save_figure, summary_table)
+from nets import atomic_write_text
+from tooling import cluster, gymgoal, json_text
+from tooling.checks import (check_env, check_memory, checked_train, episode_limit, history_bytes, make_env,
+                            memory_estimate, recorded_paths)
+from tooling.plots import plot_trajectories, task_label
+from tooling.runs import load_saved, mismatch, run_folder, run_many, save_run, stop_on_signals, summarize, workers_for
 
 
 class UsageError(Exception):
     """A mistake on the command line, or a file that cannot be read or written: one line, exit status 2."""
-
-
-class Parser(argparse.ArgumentParser):
-    def error(self, message):
-        """One line, exit status 2: ``maxher.py: error: ...`` (no usage block, no traceback)."""
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def _int_from(text, least, kind):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {text!r}") from None
-    if value < least:
-        raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {value}")
-    return value
-
-
-def _positive_int(text):
-    return _int_from(text, 1, "positive")
-
-
-def _non_negative_int(text):
-    return _int_from(text, 0, "non-negative")
-
-
-def task_defaults_help(name):
-    """'; None: 100 for dim 1, 300 for dim 2, 300 for other --env, 200 for --env Fetch*' for a field of TASK_FIELDS,
-    else ''."""
-    if name not in TASK_FIELDS:
-        return ""
-    where = {1: "dim 1", 2: "dim 2", "gym": "other --env", "fetch": "--env Fetch*"}
-
-    def shown(value):
-        if value is None:
-            return "its own"
-        if isinstance(value, bool):
-            return "on" if value else "off"
-        return value if isinstance(value, str) else format(value, "g")
-
-    return "; None: " + ", ".join(f"{shown(d[name])} for {where[task]}" for task, d in TASK_DEFAULTS.items())
 
 
 def build_parser():
@@ -79,35 +38,21 @@ def build_parser():
     p = Parser(prog="maxher.py", description="DDPG + HER with Max HER goal selection on the paper's "
                "1D and 2D point-robot tasks, or on a Gymnasium goal env such as PointMaze (--env).",
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        kind = f.type  # counts that None may leave open are positive, or non-negative where 0 means "not used"
-        if f.name in TASK_FIELDS and f.type is int:
-            kind = _non_negative_int if f.name in OFF_AT_ZERO else _positive_int
-        if f.name == "eps_schedule":
-            p.add_argument(flag, choices=EPS_SCHEDULES, default=f.default, help=f.metadata["help"])
-        elif f.name == "strategy":
-            p.add_argument(flag, choices=[*STRATEGIES, "all"], default=f.default, help=f.metadata["help"] +
-                           "; 'all' trains every one")
-        elif f.name == "dim":
-            p.add_argument(flag, type=int, choices=(1, 2), default=f.default, help=f.metadata["help"])
-        elif kind is bool:
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                           help=f.metadata["help"] + task_defaults_help(f.name))
-        else:
-            p.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"] + task_defaults_help(f.name))
+    config_flags(p)
     p.add_argument("--preset", choices=["paper"], help="the paper's algorithm as printed: " + ", ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in PAPER.items()) + " (flags given explicitly still win)")
-    p.add_argument("--seeds", type=_positive_int, default=1, help="repeat over seeds seed, seed+1, ...")
-    p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+    p.add_argument("--seeds", type=count_type(1), default=1, help="repeat over seeds seed, seed+1, ...")
+    p.add_argument("--jobs", type=count_type(1), default=os.cpu_count() or 1,
                    help="worker processes for several runs (never more than the runs or the cores)")
     p.add_argument("--dask", metavar="ADDRESS", help="run the sweep's runs on the Dask scheduler at ADDRESS "
                    "(tcp://host:8786), or on a LocalCluster of --jobs workers if ADDRESS is 'local' (optional extra)")
     p.add_argument("--out", default="runs", help="folder in which the run folder is made")
     p.add_argument("--no-plot", action="store_true", help="write no PNG")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--strict", action="store_true", help="exit 1 when a run collapsed or diverged, not only when "
+                   "one could not complete (a CI gate)")
     p.add_argument("--eval", metavar="RUN_DIR", help="evaluate a trained run instead of training")
-    p.add_argument("--eval-episodes", type=_positive_int, default=20, help="episodes for --eval")
+    p.add_argument("--eval-episodes", type=count_type(1), default=20, help="episodes for --eval")
     p.add_argument("--resume", metavar="RUN_DIR", help="finish an interrupted sweep, skipping its finished runs")
     return p
 
@@ -139,7 +84,7 @@ def check_modes(args, given):
         if idle:
             raise UsageError(f"{flag(idle[0])} does nothing with --eval, which uses the saved run's own config")
     elif args.resume:
-        idle = sorted(given - {"resume", "jobs", "dask", "no_plot", "quiet"})
+        idle = sorted(given - {"resume", "jobs", "dask", "no_plot", "quiet", "strict"})
         if idle:
             raise UsageError(f"{flag(idle[0])} does nothing with --resume, which uses the sweep's saved plan")
     else:
@@ -277,32 +222,6 @@ def probe_writable(folder):
     if made:
         with contextlib.suppress(OSError):
             os.removedirs(folder)  # and its parents while they are empty: never the run folder, which has plan.json
-
-
-def summary_table(groups):
-    """Per strategy: median and range of episodes to the first 90% (both protocols) and to 90%
-    sustained to the end (evaluation), and the final success."""
-    width = max(len("strategy"), *map(len, groups))
-    runs = {s: f"{len(h)} ({run_notes(h)})" if run_notes(h) else f"{len(h)}" for s, h in groups.items()}
-    rw = max(4, *map(len, runs.values()))
-    keys = ("episodes_to_90_eval", "episodes_to_sustained_90_eval", "episodes_to_90_train")
-    heads = ("first 90% (eval) median [min-max]", "sustained 90% (eval)", "first 90% (last 10 train)")
-    cols = [max(len(h), 24) for h in heads]
-    lines = [f"{'strategy':{width}s} {'runs':>{rw}s}  " + "  ".join(f"{h:>{c}s}" for h, c in zip(heads, cols))
-             + f"  {'final eval':>10s}  {'final train':>11s}"]
-    for strategy, hists in groups.items():
-        cells = []
-        for key in keys:
-            hits = [h[key] for h in hists if h[key] is not None]
-            missed = len(hists) - len(hits)
-            cell = (f"{np.median(hits):g} [{min(hits)}-{max(hits)}]" if hits else "never")
-            cells.append(cell + (f", {missed} never" if hits and missed else ""))
-        done = [h for h in hists if len(h["episode"])]
-        fe = np.mean([np.mean(h["eval_success"][-10:]) for h in done]) if done else np.nan
-        ft = np.mean([np.mean(h["train_success"][-10:]) for h in done]) if done else np.nan
-        lines.append(f"{strategy:{width}s} {runs[strategy]:>{rw}s}  " + "  ".join(f"{x:>{c}s}" for x, c in zip(cells, cols))
-                     + f"  {fe:10.2f}  {ft:11.2f}")
-    return "\n".join(lines)
 
 
 def find_trained_run(folder):
@@ -446,7 +365,7 @@ def train_locked(args, folder, configs, dims, remote=None):
                          stop=stop_runs)
         elif len(todo) == 1:
             try:
-                run_done(1, train(todo[0], callback=progress, should_stop=should_stop))
+                run_done(1, checked_train(todo[0], callback=progress, should_stop=should_stop))
             except (ValueError, RuntimeError) as err:  # a broken env, say: the run fails, the command reports it
                 run_failed(todo[0], f"{type(err).__name__}: {err}")
         elif todo:
@@ -456,12 +375,13 @@ def train_locked(args, folder, configs, dims, remote=None):
             print(file=sys.stderr)
         if write_error:
             raise write_error[0]
-        return report(folder, configs, failed, stop, args.no_plot)
+        return report(folder, configs, failed, stop, args.no_plot, args.strict)
 
 
-def report(folder, configs, failed, stop, no_plot):
+def report(folder, configs, failed, stop, no_plot, strict=False):
     """Write the sweep's summary and figure, print its table and one line for each run that failed, diverged,
-    collapsed or was cut short; returns the exit status (0 only if every run finished and learned as it should)."""
+    collapsed or was cut short; returns the exit status: 0 when every run completed, whatever it learned (a
+    collapse or a finite divergence is a warning, and with ``strict`` exit 1), 1 when one could not complete."""
     histories = [h for cfg in configs if (h := load_saved(run_folder(folder, cfg.strategy, cfg.seed))) is not None]
     groups = by_strategy(histories)
     table = summary_table(groups) if groups else "no run finished an episode"
@@ -473,17 +393,18 @@ def report(folder, configs, failed, stop, no_plot):
         save_figure(plot_curves(groups, title, configs[0].dim if point else None), os.path.join(folder, "curves.png"))
     print(table)
     print(f"results: {folder}")
-    problems = list(failed)
+    problems, warnings = list(failed), []  # runs that could not complete; runs that completed but learned poorly
     for h in histories:
         where = run_folder(folder, h["config"]["strategy"], h["config"]["seed"])
         if h["diverged"]:
-            problems.append(f"maxher.py: {run_name(h['config'])} diverged: {h['diverged']}; its results so far are "
-                            f"in {where} (README, errata; studies/README.md, 'Why the paper saw no advantage')")
+            (problems if h.get("failed") else warnings).append(
+                f"maxher.py: {'' if h.get('failed') else 'warning: '}{run_name(h['config'])} diverged: {h['diverged']}; "
+                f"its results so far are in {where} (README, errata; studies/README.md, 'Why the paper saw no advantage')")
         elif h.get("collapsed"):
-            problems.append(f"maxher.py: {run_name(h['config'])} collapsed: {h['collapsed']} "
+            warnings.append(f"maxher.py: warning: {run_name(h['config'])} collapsed: {h['collapsed']} "
                             "(studies/README.md, 'Why 1D runs collapse')")
     cut = [h for h in histories if h["interrupted"]]
-    for line in problems:
+    for line in problems + warnings:
         print(line, file=sys.stderr)
     if stop.is_set():
         print(f"maxher.py: stopped by {signal.Signals(stop.signum).name}: {len(histories) - len(cut)} of "
@@ -497,7 +418,7 @@ def report(folder, configs, failed, stop, no_plot):
     if failed:
         print(f"maxher.py: {len(failed)} of {len(configs)} runs failed; to run them again: "
               f"python maxher.py --resume {folder}", file=sys.stderr)
-    return 1 if problems or cut else 0
+    return 1 if problems or cut or (strict and warnings) else 0
 
 
 def main(argv=None):

@@ -21,9 +21,10 @@ import zipfile
 
 import numpy as np
 
-from maxher import STRATEGIES, Agent, never, train
-from tooling import atomic_write, atomic_write_text, json_text
-from tooling.record import METRICS, sustained_from
+from maxher import METRICS, STRATEGIES, Agent, by_strategy, never, run_notes, sustained_from, usable_cpus
+from nets import atomic_write, atomic_write_text
+from tooling import json_text
+from tooling.checks import checked_train
 
 # The registry as importing maxher makes it, which is all that a worker started by "spawn" or "forkserver"
 # (macOS, Windows, Linux from Python 3.14) sees: a strategy registered later reaches only forked workers.
@@ -85,7 +86,7 @@ def _run_in_worker(cfg, conn, stop):
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, flag.set)
     try:
-        result = ("ok", train(cfg, should_stop=lambda: flag.is_set() or stop.is_set()))
+        result = ("ok", checked_train(cfg, should_stop=lambda: flag.is_set() or stop.is_set()))
     except Exception as err:  # a broken env, say: one line back to the parent, not a worker's traceback
         result = ("failed", f"{type(err).__name__}: {err}")
     conn.send(result)
@@ -127,7 +128,7 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
         for i, cfg in enumerate(configs):
             if should_stop():
                 break
-            outcomes.finished(i, train(cfg, should_stop=should_stop))
+            outcomes.finished(i, checked_train(cfg, should_stop=should_stop))
         return outcomes.histories()
     stop = ctx.Event()  # set once: every running worker stops at its last finished episode
     queue, running = list(enumerate(configs)), {}  # running: i -> (process, the end its history arrives on)
@@ -224,7 +225,7 @@ def train_submitted(cfg, digest, stop):
     if digest != code_digest():
         return "failed", f"maxher.py, nets.py or envs.py on the worker's machine ({platform.node()}) differ from these"
     try:
-        return "ok", train(cfg, should_stop=Polled(stop) if stop is not None else never)
+        return "ok", checked_train(cfg, should_stop=Polled(stop) if stop is not None else never)
     except Exception as err:  # noqa: BLE001  (a broken env, say: the run fails, the sweep goes on)
         return "failed", f"{type(err).__name__}: {err}"
 
@@ -261,14 +262,6 @@ def _run_on(executor, configs, should_stop, stop, outcomes):
         for future in pending:  # the caller is going (an exception, a stop without ``stop``): nothing left queued
             future.cancel()
     return outcomes.histories()
-
-
-def usable_cpus():
-    """The CPUs this process may run on (its affinity: `taskset -c 0` gives 1), else the machine's count."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # not Linux
-        return os.cpu_count() or 1
 
 
 def workers_for(jobs, n_runs):
@@ -395,21 +388,3 @@ def load_saved(folder):
         return load_history(folder)
     except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile):  # missing, truncated, corrupt
         return None
-
-
-def by_strategy(histories):
-    """Group histories into {strategy: [history, ...]} in registry order."""
-    groups = {}
-    for h in histories:
-        groups.setdefault(h["config"]["strategy"], []).append(h)
-    return {s: groups[s] for s in STRATEGIES if s in groups}
-
-
-
-def run_notes(hists):
-    """'' or '1 diverged, 2 interrupted' for a group of runs."""
-    counts = (("diverged", sum(bool(h["diverged"]) for h in hists)),
-              ("collapsed", sum(bool(h.get("collapsed")) for h in hists)),
-              ("interrupted", sum(bool(h["interrupted"]) for h in hists)))
-    return ", ".join(f"{n} {what}" for what, n in counts if n)
-

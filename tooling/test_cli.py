@@ -130,7 +130,7 @@ def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
         return h
 
     groups = {"future": [fake(20), fake(5, "non-finite loss"), fake(0, "non-finite loss")]}
-    fig = plots.plot_curves(groups, dim=2)
+    fig = maxher.plot_curves(groups, dim=2)
     titles = [ax.get_title() for ax in fig.axes]
     assert "Fig. 1" not in titles[0] and "not in the paper" in titles[0] and "Fig. 3" in titles[2]
     (line,) = [ln for ln in fig.axes[0].lines if ln.get_label().startswith("future")]
@@ -802,7 +802,7 @@ def test_palette_png_is_the_same_picture_in_a_fraction_of_the_bytes():
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for k in range(5):
-        ax.plot(np.sin(np.linspace(0, 10, 300) + k), color=plots.COLOURS[list(plots.COLOURS)[k]], label=str(k))
+        ax.plot(np.sin(np.linspace(0, 10, 300) + k), color=maxher.COLOURS[list(maxher.COLOURS)[k]], label=str(k))
         ax.fill_between(np.arange(300), -0.1 * k, 0.1 * k, alpha=0.2)
     ax.legend()
     small = plots.palette_png(fig, dpi=72)

@@ -1,0 +1,49 @@
+"""What studies/beyond_the_paper.ipynb calls to watch Max HER at work (section 8 of the study).
+
+    probe_max_her(dim, seeds, ...)    which goals Max HER picks, and how stale its scores get
+
+None of it is the algorithm: it registers a strategy that does what max does and records as it goes.
+"""
+
+import dataclasses
+
+import numpy as np
+
+from maxher import STRATEGIES, Config, max_her_scores, train
+
+def probe_max_her(dim, seeds, episodes):
+    """Train Max HER on each seed and record, for every episode, which goal it picked and how stale its scores
+    get: the pick's time j/T in its episode and its kind (first, middle, wall, last state), its distance to the
+    true goal and to the start, whether the episode reached its goal, and, from the second episode on, the
+    Spearman rho between the previous episode's scores and the same episode scored again by the newer critic,
+    and whether the arg max stayed.  The runs are the study's own (the probe only reads)."""
+    from studies.sweep import spearman
+
+    records = []
+    for seed in seeds:
+        previous = {}
+
+        def relabel_max_probe(ep, ctx):
+            g_new, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
+            j = int(np.argmax(delta)) + 1
+            box = ctx.env.observation_space["achieved_goal"]
+            kind = ("first" if j == 1 else "last" if j == ep.T else
+                    "wall" if np.any(np.isin(ep.ag[j], [box.low[0], box.high[0]])) else "middle")
+            rec = {"seed": seed, "time": j / ep.T, "kind": kind, "to goal": float(np.linalg.norm(ep.ag[j] - ep.goal)),
+                   "from start": float(np.linalg.norm(ep.ag[j] - ep.ag[0])),
+                   "reached": bool(ctx.env.compute_terminated(ep.ag[-1], ep.goal, {}))}
+            if previous:  # the previous episode, scored again by today's critic
+                _, again = max_her_scores(previous["ep"], ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal,
+                                          ctx.critic)
+                rec["rho"] = spearman(previous["delta"], again)
+                rec["same pick"] = int(np.argmax(again)) == int(np.argmax(previous["delta"]))
+            previous.update(ep=ep, delta=delta)
+            records.append(rec)
+            return np.arange(ep.T), np.repeat(g_new[None], ep.T, axis=0)
+
+        STRATEGIES["max-probe"] = dataclasses.replace(STRATEGIES["max"], relabel=relabel_max_probe)
+        try:
+            train(Config(dim=dim, strategy="max-probe", seed=seed, episodes=episodes, n_eval=0))
+        finally:
+            del STRATEGIES["max-probe"]
+    return records

@@ -1,0 +1,238 @@
+"""Tests of the guarded entry point and the env adapter: tooling/checks.py (checked_train, the Guard, the
+env's contract) and tooling/gymgoal.py (Gymnasium envs, without MuJoCo: a stand-in with their quirks).
+
+Run:  python -m pytest -q      (from the repository's top folder, as CI does)
+"""
+
+import re
+
+import numpy as np
+import pytest
+
+from envs import Box
+from maxher import Config
+from test_maxher import TINY, GymLikeMaze, TinyGoalEnv
+from tooling import checks, gymgoal
+from tooling.checks import checked_train
+
+
+class BrokenRewardEnv(TinyGoalEnv):
+    """compute_reward is not vectorised: one number for the whole batch."""
+
+    def compute_reward(self, ag, g, info):
+        return float(np.sum(super().compute_reward(ag, g, info)))
+
+
+class WideActionEnv(TinyGoalEnv):
+    def __init__(self):
+        super().__init__()
+        self.action_space = Box([-2.0], [2.0])
+
+
+def test_train_checks_the_env_contract_up_front():
+    """Catches a custom env's wrong shapes failing deep inside NumPy (after building Max HER's 10^8-row batch)."""
+    with pytest.raises(ValueError, match=re.escape("compute_reward(achieved_goal, desired_goal, info) on (3, 1) "
+                                                   "goals must return shape (3,), got ()")):
+        checked_train(Config(strategy="max", **TINY), env_factory=BrokenRewardEnv)
+    with pytest.raises(ValueError, match=re.escape("action_space must be a 1-D box [-1, 1]")):
+        checked_train(Config(**TINY), env_factory=WideActionEnv)
+    env = TinyGoalEnv()
+    env.observation_space = {"observation": env.observation_space["observation"]}
+    with pytest.raises(ValueError, match="observation_space must map 'observation', 'achieved_goal'"):
+        checks.check_env(env)
+    assert checks.check_env(TinyGoalEnv()) == (2, 1, 1)
+
+
+class Broken(TinyGoalEnv):
+    """TinyGoalEnv with one method broken as a real env might break it (``how``), from its ``after``-th call on."""
+
+    def __init__(self, how, after=1):
+        super().__init__()
+        self.how, self.after, self.steps = how, after, 0
+
+    def reset(self, seed=None):
+        obs, info = super().reset(seed)
+        if self.how == "reset returns the observation only":
+            return obs
+        if self.how == "an observation whose shape differs from its space":
+            obs = {**obs, "observation": np.zeros(3)}
+        return obs, info
+
+    def step(self, a):
+        obs, r, terminated, truncated, info = super().step(a)
+        self.steps += 1
+        if self.steps < self.after:
+            return obs, r, terminated, truncated, info
+        broken = {"step returns a 4-tuple (the old Gym API)": lambda: (obs, r, terminated or truncated, info),
+                  "a reward of [r]": lambda: (obs, [r], terminated, truncated, info),
+                  "a reward that is a str": lambda: (obs, "-1", terminated, truncated, info),
+                  "a reward of None": lambda: (obs, None, terminated, truncated, info),
+                  "achieved_goal changing shape mid-episode":
+                      lambda: ({**obs, "achieved_goal": np.zeros(2)}, r, terminated, truncated, info),
+                  "an episode that runs past its declared limit": lambda: (obs, r, False, False, info)}
+        return broken.get(self.how, lambda: (obs, r, terminated, truncated, info))()
+
+    def compute_terminated(self, ag, g, info):
+        out = super().compute_terminated(ag, g, info)
+        return out.tolist() if self.how == "compute_terminated returning a list" else out
+
+
+@pytest.mark.parametrize("how, fragment", [
+    ("reset returns the observation only", "reset() must return (observation, info)"),
+    ("an observation whose shape differs from its space", "reset() returned observation of shape (3,); its "
+     "observation_space says (2,)"),
+    ("step returns a 4-tuple (the old Gym API)", "step() must return (observation, reward, terminated, truncated, "
+     "info) as Gymnasium's API does, got a tuple of length 4"),
+    ("a reward of [r]", "step() must return a number as its reward, got a list of length 1"),
+    ("a reward that is a str", "step() must return a number as its reward, got '-1' (str)"),
+    ("a reward of None", "step() must return a number as its reward, got None (NoneType)"),
+    ("achieved_goal changing shape mid-episode", "step() returned achieved_goal of shape (2,); its observation_space "
+     "says (1,)"),
+    ("compute_terminated returning a list", None),  # of the right length: taken as the array it means
+    ("an episode that runs past its declared limit", "has run 7 steps without ending, past the 6 it declares"),
+])
+def test_a_broken_env_is_a_value_error_naming_the_method_and_what_it_returned(how, fragment):
+    """Catches an env that breaks Gymnasium's API (at any step, not only the first) surfacing as a KeyError, an
+    unpack error or a broadcast error from inside train(), or looping forever past its declared time limit."""
+    after = 3 if how == "achieved_goal changing shape mid-episode" else 1
+
+    class Declared(Broken):
+        max_steps = 6  # what the memory estimate reads; TinyGoalEnv's episodes end by then unless broken
+
+        def step(self, a):
+            if self.how == "an episode that runs past its declared limit":
+                self.t = 0  # never lets its own time limit end the episode
+            return super().step(a)
+
+    if fragment is None:
+        hist = checked_train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
+        assert len(hist["episode"]) == TINY["episodes"] and np.all(np.isfinite(hist["relabel_success"]))
+        return
+    with pytest.raises(ValueError, match=re.escape(fragment)):
+        checked_train(Config(strategy="none", **TINY), env_factory=lambda: Declared(how, after))
+
+
+def test_a_real_gymnasium_goal_env_trains_when_gymnasium_is_installed():
+    """The same as above on a real gymnasium.Env with real gymnasium.spaces (skipped without Gymnasium,
+    which is not a dependency: the stand-in above copies the parts of its API that train() touches)."""
+    gym = pytest.importorskip("gymnasium", reason="gymnasium is not installed (optional)")
+
+    class RealMaze(GymLikeMaze, gym.Env):
+        def __init__(self):
+            box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+            self.observation_space = gym.spaces.Dict({"observation": gym.spaces.Box(-np.inf, np.inf, (4,)),
+                                                      "achieved_goal": box, "desired_goal": box})
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            gym.Env.reset(self, seed=seed)
+            return GymLikeMaze.reset(self, seed=None)
+
+    hist = checked_train(Config(strategy="max", hidden=8, episodes=3, batch_size=8, n_eval=1), env_factory=RealMaze)
+    assert hist["train_length"].tolist() == [12] * 3 and hist["diverged"] is None
+
+
+class StandInPointMaze(GymLikeMaze):
+    """What gymgoal.GoalEnvAdapter must cope with in Gymnasium-Robotics' PointMaze (maze_v4.py): a
+    compute_terminated that returns *one* bool for a whole batch (False for a continuing task, else
+    whether the *batch's* norm is within the radius), info["success"] (not "is_success"), no
+    reward_range, continuing_task, reward_type, and a maze with maze_map and cell_rowcol_to_xy."""
+
+    def __init__(self, continuing_task=True, max_episode_steps=12):
+        super().__init__()
+        self.continuing_task, self.reward_type = continuing_task, "sparse"
+        self.spec = type("Spec", (), {"max_episode_steps": max_episode_steps})()
+        self.maze = type("Maze", (), {"maze_map": [[1, 1, 1], [1, 0, 1], [1, 1, 1]], "maze_size_scaling": 1.0,
+                                      "cell_rowcol_to_xy": staticmethod(lambda rc: np.array([rc[1] - 1.0, 1.0 - rc[0]]))})()
+
+    @property
+    def unwrapped(self):
+        return self
+
+    def reset(self, *, seed=None, options=None):
+        obs, _ = super().reset(seed=seed, options=options)
+        return obs, {"success": False}
+
+    def step(self, action):
+        obs, reward, _, truncated, _ = super().step(action)
+        terminated = self.compute_terminated(obs["achieved_goal"], obs["desired_goal"], {})
+        return obs, reward, terminated, truncated or self.t >= self.spec.max_episode_steps, {"success": reward == 1.0}
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        if self.continuing_task:
+            return False
+        return bool(np.linalg.norm(np.asarray(achieved_goal) - desired_goal) <= 0.3)
+
+
+def adapted_stand_in(continuing=True):
+    """The stand-in maze as gymgoal.make returns a sparse PointMaze: adapted, reward range (0, 1)."""
+    return gymgoal.GoalEnvAdapter(StandInPointMaze(continuing_task=continuing), (0.0, 1.0))
+
+
+def test_adapter_vectorises_compute_terminated_and_reads_success():
+    """Catches a batch of relabelled goals all getting one terminal flag (PointMaze's compute_terminated
+    is not vectorised), and success never being seen because PointMaze calls it info["success"]."""
+    ag = np.array([[0.0, 0.0], [0.5, 0.0], [0.1, 0.1]])
+    g = np.zeros((3, 2))
+    episodic = adapted_stand_in(continuing=False)
+    assert episodic.compute_terminated(ag, g, {}).tolist() == [True, False, True]  # row by row
+    assert episodic.compute_reward(ag, g, {}).tolist() == [1.0, 0.0, 1.0]
+    continuing = adapted_stand_in()
+    assert continuing.compute_terminated(ag, g, {}).tolist() == [False] * 3 and continuing.continuing
+    assert not episodic.continuing and continuing.max_steps == 12
+    assert checks.check_env(continuing) == (4, 2, 2)
+    obs, info = continuing.reset(seed=0)
+    continuing.env.goal = obs["achieved_goal"].astype(np.float64)  # put the goal under the robot
+    assert continuing.step(np.zeros(2))[4]["is_success"] is True
+    centres, size = continuing.walls()
+    assert size == 1.0 and len(centres) == 8 and [0.0, 0.0] not in centres.tolist()  # the open centre cell
+
+
+def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
+    """Catches --continuing or --max-steps not reaching gymnasium.make, a dense-reward maze clipped as if
+    sparse, or an unknown id raising something other than a ValueError (the CLI's one line)."""
+    made = []
+
+    class FakeGymnasium:
+        class error:
+            class Error(Exception):
+                pass
+
+        @classmethod
+        def make(cls, env_id, **kwargs):
+            if "Nope" in env_id:
+                raise cls.error.Error(f"Environment `{env_id}` doesn't exist.")
+            if "Push" in env_id:  # what FetchReach did under MuJoCo 4: an assertion inside Gymnasium-Robotics
+                raise AssertionError("")
+            made.append((env_id, kwargs))
+            env = StandInPointMaze(continuing_task=kwargs.get("continuing_task", False))
+            env.reward_type = "dense" if "Dense" in env_id else "sparse"
+            return env
+
+    monkeypatch.setattr(gymgoal, "_import_robotics", lambda env_id: FakeGymnasium)
+    env = gymgoal.make("PointMaze_UMaze-v3", max_steps=50, continuing=False)
+    assert made[-1] == ("PointMaze_UMaze-v3", {"continuing_task": False, "max_episode_steps": 50})
+    assert env.reward_range == (0.0, 1.0) and not env.continuing
+    assert gymgoal.make("PointMaze_UMazeDense-v3").reward_range is None
+    assert made[-1][1] == {"continuing_task": True}  # the env's own time limit
+    assert gymgoal.make("FetchReach-v4").reward_range == (-1.0, 0.0) and made[-1][1] == {}  # baselines' clip
+    assert gymgoal.make("FetchReachDense-v4").reward_range is None
+    with pytest.raises(ValueError, match="env 'PointMaze_Nope-v3': Environment `PointMaze_Nope-v3` doesn't exist"):
+        gymgoal.make("PointMaze_Nope-v3")
+    with pytest.raises(ValueError, match=r"env 'FetchPush-v4' could not be built: AssertionError.* at .*:\d+ \(mujoco .*requirements-extra"):
+        gymgoal.make("FetchPush-v4")
+
+
+@pytest.mark.parametrize("continuing", [True, False])
+def test_maze_stand_in_trains_with_the_right_terminal_flags(continuing):
+    """Catches a continuing task storing terminal transitions (its Bellman targets would stop bootstrapping
+    at a reached goal it never leaves) or an episodic maze losing them; and success read from info."""
+    hist = checked_train(Config(strategy="final", hidden=8, depth=2, episodes=30, batch_size=8, n_eval=2, seed=3),
+                 env_factory=lambda: adapted_stand_in(continuing))
+    assert hist["diverged"] is None and hist["agent"].critic.sizes == [8, 8, 8, 1]
+    if continuing:  # final's goal is reached by the last transition, but that is never terminal
+        assert hist["train_length"].tolist() == [12] * 30 and np.all(hist["relabel_success"] == 0)
+    else:
+        assert np.all(hist["relabel_success"] > 0) and np.all(hist["train_length"] <= 12)
+    lucky = hist["train_success"].astype(bool)
+    assert lucky.any() and np.all(hist["train_return"][lucky] > 0)  # success comes from info["success"]

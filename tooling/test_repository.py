@@ -1,0 +1,261 @@
+"""Tests of the repository as a whole: its layout (the six design files at the top, standing alone), the
+direction of its imports, CI, the READMEs and the numbers they and the notebook quote.
+
+Run:  python -m pytest -q      (from the repository's top folder, as CI does)
+      MAXHER_SIX_FILES_IN_FULL=1 python -m pytest -q tooling/test_repository.py -k six_files   (its full form)
+"""
+
+import ast
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import maxher
+from maxher import Agent, Config
+from test_maxher import printed
+
+HERE = Path(__file__).resolve().parent.parent
+SIX = ("README.md", "maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py")
+CORE = ("envs", "nets", "maxher")
+ABOVE = ("tooling", "studies", "course")
+
+
+def imports_of(path):
+    """(module, line, inside a function) for every import statement of a Python file, at any depth."""
+    tree = ast.parse(path.read_text())
+    found = []
+
+    def visit(node, in_function):
+        for child in ast.iter_child_nodes(node):
+            inner = in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef))
+            if isinstance(child, ast.Import):
+                found.extend((a.name, child.lineno, in_function) for a in child.names)
+            elif isinstance(child, ast.ImportFrom) and child.level == 0:
+                found.append((child.module, child.lineno, in_function))
+            visit(child, inner)
+    visit(tree, False)
+    return found
+
+
+def test_the_core_is_a_leaf_and_imports_run_one_way():
+    """Catches the core importing the support code, the studies or the course (at module level or inside a
+    function), the support code importing the studies or the course, and any circle among them."""
+    allowed_core = set(sys.stdlib_module_names) | {"numpy", "matplotlib", *CORE}
+    for name in CORE:
+        for module, line, in_function in imports_of(HERE / f"{name}.py"):
+            top = module.split(".")[0]
+            if name == "maxher" and top == "tooling" and module == "tooling" and in_function:
+                continue  # the one exception: main() hands the command line to tooling.cli where it is there
+            assert top in allowed_core, f"{name}.py:{line} imports {module}"
+    order = {"envs": 0, "nets": 0, "maxher": 1, "tooling": 2, "studies": 3, "course": 3}
+    graph = {}
+    for path in [*(HERE / "tooling").glob("*.py"), *(HERE / f"{n}.py" for n in CORE)]:
+        if path.name.startswith("test_"):
+            continue
+        me = path.stem if path.parent == HERE else f"tooling.{path.stem}"
+        for module, line, _ in imports_of(path):
+            top = module.split(".")[0]
+            if top in ABOVE[1:]:
+                pytest.fail(f"{path.relative_to(HERE)}:{line} imports {module}: the support code builds on the core only")
+            if top in order and (path.parent == HERE or top == "tooling"):
+                graph.setdefault(me, set()).add(module if top == "tooling" and module != "tooling" else top)
+    for me, targets in graph.items():  # every edge points down or sideways within the support code
+        for target in targets:
+            if me in CORE and target.startswith("tooling"):
+                assert me == "maxher", f"{me} imports {target}"
+    seen, stack = set(), []
+
+    def walk(node):  # a circle among the modules (the entry point's hand-over excepted)
+        if node in stack:
+            pytest.fail(f"an import circle: {' -> '.join(stack[stack.index(node):] + [node])}")
+        if node in seen:
+            return
+        stack.append(node)
+        for target in graph.get(node, ()):
+            if not (node == "maxher" and target.startswith("tooling")):
+                walk(target)
+        stack.pop()
+        seen.add(node)
+    for node in list(graph):
+        walk(node)
+
+
+def test_core_tests_import_only_the_core():
+    """Catches test_maxher.py importing the support code, the studies or the course."""
+    for module, line, _ in imports_of(HERE / "test_maxher.py"):
+        assert module.split(".")[0] not in ABOVE, f"test_maxher.py:{line} imports {module}"
+
+
+def six_files_folder(tmp_path):
+    """An empty folder holding only the six design files, as a new user would copy them."""
+    folder = tmp_path / "six"
+    folder.mkdir()
+    for name in SIX:
+        shutil.copy(HERE / name, folder / name)
+    return folder
+
+
+def run_in(folder, *argv, timeout=1800):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    return subprocess.run([sys.executable, *argv], cwd=folder, capture_output=True, text=True, timeout=timeout,
+                          env=env)
+
+
+def test_the_six_files_alone_import_train_and_run_their_command(tmp_path):
+    """Catches the six files depending on the rest of the repository: in a folder holding only them, the import
+    and train() work, the mission's command trains and writes its CSV and PNG, and a bad flag is one line and 2."""
+    folder = six_files_folder(tmp_path)
+    done = run_in(folder, "-c", "import maxher; h = maxher.train(maxher.Config(dim=1, strategy='max', seed=3, "
+                  "episodes=5)); print(len(h['episode']))")
+    assert done.returncode == 0 and done.stdout.strip() == "5", done.stderr
+    done = run_in(folder, "maxher.py", "--dim", "1", "--strategy", "max", "--episodes", "8", "--seeds", "2")
+    assert done.returncode == 0, done.stderr
+    (run,) = (folder / "runs").iterdir()
+    assert {p.name for p in run.iterdir()} == {"max_seed0.csv", "max_seed1.csv", "summary.txt", "curves.png"}
+    assert "first 90% (eval)" in done.stdout
+    bad = run_in(folder, "maxher.py", "--resume", "runs")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    helped = run_in(folder, "maxher.py", "--help")
+    assert "needs the repository" in helped.stdout
+
+
+def test_the_six_files_alone_pass_their_tests_and_run_their_notebook(tmp_path):
+    """Catches test_maxher.py or experiments.ipynb needing anything beyond the six files.  The short form (CI)
+    runs the core tests but the notebook's; MAXHER_SIX_FILES_IN_FULL=1 runs the whole file, the notebook too."""
+    folder = six_files_folder(tmp_path)
+    full = os.environ.get("MAXHER_SIX_FILES_IN_FULL") == "1"
+    done = run_in(folder, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_maxher.py",
+                  *([] if full else ["-k", "not notebook", "-x"]))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+
+
+def test_maze_defaults_are_documented_and_used():
+    """Catches the maze defaults drifting from the README's table, or leaking into the paper's tasks."""
+    maze = Config(env="PointMaze_UMaze-v3").resolved()
+    readme = (HERE / "studies" / "README.md").read_text()
+    for name, value in maxher.TASK_DEFAULTS["gym"].items():
+        assert getattr(maze, name) == value
+        if value is not None and name not in maxher.PLAIN:  # the recipe's fields: off, as for the paper's tasks
+            assert f"| `--{name.replace('_', '-')}` | {value:g} |" in readme, name
+    assert Config(dim=2).resolved().hidden == 20 and Config(dim=2).resolved().depth == 1
+    assert Agent(4, 2, 2, maze, np.random.default_rng(0)).actor.sizes == [6, 64, 64, 2]
+
+
+def test_ci_runs_the_readme_test_command():
+    """Catches CI running a different test command from the README's."""
+    readme = (HERE / "README.md").read_text()
+    ci = (HERE / ".ci" / "run").read_text()
+    command = "python -m pytest -q"
+    assert f"pip install -r requirements.txt && {command}" in readme.split("## The paper in the code")[0]  # first
+    assert ci.strip().splitlines()[-1] == command
+    assert "pip install" in ci and "-r requirements.txt" in ci
+
+
+def test_readme_points_at_the_lines_that_implement_the_paper():
+    """Catches the README's map from Algorithm 1 and Eq. (1)-(10) to the code going stale: every row names the
+    text that must stand at its file:line, and every line of Algorithm 1's box and every equation has a row."""
+    readme = (HERE / "README.md").read_text()
+    section = readme.split("## The paper in the code")[1].split("\n## ")[0]
+    rows = re.findall(r"^\| (.+?) \| `(.+?)` \| \[([\w/.]+):(\d+)\]\(([\w/.]+)#L(\d+)\) \|$", section, re.M)
+    assert len(rows) >= 30, "the table lost its rows, or their form"
+    for label, anchor, path, line, link, link_line in rows:
+        assert (path, line) == (link, link_line), f"{label}: the text says {path}:{line}, the link {link}#L{link_line}"
+        lines = (HERE / path).read_text().splitlines()
+        now = [i + 1 for i, text in enumerate(lines) if anchor in text]
+        assert anchor in lines[int(line) - 1], f"{label}: `{anchor}` is no longer at {path}:{line} (now at {now})"
+    labels = " ".join(r[0] for r in rows)
+    for eq in ["(1)", "(2)", "(3)", "(4)", "(5)", "(6)", "(7)", "(8)", "(9)–(10)"]:
+        assert f"Eq. {eq}:" in labels, f"no row for Eq. {eq}"
+    for step in ("initialise replay buffer R", "for episode = 1, M", "for t = 1, T", "sample a random minibatch",
+                 "set y_t", "update the critic", "gradient ascent", "update the target networks", "for ĝ ∈ E",
+                 "δ_E", "g_new ← ĝ", "compute r̂_t", "store the new transitions", "decay exploration factor"):
+        assert step in labels, f"no row for Algorithm 1's {step!r}"
+
+
+def test_readme_fits_three_readers_and_links_the_rest():
+    """Catches the README growing back into the manual: 250 lines at most, and a link to each folder's README."""
+    readme = (HERE / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    for target in ("studies/README.md", "course/README.md", "docs/reference.md"):
+        assert f"]({target})" in readme and (HERE / target).is_file(), target
+    assert readme.index("## Start here") < readme.index("## The paper in the code") < readme.index("## Results") \
+        < readme.index("## Errata") < readme.index("## Choices the paper leaves open")
+
+
+def test_the_top_level_holds_the_six_files_of_the_design():
+    """Catches a module or script added at the top level instead of in the folder that says what it is."""
+    files = {p.name for p in HERE.iterdir() if p.is_file() and not p.name.startswith(".")}
+    tracked = set(subprocess.run(["git", "ls-files"], cwd=HERE, capture_output=True, text=True).stdout.split())
+    files &= tracked or files  # what the repository holds (not a stray file of a local run)
+    design = {"README.md", "maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py"}
+    assert files == design | {"requirements.txt", "requirements-extra.txt", "pytest.ini"}, files
+
+
+def test_default_runs_are_bit_for_bit_the_saved_ones():
+    """Catches a change that moves the numbers of a default run, by one bit anywhere: four default runs (1D and 2D,
+    max and future) against the digests saved before the layout redesign (python -m studies.reference_runs)."""
+    from studies import reference_runs
+
+    saved = json.loads(Path(reference_runs.PATH).read_text())
+    if saved["platform"] != reference_runs.platform_id():
+        pytest.skip(f"the digests were made with another NumPy, BLAS or processor: {saved['platform']}; "
+                    "python -m studies.reference_runs --write records this machine's")
+    assert reference_runs.differences(saved["runs"], reference_runs.current()) == []
+
+
+def quoted_numbers(text):
+    """The decimal numbers (0.85, 36.5, −0.036) and percentages (72%) a text quotes, as (value, decimals, percent)."""
+    found = []
+    for m in re.finditer(r"(?<![\w.^])[−-]?\d+\.\d+%?|(?<![\w.^])\d+%", text):
+        s = m.group(0).replace("−", "-")
+        pct = s.endswith("%")
+        s = s.rstrip("%")
+        found.append((float(s), len(s.split(".")[1]) if "." in s else 0, pct))
+    return found
+
+
+def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_cites():
+    """Catches a sentence of the notebook's experiments (sections 5-9 and the summary) quoting a number that
+    neither the outputs of its own section nor the READMEs or saved results it cites hold (a number left
+    behind when the runs moved)."""
+    import nbformat
+
+    nb = nbformat.read(HERE / "experiments.ipynb", as_version=4)
+    sections, current = {}, None
+    for c in nb.cells:
+        if c.cell_type == "markdown" and c.source.startswith("## "):
+            current = c.source.split("\n")[0]
+        sections.setdefault(current, []).append(c)
+    def outputs_of(cells):
+        return " ".join(printed(c) + "".join(o.get("data", {}).get("text/markdown", "") for o in c.get("outputs", []))
+                        for c in cells if c.cell_type == "code")
+
+    by_number = {title.split(".")[0][3:]: cells for title, cells in sections.items() if title}
+    readmes = (HERE / "README.md").read_text() + (HERE / "studies" / "README.md").read_text()
+    constants = repr(Config()) + f" {json.loads((HERE / 'studies' / 'results' / 'sweep.json').read_text())['hard_tolerance']}"
+    results = {p.stem: p.read_text() for p in (HERE / "studies" / "results").glob("*.md")}
+    checked = 0
+    for title, cells in sections.items():
+        if not title or not re.match(r"## ([5-9]|11)\.", title):
+            continue
+        outputs = outputs_of(cells)
+        for c in cells:
+            if c.cell_type != "markdown":
+                continue
+            cited = " ".join(outputs_of(by_number.get(n, [])) for n in re.findall(r"§(\d+)", c.source))
+            named = " ".join(text for stem, text in results.items() if f"results/{stem}." in c.source)
+            evidence = outputs + cited + named + constants + (readmes if "README" in c.source else "")
+            values = quoted_numbers(evidence)
+            for value, decimals, pct in quoted_numbers(c.source):
+                checked += 1
+                assert any(round(v * (100 if p < pct else 1), decimals) == round(value, decimals)
+                           for v, d, p in values), \
+                    f"{value:g}{'%' if pct else ''} in {title!r} ('{c.source[:50]}...') is printed nowhere it cites"
+    assert checked > 50  # the sections still quote their numbers
