@@ -26,6 +26,10 @@ import os
 if __name__ == "__main__":  # before NumPy is imported: one BLAS thread per process (tiny matrices, one run per core)
     for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_name, "1")
+    import signal  # and Ctrl-C while the imports run is one line and 130, not a traceback (nothing is written yet)
+
+    signal.signal(signal.SIGINT, lambda signum, frame: (os.write(2, b"maxher.py: interrupted before any run "
+                                                                    b"started\n"), os._exit(130)))
 
 import argparse
 import dataclasses
@@ -856,7 +860,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     relabel = STRATEGIES[cfg.strategy].relabel
     bounds = target_bounds(cfg, getattr(env, "reward_range", None), getattr(env, "continuing", False))
     agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
-    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size, future_goals=cfg.replay_k > 0)  # line 3: R
+    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size, future_goals=cfg.replay_k > 0)  # line 3: initialise replay buffer R
     schedule = Schedule(cfg, agent, buffer, env, rng.replay, bounds, should_stop)
     explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
     archive = GoalArchive(goal_dim, cfg.buffer_size)  # every achieved goal so far, for `random`
@@ -864,7 +868,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     env_seed = int(rng.env.integers(2 ** 63))
     try:
         for m in range(1, cfg.episodes + 1):  # for episode = 1, M
-            E = EpisodeRecorder(env.reset(seed=env_seed if m == 1 else None)[0])  # E = []; reset: s_t and g
+            E = EpisodeRecorder(env.reset(seed=env_seed if m == 1 else None)[0])  # E = []; reset: s_t, g
             o, g = E.obs[0], E.goal
             while not E.over:  # for t = 1, T
                 a = explore.action(agent, o, g)  # select a_t by the exploration factor and the actor
@@ -1341,10 +1345,9 @@ def landscape_grid(groups, dim, episodes, strategies):
     return fig
 
 
-def metrics_csv(hist):
-    """One run's per-episode metrics as CSV text: a row per episode, a column per metric."""
-    rows = [",".join(["episode", *METRICS])]
-    rows += [",".join([str(e), *(repr(float(hist[m][i])) for m in METRICS)]) for i, e in enumerate(hist["episode"])]
+def metrics_csv(hist, columns=("episode", *METRICS)):
+    """One run's per-episode metrics as CSV text: a row per episode, a column per metric (10 significant digits)."""
+    rows = [",".join(columns)] + [",".join(f"{v:.10g}" for v in row) for row in zip(*(hist[c] for c in columns))]
     return "\n".join(rows) + "\n"
 
 

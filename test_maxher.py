@@ -1430,7 +1430,8 @@ def test_the_standalone_command_line_writes_csv_and_png_and_exits_0_even_for_a_c
     rows = (folder / "final_seed1.csv").read_text().splitlines()
     hist = train(Config(dim=1, strategy="final", episodes=12, seed=1))
     assert rows[0].split(",") == ["episode", *maxher.METRICS] and len(rows) == 13
-    assert float(rows[12].split(",")[1 + maxher.METRICS.index("eval_success")]) == hist["eval_success"][-1]
+    last = [float(v) for v in rows[12].split(",")]
+    assert last == pytest.approx([12, *(hist[m][-1] for m in maxher.METRICS)], rel=1e-9, nan_ok=True)
     assert (folder / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "final" in (folder / "summary.txt").read_text()
 

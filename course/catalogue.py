@@ -84,10 +84,10 @@ STRATEGIES["window"] = Strategy(relabel_window, goals=lambda k: k, uses_k=True)
 seeds = range(100, 104)
 auc, histories = {}, []
 for strategy in ("future", "window"):
-    runs = run_many([Config(dim=1, strategy=strategy, episodes=40, seed=s, snapshot_every=0) for s in seeds], jobs=2)
+    runs = run_seeds([Config(dim=1, strategy=strategy, episodes=40, seed=s, snapshot_every=0) for s in seeds], jobs=2)
     auc[strategy] = [np.mean(h["eval_success"]) for h in runs]
     histories += runs
-diff_ci = tuple(sweep.bootstrap_diff_ci(auc["window"], auc["future"], np.mean, np.random.default_rng(0)))
+diff_ci = tuple(bootstrap_diff_ci(auc["window"], auc["future"], np.mean, np.random.default_rng(0)))
 """],
 }
 
@@ -95,10 +95,10 @@ diff_ci = tuple(sweep.bootstrap_diff_ci(auc["window"], auc["future"], np.mean, n
 H35, H34, H36 = (f"history = train(Config(dim=1, strategy='none', episodes={n}, eps_schedule='episode', n_eval=0, "
                  "snapshot_every=0))\n" for n in (35, 34, 36))
 RUNS = ("STRATEGIES['window'] = Strategy(relabel_window, goals=lambda k: k, uses_k=True)\n"
-        "histories = run_many([Config(dim=1, strategy=s, episodes=40, seed=100 + i, snapshot_every=0)\n"
+        "histories = run_seeds([Config(dim=1, strategy=s, episodes=40, seed=100 + i, snapshot_every=0)\n"
         "                      for s in ('future', 'window') for i in range(4)], jobs=2)\n")
 AUC = "auc = {s: [float(np.mean(h['eval_success'])) for h in histories if h['config']['strategy'] == s] for s in ('future', 'window')}\n"
-CI = "diff_ci = sweep.bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0))\n"
+CI = "diff_ci = bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0))\n"
 
 WRONG = {  # (answer, a fragment of the message it must get)
     "ex1_solution": [
@@ -304,9 +304,9 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "at least 4 runs per strategy"),
         (RUNS + AUC + "diff_ci = (float(np.mean(auc['window']) - np.mean(auc['future'])) - 0.1, "
          "float(np.mean(auc['window']) - np.mean(auc['future'])) + 0.1)",
-         "diff_ci must come from sweep.bootstrap_diff_ci"),                              # an interval made up
-        (RUNS + AUC + "diff_ci = sweep.bootstrap_diff_ci(auc['future'], auc['window'], np.mean, np.random.default_rng(0))",
-         "diff_ci must come from sweep.bootstrap_diff_ci"),                              # future - window
+         "diff_ci must come from bootstrap_diff_ci"),                              # an interval made up
+        (RUNS + AUC + "diff_ci = bootstrap_diff_ci(auc['future'], auc['window'], np.mean, np.random.default_rng(0))",
+         "diff_ci must come from bootstrap_diff_ci"),                              # future - window
         (RUNS.replace("seed=100 + i", "seed=(100 if s == 'future' else 200) + i") + AUC + CI,
          "run both strategies on the same seeds"),                                       # unpaired seeds
         (RUNS.replace("episodes=40", "episodes=40 if s == 'future' else 30") + AUC + CI,

@@ -192,6 +192,20 @@ def test_student_version_executes_and_every_check_says_not_yet(tmp_path):
             assert not errors, (meta.get("grade_id"), errors)
 
 
+def test_the_hand_out_is_the_core_and_runs_the_walk_through_there(tmp_path):
+    """Catches a hand-out that needs the repository: it holds the core, classroom.py and grading.py and the two
+    notebooks, and experiments.ipynb runs inside it (its sections before the experiments here; the whole of
+    it with MAXHER_SIX_FILES_IN_FULL=1)."""
+    classroom.release(classroom.SOURCE, tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} == {"exercises.ipynb", "experiments.ipynb", "maxher.py", "nets.py",
+                                                    "envs.py", "test_maxher.py", "classroom.py", "grading.py"}
+    nb = nbformat.read(tmp_path / "experiments.ipynb", as_version=4)
+    if os.environ.get("MAXHER_SIX_FILES_IN_FULL") != "1":
+        nb.cells = nb.cells[:next(i for i, c in enumerate(nb.cells) if c.source.startswith("## 5."))]
+    nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                            resources={"metadata": {"path": str(tmp_path)}}).execute()  # raises on a failing cell
+
+
 def filled(student, replace=None, written="My answer."):
     """The student version with every solution cell answered by the teacher's solution, except those in
     ``replace`` ({solution_id: code})."""
@@ -459,7 +473,8 @@ def test_the_assignment_folder_holds_every_module_the_exercises_import():
             else:
                 continue
             todo += [p for p in map(path_of, names) if p]
-    assert {"maxher.py", "course/classroom.py", "studies/sweep.py"} <= needed
+    assert {"maxher.py", "course/classroom.py"} <= needed and not any(p.startswith(("tooling/", "studies/"))
+                                                                     for p in needed)  # the core and classroom only
     have = {os.path.relpath(os.path.realpath(os.path.join(classroom.HANDOUT, f)), ROOT) for f in classroom.handout_files()}
     assert needed <= have, needed - have
 
@@ -470,7 +485,7 @@ def test_the_nbgrader_route_as_the_readme_says(tmp_path):
     import sqlite3
     import subprocess
 
-    for rel in ["maxher.py", "nets.py", "envs.py", "tooling", "studies", "course"]:
+    for rel in ["maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py", "course"]:
         if (ROOT / rel).is_dir():
             shutil.copytree(ROOT / rel, tmp_path / rel, symlinks=True)
         else:

@@ -22,7 +22,9 @@ from envs import PointGoalEnv
 from maxher import Config, train
 from studies import probe, sweep
 from tooling import optimal
-from test_maxher import TINY, TinyGoalEnv, adapted_stand_in
+from tooling.checks import checked_train
+from test_maxher import TINY, TinyGoalEnv
+from tooling.test_checks import adapted_stand_in
 
 HERE = Path(__file__).resolve().parent.parent  # the repository
 
@@ -94,7 +96,7 @@ def test_min_steps_matches_the_env_at_exact_step_boundaries(goal):
 
 def test_training_records_the_critic_against_q_star_and_the_optimality_gap():
     """Catches ground-truth measures that are missing, constant, or computed on the wrong episodes."""
-    hist = train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3, ground_truth=True))
+    hist = checked_train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3, ground_truth=True))
     snaps = hist["q_snapshots"]
     plain = train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3))  # opt-in: off by default
     assert np.all(np.isnan(plain["q_snapshots"]["critic_rms_grid"])) and len(plain["q_snapshots"]["critic_rms_grid"]) == 4
@@ -105,7 +107,9 @@ def test_training_records_the_critic_against_q_star_and_the_optimality_gap():
     assert snaps["critic_rms_grid"][-1] < snaps["critic_rms_grid"][0]  # the critic learns towards Q*
     gap = snaps["optimality_gap"][np.isfinite(snaps["optimality_gap"])]
     assert len(gap) and np.all(gap >= 0)  # never fewer steps than the minimum
-    tiny = train(Config(strategy="max", ground_truth=True, **TINY), env_factory=TinyGoalEnv)  # no Q* for another env
+    tiny = checked_train(Config(strategy="max", ground_truth=True, **TINY), env_factory=TinyGoalEnv)  # no Q* there
+    with pytest.raises(ValueError, match="ground_truth needs the repository's tooling.record.GroundTruthRecorder"):
+        train(Config(strategy="max", ground_truth=True, **TINY), env_factory=TinyGoalEnv)  # the core alone cannot
     assert np.all(np.isnan(tiny["q_snapshots"]["critic_rms_grid"]))
 
 

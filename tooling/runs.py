@@ -8,9 +8,7 @@
 """
 
 import contextlib
-import csv
 import dataclasses
-import io
 import json
 import multiprocessing
 import multiprocessing.connection
@@ -21,7 +19,7 @@ import zipfile
 
 import numpy as np
 
-from maxher import METRICS, STRATEGIES, Agent, by_strategy, never, run_notes, sustained_from, usable_cpus
+from maxher import METRICS, STRATEGIES, Agent, by_strategy, metrics_csv, never, run_notes, sustained_from, usable_cpus
 from nets import atomic_write, atomic_write_text
 from tooling import json_text
 from tooling.checks import checked_train
@@ -289,6 +287,7 @@ def summarize(hist):
         "final_train_success": float(np.mean(hist["train_success"][tail])) if ran else None,
         "wall_time": float(hist["wall_time"][-1]) if ran else 0.0,
         "diverged": hist["diverged"],
+        "failed": hist.get("failed"),
         "collapsed": hist.get("collapsed"),
         "interrupted": hist["interrupted"],
     }
@@ -307,12 +306,7 @@ def save_run(hist, folder):
     os.makedirs(folder, exist_ok=True)
     atomic_write_text(os.path.join(folder, "config.json"), json_text(recorded_config(hist["config"])))
     columns = ["episode", *METRICS, "train_success_last10", "train_return_last10"]
-    text = io.StringIO()
-    writer = csv.writer(text, lineterminator="\n")
-    writer.writerow(columns)
-    for row in zip(*(hist[c] for c in columns)):
-        writer.writerow([f"{v:.10g}" for v in row])
-    atomic_write_text(os.path.join(folder, "metrics.csv"), text.getvalue())
+    atomic_write_text(os.path.join(folder, "metrics.csv"), metrics_csv(hist, columns))
     snaps = hist["q_snapshots"]
     arrays = {c: hist[c] for c in columns}
     arrays.update(q_episode=snaps["episode"], q_grid=snaps["q"], q_critic_rms_grid=snaps["critic_rms_grid"],
@@ -378,7 +372,7 @@ def load_history(folder):
     hist.update({k: v for k, v in summary.items() if k.startswith("episodes_to")})
     hist["episodes_to_sustained_90_eval"] = sustained_from(hist["eval_success"])  # also for older folders
     hist["diverged"], hist["interrupted"] = summary.get("diverged"), summary.get("interrupted", False)
-    hist["collapsed"] = summary.get("collapsed")
+    hist["collapsed"], hist["failed"] = summary.get("collapsed"), summary.get("failed")
     return hist
 
 

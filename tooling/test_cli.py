@@ -30,27 +30,6 @@ HERE = Path(__file__).resolve().parent.parent  # the repository
 # ----------------------------------------------------------------------------
 # tooling.py
 # ----------------------------------------------------------------------------
-def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure(tmp_path):
-    """Catches a failed write (a full disk) that leaves a half-written file, a temp file, or an error naming neither."""
-    import errno
-    import tooling
-
-    path = tmp_path / "out.txt"
-    tooling.atomic_write_text(path, "old")
-
-    def fails(f):
-        f.write(b"half")
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    with pytest.raises(OSError, match="No space left on device") as info:
-        tooling.atomic_write(path, fails)
-    assert info.value.filename == str(path) and info.value.errno == errno.ENOSPC
-    assert path.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["out.txt"]
-    umask = os.umask(0)
-    os.umask(umask)
-    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # the usual mode of a new file, not mkstemp's 0600
-
-
 def test_memory_is_estimated_before_anything_is_allocated():
     """Catches a run that cannot fit (Max HER's T x T batch, the buffer) starting anyway and dying of MemoryError."""
     parts = checks.memory_estimate(Config(dim=2, strategy="future", buffer_size=10 ** 12), (2, 2, 2), 100)
@@ -122,7 +101,7 @@ def test_workers_never_outnumber_runs_or_usable_cpus(monkeypatch):
 def test_plot_and_table_keep_every_seed_and_mark_the_diverged_ones():
     """Catches a run diverged in episode 1 crashing plot_curves, and one short seed cutting every curve short."""
     def fake(n, diverged=None):
-        h = {panel[0]: np.linspace(0, 1, n) for panel in plots.PANELS}
+        h = {panel[0]: np.linspace(0, 1, n) for panel in maxher.PANELS}
         h.update(episode=np.arange(1, n + 1), eval_success=np.full(n, 1.0), train_success=np.full(n, 1.0),
                  config={"strategy": "future"}, diverged=diverged, interrupted=False,
                  episodes_to_90_eval=1 if n else None, episodes_to_90_train=None,
@@ -302,15 +281,13 @@ def test_cli_corrupt_or_mismatched_parameter_file_is_one_line(trained_run, tmp_p
 def test_cli_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
     """Catches a full disk turning into chained tracebacks instead of one line naming the file."""
     import errno
-    import tooling
 
     def full(path, write):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(tooling, "atomic_write", full)
     for module in (cli, runs):
         monkeypatch.setattr(module, "atomic_write_text", lambda path, text: full(path, None))
-    for module in (runs, plots, nets):
+    for module in (runs, maxher, nets):
         monkeypatch.setattr(module, "atomic_write", full)
     with pytest.raises(SystemExit, match="^2$"):
         maxher.main(["--episodes", "1", "--out", str(tmp_path), "--quiet"])
@@ -357,7 +334,7 @@ def test_cli_run_folder_and_eval(tmp_path, capsys):
 def test_config_json_records_only_the_fields_that_apply_to_the_task(tmp_path):
     """Catches a maze run recording the point task's dim, dt and tolerance (or a point run the maze's continuing),
     and a recorded config that does not load back into the config that ran."""
-    from test_maxher import adapted_stand_in
+    from tooling.test_checks import adapted_stand_in
 
     point = maxher.train(Config(dim=2, episodes=2, n_eval=1))
     maze = maxher.train(Config(env="stand-in maze", hidden=4, episodes=2, n_eval=1, batch_size=8), adapted_stand_in)
@@ -742,10 +719,13 @@ def test_summaries_are_strict_json(tmp_path):
 def test_a_collapsed_run_and_a_finitely_diverged_one_say_so(tmp_path, capsys):
     """Catches the default 1D Max HER run (seed 0: 0.9 reached, final 0.29) printing its table like any other,
     and the printed algorithm's critic (|Q| near 1e7, loss near 1e12, finite) passing as a run that learned nothing."""
-    assert maxher.main(["--dim", "1", "--strategy", "max", "--out", str(tmp_path / "a"), "--quiet", "--no-plot"]) == 1
-    err = capsys.readouterr().err
-    assert "max seed 0 collapsed: it reached 0.9 evaluation success at episode" in err and "ended at 0.29" in err
+    assert maxher.main(["--dim", "1", "--strategy", "max", "--out", str(tmp_path / "a"), "--quiet", "--no-plot"]) == 0
+    err = capsys.readouterr().err  # a completed run that learned poorly is a result: a warning, and exit 0
+    assert "warning: max seed 0 collapsed: it reached 0.9 evaluation success at episode" in err and "ended at 0.29" in err
     assert "Why 1D runs collapse" in err
+    (folder,) = (tmp_path / "a").iterdir()
+    assert maxher.main(["--resume", str(folder), "--strict", "--quiet", "--no-plot"]) == 1  # --strict: a CI gate
+    assert "warning: max seed 0 collapsed" in capsys.readouterr().err
     (leaf,) = (tmp_path / "a").glob("*/max/seed0")
     assert json.loads((leaf / "summary.json").read_text())["collapsed"]
     hist = maxher.train(Config(dim=2, seed=5000, episodes=40, n_eval=1, **maxher.PAPER))

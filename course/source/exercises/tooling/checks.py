@@ -1,1 +1,0 @@
-../../../../tooling/checks.py

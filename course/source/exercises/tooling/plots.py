@@ -1,1 +1,0 @@
-../../../../tooling/plots.py

@@ -1,1 +1,0 @@
-../../../../tooling/runs.py
