@@ -45,7 +45,8 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from envs import PointGoalEnv, is_finite_number, is_integer
+from envs import PointGoalEnv, is_finite_number, is_integer, landscape_points, rollouts
+
 from nets import MLP, Adam, InputNorm, RunningNorm, atomic_write, atomic_write_text, soft_update
 
 
@@ -1052,97 +1053,16 @@ def relabel_stats(ep, goals, done):
 
 
 def evaluate(actor, envs, seeds, record=False):
-    """Run one noise-free episode in each env (reset with its seed), in lockstep.
-
-    Returns success (n,), return (n,) and, if ``record``, each episode's
-    achieved goals (list of (T_i+1, goal_dim)) and desired goal.
-    """
-    obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
-    if one_point_task(envs):
-        return evaluate_point(actor, envs[0], obs, record)
-    n = len(envs)
-    success, ret = np.zeros(n, dtype=bool), np.zeros(n)
-    paths = [[o["achieved_goal"]] for o in obs]
-    goals = [o["desired_goal"] for o in obs]
-    active = list(range(n))
-    while active:
-        o = np.stack([obs[i]["observation"] for i in active])
-        g = np.stack([obs[i]["desired_goal"] for i in active])
-        a, _ = policy(actor, o, g)  # (n_active, act_dim)
-        still = []
-        for row, i in enumerate(active):
-            obs[i], r, terminated, truncated, info = envs[i].step(a[row])
-            ret[i] += r
-            success[i] |= bool(info.get("is_success", terminated))
-            if record:
-                paths[i].append(obs[i]["achieved_goal"])
-            if not (terminated or truncated):
-                still.append(i)
-        active = still
-    out = {"success": success, "return": ret}
-    if record:
-        out["paths"] = [np.array(p) for p in paths]
-        out["goals"] = np.array(goals)
-    return out
-
-
-def one_point_task(envs):
-    """Whether ``envs`` are PointGoalEnvs of one task (the same dim, dt, tolerance, step limit and rewards)."""
-    task = lambda e: (type(e), e.dim, e.dt, e.tolerance, e.max_steps, e.goal_reward, e.step_reward)  # noqa: E731
-    return all(type(e) is PointGoalEnv for e in envs) and len({task(e) for e in envs}) == 1
-
-
-def evaluate_point(actor, env, obs, record):
-    """evaluate() for PointGoalEnvs of one task, just reset to ``obs``: every episode moved in one batch per step
-    with env.move, compute_terminated and compute_reward, the numbers of stepping each env (tested) at a
-    fraction of the cost (evaluation was about 45% of a default 2D run).  The envs themselves are not stepped."""
-    pos = np.stack([o["observation"] for o in obs])  # (n, dim): the position is the observation here
-    goal = np.stack([o["desired_goal"] for o in obs])
-    n = len(obs)
-    success, ret = np.zeros(n, dtype=bool), np.zeros(n)
-    paths = [[o["achieved_goal"]] for o in obs]
-    active, t = np.arange(n), 0
-    while active.size:
-        here, there = pos[active], goal[active]
-        a, _ = policy(actor, here, there)  # (n_active, act_dim)
-        here = pos[active] = env.move(here, a)
-        reached = env.compute_terminated(here, there, {})
-        ret[active] += np.where(reached, env.goal_reward, env.step_reward)  # env.compute_reward, from `reached`
-        success[active] |= reached
-        t += 1
-        if record:
-            for i in active:
-                paths[i].append(pos[i].copy())
-        active = active[~reached & (t < env.max_steps)]  # terminated, or truncated by the step limit
-    out = {"success": success, "return": ret}
-    if record:
-        out["paths"] = [np.array(p) for p in paths]
-        out["goals"] = goal
-    return out
+    """envs.rollouts of the actor's policy mu(s, g): one noise-free episode in each env (Sec. VI-A)."""
+    return rollouts(lambda o, g: policy(actor, o, g)[0], envs, seeds, record)
 
 
 def q_landscape(critic, env, n=41):
-    """Fig. 5 / Fig. 6 grids with the goal fixed at 0.
-
-    1-D state: Q(s, a, g=0) over s (columns) x a (rows).
-    2-D state: Q(s=[x, y], a=0, g=0) over x (columns) x y (rows).
-    Returns (grid (rows, cols), column axis, row axis), or None for other shapes.
-    """
-    box, act = env.observation_space["observation"], env.action_space
-    if box.shape == (1,) and act.shape == (1,):
-        xs = np.linspace(box.low[0], box.high[0], n)
-        ys = np.linspace(act.low[0], act.high[0], n)
-        s, a = np.meshgrid(xs, ys)  # (n, n) each
-        o, a = s.reshape(-1, 1), a.reshape(-1, 1)
-    elif box.shape == (2,):
-        xs = np.linspace(box.low[0], box.high[0], n)
-        ys = np.linspace(box.low[1], box.high[1], n)
-        x, y = np.meshgrid(xs, ys)
-        o = np.stack([x.ravel(), y.ravel()], axis=1)
-        a = np.zeros((n * n,) + act.shape)
-    else:
+    """Fig. 5 / Fig. 6: Q over envs.landscape_points' grid, as (grid (rows, cols), column axis, row axis), or None."""
+    points = landscape_points(env, n)
+    if points is None:
         return None
-    g = np.zeros((n * n, env.observation_space["desired_goal"].shape[0]))
+    o, a, g, xs, ys = points
     q, _ = q_value(critic, o, a, g)
     return q.reshape(n, n), xs, ys
 

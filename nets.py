@@ -143,6 +143,13 @@ class MLP:
                 dz = dh * (h_in > 0.0)  # backprop through ReLU (h_in = relu(z))
         return grads, dh
 
+    def make_constant(self, c):
+        """Make the network output c everywhere (every weight and bias 0 but the last bias): a critic whose Bellman
+        errors can be worked out by hand.  Returns the network."""
+        self.params.flat[:] = 0.0
+        self.params[f"b{self.n_layers}"] = c
+        return self
+
     def copy(self):
         """An independent network with the same parameters (Alg. 1, line 2)."""
         other = MLP.__new__(MLP)

@@ -245,9 +245,7 @@ def constant_critic_agent(c, gamma=0.5):
     from maxher import Agent, Config
 
     agent = Agent(1, 1, 1, Config(hidden=3, gamma=gamma).resolved(), np.random.default_rng(0))
-    for net in (agent.critic, agent.critic_targ):
-        net.params.flat[:] = 0.0
-        net.params["b2"] = [c]
+    agent.critic.make_constant(c), agent.critic_targ.make_constant(c)  # Q = Q' = c everywhere
     return agent
 
 

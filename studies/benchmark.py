@@ -50,10 +50,9 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import Agent, Config, Episode, max_her_scores, q_value, train
+from maxher import Agent, Config, Episode, evaluate, max_her_scores, q_value, train
 from nets import atomic_write_text
 from tooling import json_text
-from tooling.record import evaluate
 from tooling.runs import run_many
 
 

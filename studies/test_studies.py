@@ -352,3 +352,22 @@ def test_probe_records_the_goal_max_her_picks_and_leaves_the_registry_as_it_was(
     picked = [r["time"] for r in records[:4]]  # its goal's j/T, recorded by train() itself as relabel_time
     same = [abs(a - b) < 1e-12 for a, b, r in zip(picked, plain["relabel_time"], records) if r["kind"] != "wall"]
     assert same and all(same)  # (at a wall a state repeats, and train() records its first time)
+
+
+def test_the_beyond_the_paper_notebook_executes_and_its_saved_outputs_are_current():
+    """Catches a cell of studies/beyond_the_paper.ipynb that fails on the current code or the saved results, and
+    saved outputs that no longer match (compared only on the machine that made them: its last cell says which)."""
+    nbclient = pytest.importorskip("nbclient")
+    import nbformat
+
+    from test_maxher import printed
+
+    path = Path(__file__).resolve().parent / "beyond_the_paper.ipynb"
+    saved, nb = nbformat.read(path, as_version=4), nbformat.read(path, as_version=4)
+    nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                            resources={"metadata": {"path": str(path.parent.parent)}}).execute()
+    if printed(saved.cells[-1]) != printed(nb.cells[-1]):
+        pytest.skip(f"its checks pass here; its saved outputs were made on another machine: {printed(saved.cells[-1])}")
+    for i, (old, new) in enumerate(zip(saved.cells, nb.cells)):
+        if new.cell_type == "code":
+            assert printed(new) == printed(old), f"cell {i} prints something else now: re-run the notebook"
