@@ -163,6 +163,7 @@ TASK_DEFAULTS = {
 }
 TASK_FIELDS = tuple(TASK_DEFAULTS[1])
 OFF_AT_ZERO = ("updates", "replay_k")  # the counts among them for which 0 means "not used"
+MAX_UPDATES = 10_000  # optimisation steps after an episode: a bound on what a typo of --updates can cost
 KINDS = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string"}
 IS_KIND = {bool: lambda v: isinstance(v, bool), int: is_integer, float: is_finite_number, str: lambda v: isinstance(v, str)}
 
@@ -199,10 +200,13 @@ def check_config(cfg):
         (cfg.buffer_size >= value["batch_size"], "buffer_size must be at least batch_size"),
         (cfg.k >= 1, "k must be positive"),
         (cfg.alpha >= 0, "alpha must be non-negative"),
-        (value["action_l2"] >= 0, "action_l2 must be non-negative"),
-        (value["action_noise"] >= 0, "action_noise must be non-negative"),
+        (0 <= value["action_l2"] <= 1e3, "action_l2 must lie in [0, 1000] (OpenAI baselines' HER: 1)"),
+        (0 <= value["action_noise"] <= 10, "action_noise must lie in [0, 10] half-widths of the action range (OpenAI "
+         "baselines' HER: 0.2; past about 3 every action is clipped to the box anyway)"),
         (cfg.norm_clip > 0, "norm_clip must be positive"),
-        (value["updates"] >= 0, "updates must be non-negative (0: one optimisation step per environment step)"),
+        (0 <= value["updates"] <= MAX_UPDATES, f"updates must lie in [0, {MAX_UPDATES:,}] per episode (0: one "
+         "optimisation step per environment step; at Fetch's size a step takes about 30 ms, so the bound is about "
+         "5 minutes an episode)"),
         (value["target_update"] in ("step", "episode"), "target_update must be 'step' or 'episode'"),
         (value["replay_k"] >= 0, "replay_k must be non-negative (0: future stores its k goals, as the paper)"),
         (not value["replay_k"] or cfg.strategy == "future", "replay_k draws future's goals at minibatch time: it "
@@ -1081,6 +1085,7 @@ PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "s
 # (history key, title, y label, the paper's figure number, the task that figure is of): the paper
 # shows the evaluation measure only for 1D (Fig. 1-2) and the training measure only for 2D (Fig. 3-4).
 NEEDS_REPOSITORY = {"env": "any env but 'point'", "ground_truth": "on"}  # flags that need tooling/ (main)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # each stops a command, keeping what finished
 
 
 def task_defaults_help(name):
@@ -1272,16 +1277,16 @@ def metrics_csv(hist, columns=("episode", *METRICS)):
 
 
 def train_stoppable(cfg):
-    """train(cfg), stopped by SIGINT or SIGTERM at its last finished episode (a task of run_seeds' workers)."""
+    """train(cfg), stopped by SIGINT, SIGTERM or SIGHUP at its last finished episode (a task of run_seeds' workers)."""
     stop = []
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in STOP_SIGNALS:
         signal.signal(s, lambda signum, frame: stop.append(signum))
     return train(cfg, should_stop=lambda: bool(stop))
 
 
 def ignore_signals():
-    """A worker between tasks outlives SIGINT and SIGTERM: the stop is for its task (train_stoppable)."""
-    for s in (signal.SIGINT, signal.SIGTERM):
+    """A worker between tasks outlives the stop signals: the stop is for its task (train_stoppable)."""
+    for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
 
 
@@ -1332,7 +1337,7 @@ def main(argv=None):
 def standalone_main(argv=None):
     """The command line of the six files alone: train over seeds in parallel, print the table, write each run's
     metrics as CSV and the curves as PNG.  Exit 0 when every run completed (a collapse is a warning), 1 when one
-    could not, 128 + the signal when stopped (what finished is kept), 2 for a bad flag."""
+    could not, 128 + the signal when stopped (SIGINT, SIGTERM, SIGHUP: what finished is kept), 2 for a bad flag."""
     p = Parser(prog="maxher.py", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                description="DDPG + HER with Max HER goal selection on the paper's 1D and 2D tasks.  This is the "
                "command line of the six design files alone; flags marked 'needs the repository' and its modes "
@@ -1358,7 +1363,7 @@ def standalone_main(argv=None):
     except (ValueError, OSError) as err:
         p.error(str(err))
     stopped = []
-    for s in (signal.SIGINT, signal.SIGTERM):  # stop every run at its last finished episode, keep what finished
+    for s in STOP_SIGNALS:  # stop every run at its last finished episode, keep what finished
         signal.signal(s, lambda signum, frame: stopped.append(signum))
     save = lambda h: atomic_write_text(os.path.join(folder, f"{h['config']['strategy']}_seed{h['config']['seed']}.csv"),
                                        metrics_csv(h))  # noqa: E731

@@ -177,6 +177,10 @@ class MLP:
             # a truncated or corrupt file: BadZipFile, EOFError or a ValueError from NumPy
             raise ValueError(f"{path} is not a readable .npz parameter file "
                              f"({type(err).__name__}: {err})") from None
+        bad = sorted(name for name, value in stored.items()
+                     if not (np.issubdtype(value.dtype, np.number) and np.all(np.isfinite(value))))
+        if bad:
+            raise ValueError(f"{path} holds values that are not finite numbers in {', '.join(bad)}")
         statistics = {name: stored.pop(name) for name in list(stored) if name.startswith("norm")}
         expected = {name: shape for name, shape in self.params.shapes}
         got = {name: value.shape for name, value in stored.items()}
@@ -251,6 +255,9 @@ class InputNorm:
         if {k: v.shape for k, v in arrays.items()} != {k: v.shape for k, v in want.items()}:
             raise ValueError(f"{path} holds input statistics {sorted(arrays)} that do not fit this network's "
                              f"{sorted(want)}")
+        for name, value in arrays.items():
+            if name.endswith("_count") and not (value >= 0 and value == int(value)):
+                raise ValueError(f"{path} holds the count {value} in {name}, which must be a whole number >= 0")
         for i, (norm, _) in enumerate(self.parts):
             if norm is not None:
                 norm.sum, norm.sumsq = arrays[f"norm{i}_sum"].copy(), arrays[f"norm{i}_sumsq"].copy()

@@ -1162,12 +1162,16 @@ def test_fetch_takes_baselines_recipe_and_the_other_tasks_leave_it_off():
 
 def test_the_recipe_fields_are_checked():
     """Catches a recipe option that accepts a value training cannot use."""
-    for bad, message in ((dict(action_noise=-0.1), "action_noise must be non-negative"),
+    for bad, message in ((dict(action_noise=-0.1), "action_noise must lie in [0, 10]"),
+                         (dict(action_noise=1e308), "action_noise must lie in [0, 10]"),  # it overflowed
+                         (dict(action_l2=-1.0), "action_l2 must lie in [0, 1000]"),
                          (dict(norm_clip=0.0), "norm_clip must be positive"),
-                         (dict(updates=-1), "updates must be non-negative"),
+                         (dict(updates=-1), "updates must lie in [0, 10,000]"),
+                         (dict(updates=10 ** 11), "updates must lie in [0, 10,000]"),  # a typo: 95 years
                          (dict(target_update="cycle"), "target_update must be 'step' or 'episode'")):
         with pytest.raises(ValueError, match=re.escape(message)):
             Config(**bad)
+    Config(updates=maxher.MAX_UPDATES, action_noise=10.0, action_l2=1e3)  # the bounds themselves are allowed
 
 
 # ----------------------------------------------------------------------------

@@ -90,6 +90,9 @@ def check_env(env):
         if out.shape != (batch,):
             raise ValueError(f"{method}(achieved_goal, desired_goal, info) on ({batch}, {goal_dim}) goals must "
                              f"return shape ({batch},), got {out.shape}: it must be vectorised")
+        if not np.all(np.isfinite(out.astype(np.float64))):
+            raise ValueError(f"the env's {method}() returned a value that is not finite on a batch of {batch} goals: "
+                             f"{out.tolist()} (an env fault, not the algorithm's)")
     return spaces["observation"].shape[0], act.shape[0], goal_dim
 
 
@@ -220,6 +223,13 @@ class Guard:
     def __getattr__(self, name):
         return getattr(self.env, name)
 
+    def _call(self, method, *args, **kwargs):
+        """The env's own ``method``; any exception it raises becomes a ValueError naming it as the env's fault."""
+        try:
+            return getattr(self.env, method)(*args, **kwargs)
+        except Exception as err:
+            raise ValueError(f"the env's {method}() raised {type(err).__name__}: {err}") from err
+
     def _observation(self, obs, method):
         try:
             arrays = {key: np.asarray(obs[key]) for key in OBS_KEYS}
@@ -231,10 +241,13 @@ class Guard:
             if value.shape != expected:
                 raise ValueError(f"{method} returned {key} of shape {value.shape}; its observation_space says "
                                  f"{expected}")
+            if not (np.issubdtype(value.dtype, np.number) and np.all(np.isfinite(value))):
+                raise ValueError(f"the env's {method} returned a {key} that is not finite numbers: "
+                                 f"{np.array2string(value, threshold=6)} (an env fault, not the algorithm's)")
         return obs
 
     def reset(self, seed=None, **kwargs):
-        out = self.env.reset(seed=seed, **kwargs)
+        out = self._call("reset", seed=seed, **kwargs)
         if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[1], dict)):
             raise ValueError(f"reset() must return (observation, info) as Gymnasium's API does, got {describe(out)}")
         if self.limit is None:
@@ -243,7 +256,7 @@ class Guard:
         return self._observation(out[0], "reset()"), out[1]
 
     def step(self, action):
-        out = self.env.step(action)
+        out = self._call("step", action)
         if not (isinstance(out, tuple) and len(out) == 5):
             raise ValueError(f"step() must return (observation, reward, terminated, truncated, info) as "
                              f"Gymnasium's API does, got {describe(out)}")
@@ -251,6 +264,8 @@ class Guard:
         self._observation(obs, "step()")
         if isinstance(reward, (bool, np.bool_)) or not isinstance(reward, (int, float, np.integer, np.floating)):
             raise ValueError(f"step() must return a number as its reward, got {describe(reward)}")
+        if not np.isfinite(reward):
+            raise ValueError(f"the env's step() returned the reward {reward} (an env fault, not the algorithm's)")
         for name, flag in (("terminated", terminated), ("truncated", truncated)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise ValueError(f"step() must return {name} as a bool, got {describe(flag)}")
@@ -263,11 +278,14 @@ class Guard:
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     def _vectorised(self, method, achieved_goal, desired_goal, info):
-        out = np.asarray(getattr(self.env, method)(achieved_goal, desired_goal, info))
+        out = np.asarray(self._call(method, achieved_goal, desired_goal, info))
         expected = np.shape(achieved_goal)[:-1]
         if out.shape != expected:
             raise ValueError(f"{method} on goals of shape {np.shape(achieved_goal)} must return shape {expected}, "
                              f"got {describe(out)}")
+        if not np.all(np.isfinite(out.astype(np.float64, copy=False))):
+            raise ValueError(f"the env's {method}() returned a value that is not finite: "
+                             f"{np.array2string(out, threshold=6)} (an env fault, not the algorithm's)")
         return out
 
     def compute_reward(self, achieved_goal, desired_goal, info):

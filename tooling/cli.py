@@ -120,7 +120,17 @@ def new_run_folder(out, name):
                 i += 1
                 path = os.path.join(out, f"{name}-{i}")
     except OSError as err:
-        raise UsageError(f"--out {out}: cannot make a run folder there ({err.strerror or err})") from None
+        raise UsageError(f"--out {out}: cannot make a run folder there ({folder_problem(out, err)})") from None
+
+
+def folder_problem(path, err):
+    """What is wrong with ``path`` as a folder, in a few words: the real problem behind an OSError such as
+    makedirs' "File exists" for a file, a device or a symbolic link that loops or leads nowhere."""
+    if os.path.islink(path) and not os.path.exists(path):
+        return "it is a symbolic link that loops or leads nowhere"
+    if os.path.exists(path) and not os.path.isdir(path):
+        return f"it is {'a device' if not os.path.isfile(path) else 'a file'}, not a folder"
+    return err.strerror or str(err)
 
 
 def plan_sweep(args, given):
@@ -133,6 +143,8 @@ def plan_sweep(args, given):
         firsts = [Config(**{**fields, "strategy": s}) for s in strategies]
     except ValueError as err:
         raise UsageError(str(err)) from None
+    if "norm_clip" in given and not firsts[0].resolved().normalise:
+        raise UsageError("--norm-clip does nothing without --normalise (the inputs are not normalised)")
     dims = check_sweep(firsts, len(firsts) * args.seeds, args.jobs)  # before a list of a billion configs is made
     return [dataclasses.replace(c, seed=args.seed + i) for c in firsts for i in range(args.seeds)], dims
 
@@ -180,6 +192,11 @@ def load_plan(folder):
         raise UsageError(f"--resume {folder}: {path} is not a readable plan ({err})") from None
     if not configs:
         raise UsageError(f"--resume {folder}: {path} lists no runs")
+    seen = set()
+    for cfg in configs:  # each run has one folder, <strategy>/seed<n>: a second entry would be averaged in twice
+        if (cfg.strategy, cfg.seed) in seen:
+            raise UsageError(f"--resume {folder}: {path} lists {run_name(cfg)} more than once (an edited plan?)")
+        seen.add((cfg.strategy, cfg.seed))
     return plan, configs
 
 
@@ -240,14 +257,24 @@ def find_trained_run(folder):
 def evaluate_run(folder, episodes, seed):
     """--eval: load a run's actor and critic, run noise-free episodes, plot them."""
     folder = find_trained_run(folder)
-    with open(os.path.join(folder, "config.json")) as f:
-        cfg = Config(**json.load(f)).resolved()
+    path = os.path.join(folder, "config.json")
+    with open(path) as f:
+        try:
+            cfg = Config(**json.load(f)).resolved()
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path} is not JSON ({err})") from None
     env = make_env(cfg)
     dims = check_env(env)  # (obs_dim, act_dim, goal_dim)
     check_memory({"recorded evaluation episodes": recorded_paths(episodes, episode_limit(env, cfg), dims[2])})
     agent = Agent(*dims, cfg, np.random.default_rng(0))
-    for name, net in (("actor.npz", agent.actor), ("critic.npz", agent.critic)):
-        net.load(os.path.join(folder, name))
+    agent.actor.load(os.path.join(folder, "actor.npz"))
+    from_actor = {k: v.copy() for k, v in (agent.actor.inputs.state() if agent.actor.inputs else {}).items()}
+    agent.critic.load(os.path.join(folder, "critic.npz"))  # the same RunningNorms: they must hold what the actor's did
+    from_critic = agent.critic.inputs.state() if agent.critic.inputs else {}
+    for (a, x), (c, y) in zip(from_actor.items(), from_critic.items()):  # (s, g) of the actor, (s, a, g) of the critic
+        if not np.array_equal(x, y):
+            raise ValueError(f"actor.npz ({a}) and critic.npz ({c}) hold different input statistics, though both are "
+                             "saved from the one normaliser the agent has")
     seeds = np.random.default_rng(seed).integers(2 ** 63, size=episodes)
     result = evaluate(agent.actor, [make_env(cfg) for _ in range(episodes)], seeds, record=True)
     result["walls"] = env.walls() if hasattr(env, "walls") else None
@@ -366,7 +393,7 @@ def train_locked(args, folder, configs, dims, remote=None):
         elif len(todo) == 1:
             try:
                 run_done(1, checked_train(todo[0], callback=progress, should_stop=should_stop))
-            except (ValueError, RuntimeError) as err:  # a broken env, say: the run fails, the command reports it
+            except Exception as err:  # a broken env, say: the run fails, the command reports it, as a sweep's worker
                 run_failed(todo[0], f"{type(err).__name__}: {err}")
         elif todo:
             run_many(todo, workers_for(args.jobs, len(todo)), on_done=run_done, should_stop=should_stop,

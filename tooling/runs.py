@@ -1,7 +1,7 @@
 """Many runs and their folders: sweeps over processes, stopping on a signal, saving and loading.
 
     run_many(configs, jobs)        train every config in up to ``jobs`` worker processes
-    stop_on_signals()              SIGINT and SIGTERM set a flag that train() polls
+    stop_on_signals()              SIGINT, SIGTERM and SIGHUP set a flag that train() polls
     save_run / load_history        one run's folder: config.json, metrics.csv, history.npz, networks, summary.json
     recorded_config(cfg)           the fields of a config that apply to its task (what config.json holds)
     by_strategy, run_notes, summarize    grouping and describing runs
@@ -19,7 +19,8 @@ import zipfile
 
 import numpy as np
 
-from maxher import METRICS, STRATEGIES, Agent, by_strategy, metrics_csv, never, run_notes, sustained_from, usable_cpus
+from maxher import (METRICS, STOP_SIGNALS, STRATEGIES, Agent, by_strategy, metrics_csv, never, run_notes, sustained_from,
+                    usable_cpus)
 from nets import atomic_write, atomic_write_text
 from tooling import json_text
 from tooling.checks import checked_train
@@ -48,9 +49,10 @@ class StopFlag:
 
 @contextlib.contextmanager
 def stop_on_signals():
-    """Within the block, SIGINT and SIGTERM set the yielded StopFlag instead of killing the process."""
+    """Within the block, SIGINT, SIGTERM and SIGHUP (a closed terminal) set the yielded StopFlag instead of killing
+    the process."""
     flag = StopFlag()
-    previous = {s: signal.signal(s, flag.set) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, flag.set) for s in STOP_SIGNALS}
     try:
         yield flag
     finally:
@@ -81,7 +83,7 @@ def _run_in_worker(cfg, conn, stop):
     """
     die_with_parent()
     flag = StopFlag()
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in STOP_SIGNALS:
         signal.signal(s, flag.set)
     try:
         result = ("ok", checked_train(cfg, should_stop=lambda: flag.is_set() or stop.is_set()))

@@ -56,6 +56,8 @@ class Broken(TinyGoalEnv):
             return obs
         if self.how == "an observation whose shape differs from its space":
             obs = {**obs, "observation": np.zeros(3)}
+        if self.how == "a NaN observation from reset":
+            obs = {**obs, "observation": np.full(2, np.nan)}
         return obs, info
 
     def step(self, a):
@@ -69,12 +71,23 @@ class Broken(TinyGoalEnv):
                   "a reward of None": lambda: (obs, None, terminated, truncated, info),
                   "achieved_goal changing shape mid-episode":
                       lambda: ({**obs, "achieved_goal": np.zeros(2)}, r, terminated, truncated, info),
-                  "an episode that runs past its declared limit": lambda: (obs, r, False, False, info)}
+                  "an episode that runs past its declared limit": lambda: (obs, r, False, False, info),
+                  "an inf desired_goal from step": lambda: ({**obs, "desired_goal": np.array([np.inf])}, r, terminated,
+                                                           truncated, info),
+                  "a NaN reward": lambda: (obs, float("nan"), terminated, truncated, info),
+                  "info None": lambda: (obs, r, terminated, truncated, None),
+                  "step raising": lambda: (_ for _ in ()).throw(RuntimeError("the simulator's solver blew up"))}
         return broken.get(self.how, lambda: (obs, r, terminated, truncated, info))()
 
     def compute_terminated(self, ag, g, info):
         out = super().compute_terminated(ag, g, info)
         return out.tolist() if self.how == "compute_terminated returning a list" else out
+
+    def compute_reward(self, ag, g, info):
+        out = super().compute_reward(ag, g, info)
+        if self.how == "a NaN from compute_reward" and np.ndim(out) == 1:  # a batch, as relabelling asks for
+            out = np.where(np.arange(len(out)) == 0, np.nan, out)
+        return out
 
 
 @pytest.mark.parametrize("how, fragment", [
@@ -89,6 +102,12 @@ class Broken(TinyGoalEnv):
     ("achieved_goal changing shape mid-episode", "step() returned achieved_goal of shape (2,); its observation_space "
      "says (1,)"),
     ("compute_terminated returning a list", None),  # of the right length: taken as the array it means
+    ("a NaN observation from reset", "the env's reset() returned a observation that is not finite numbers"),
+    ("an inf desired_goal from step", "the env's step() returned a desired_goal that is not finite numbers"),
+    ("a NaN reward", "the env's step() returned the reward nan (an env fault"),
+    ("a NaN from compute_reward", "the env's compute_reward() returned a value that is not finite"),
+    ("info None", "step() must return info as a dict, got None (NoneType)"),
+    ("step raising", "the env's step() raised RuntimeError: the simulator's solver blew up"),
     ("an episode that runs past its declared limit", "has run 7 steps without ending, past the 6 it declares"),
 ])
 def test_a_broken_env_is_a_value_error_naming_the_method_and_what_it_returned(how, fragment):

@@ -214,6 +214,10 @@ def trained_run(tmp_path_factory):
 
 
 BAD_FLAGS = [  # (flags, what the one line must say)
+    (["--updates", "100000000000", "--episodes", "2"], "updates must lie in [0, 10,000] per episode"),
+    (["--action-noise", "1e308"], "action_noise must lie in [0, 10] half-widths"),
+    (["--action-l2", "1e9"], "action_l2 must lie in [0, 1000]"),
+    (["--norm-clip", "3"], "--norm-clip does nothing without --normalise"),
     (["--strategy", "maxx"], "invalid choice: 'maxx'"), (["--dim", "3"], "invalid choice: 3"),
     (["--episodes", "0"], "expected a positive integer"), (["--seeds", "0"], "expected a positive integer"),
     (["--episodes", "ten"], "expected a positive integer, got 'ten'"), (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
@@ -444,7 +448,7 @@ def test_ctrl_c_on_a_single_run_keeps_every_finished_episode(tmp_path):
     assert not list(tmp_path.rglob(".tmp-*"))
 
 
-@pytest.mark.parametrize("sig, to_group", [(signal.SIGINT, True), (signal.SIGTERM, False)])
+@pytest.mark.parametrize("sig, to_group", [(signal.SIGINT, True), (signal.SIGTERM, False), (signal.SIGHUP, True)])
 def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_bit(tmp_path, sig, to_group):
     """Catches a sweep that runs its queue after Ctrl-C, discards finished runs, leaves orphan workers on
     SIGTERM, or resumes into numbers that differ from an uninterrupted sweep."""
@@ -479,6 +483,71 @@ def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
     before = {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")}
     assert maxher.main(["--resume", str(run), "--quiet", "--no-plot"]) == 0
     assert {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")} == before
+
+
+@pytest.mark.parametrize("make, fragment", [
+    (lambda p: p.write_text("x"), "it is a file, not a folder"),
+    (lambda p: p.symlink_to(p), "it is a symbolic link that loops or leads nowhere"),
+    (lambda p: p.symlink_to("/dev/null"), "it is a device, not a folder"),
+])
+def test_out_that_is_not_a_folder_says_what_it_is(tmp_path, capsys, make, fragment):
+    """Catches a file, a device or a looping link as --out reported as "File exists", which names no problem."""
+    out = tmp_path / "out"
+    make(out)
+    with pytest.raises(SystemExit, match="^2$"):
+        maxher.main(["--episodes", "1", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0], err
+
+
+@pytest.mark.parametrize("tamper, fragment", [
+    (("critic.npz", "norm0_sum", lambda v: v * np.nan), "critic.npz holds values that are not finite numbers in norm0_sum"),
+    (("actor.npz", "norm1_count", lambda v: -v), "holds the count -"),
+    (("actor.npz", "W1", lambda v: v + np.inf), "actor.npz holds values that are not finite numbers in W1"),
+    (("actor.npz", "norm0_sum", lambda v: v + 1.0), "actor.npz (norm0_sum) and critic.npz (norm0_sum) hold different "
+                                                    "input statistics"),
+])
+def test_eval_refuses_a_parameter_file_that_is_not_finite_or_disagrees(tmp_path, capsys, tamper, fragment):
+    """Catches a tampered parameter file evaluated anyway: a NaN in the normaliser (success 0.00 and exit 0), a
+    negative count the critic's file then overrode, weights set to inf."""
+    assert maxher.main(["--episodes", "2", "--normalise", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    (leaf,) = tmp_path.glob("*/max/seed0")
+    name, key, change = tamper
+    with np.load(leaf / name) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays[key] = change(arrays[key])
+    np.savez(leaf / name, **arrays)
+    capsys.readouterr()
+    with pytest.raises(SystemExit, match="^2$"):
+        maxher.main(["--eval", str(leaf), "--no-plot"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0], err
+
+
+def test_eval_of_a_config_that_is_not_json_names_the_file(trained_run, tmp_path, capsys):
+    """Catches a corrupt config.json reported with the parser's position but not the file's name."""
+    import shutil
+
+    run = shutil.copytree(trained_run, tmp_path / "run")
+    (run / "config.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="^2$"):
+        maxher.main(["--eval", str(run)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{run / 'config.json'} is not JSON (" in err[0], err
+
+
+def test_resume_refuses_a_plan_that_lists_a_run_twice(tmp_path, capsys):
+    """Catches --resume of a plan with a duplicated entry, whose run was then averaged in twice (4 runs from 3)."""
+    assert maxher.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    (run,) = tmp_path.iterdir()
+    plan = json.loads((run / "plan.json").read_text())
+    plan["configs"].append(plan["configs"][0])
+    (run / "plan.json").write_text(json.dumps(plan))
+    capsys.readouterr()
+    with pytest.raises(SystemExit, match="^2$"):
+        maxher.main(["--resume", str(run), "--quiet", "--no-plot"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "lists max seed 0 more than once" in err[0], err
 
 
 def test_collapse_report_reads_a_run_folder(trained_run):

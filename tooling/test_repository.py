@@ -155,7 +155,7 @@ def test_ci_runs_the_readme_test_command():
     command = "python -m pytest -q"
     assert f"pip install -r requirements.txt && {command}" in readme.split("## The paper in the code")[0]  # first
     assert ci.strip().splitlines()[-1] == command
-    assert "pip install" in ci and "-r requirements.txt" in ci
+    assert "pip install" in ci and "-r requirements.txt" in ci and "-r requirements-test.txt" in ci  # nothing skipped
 
 
 def test_readme_points_at_the_lines_that_implement_the_paper():
@@ -195,7 +195,7 @@ def test_the_top_level_holds_the_six_files_of_the_design():
     tracked = set(subprocess.run(["git", "ls-files"], cwd=HERE, capture_output=True, text=True).stdout.split())
     files &= tracked or files  # what the repository holds (not a stray file of a local run)
     design = {"README.md", "maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py"}
-    assert files == design | {"requirements.txt", "requirements-extra.txt", "pytest.ini"}, files
+    assert files == design | {"requirements.txt", "requirements-extra.txt", "requirements-test.txt", "pytest.ini"}, files
 
 
 def test_default_runs_are_bit_for_bit_the_saved_ones():
