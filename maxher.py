@@ -997,7 +997,9 @@ class Recorder:
         out["episodes_to_90_eval"] = first_reach(out["eval_success"])
         out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
         out["episodes_to_sustained_90_eval"] = sustained_from(out["eval_success"])
-        out["collapsed"] = collapse(out["eval_success"], out["episodes_to_90_eval"])
+        completed = not (self.interrupted or self.failed)  # a run cut short has no end to judge
+        out["collapsed"] = collapse(out["eval_success"], out["episodes_to_90_eval"], TASK_DEFAULTS[self.cfg.task]["episodes"]) \
+            if completed else None
         truth = np.array(self.snapshots["truth"], dtype=np.float64).reshape(-1, 3)
         out["q_snapshots"] = {"episode": np.array(self.snapshots["episode"]),
                               "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"],
@@ -1007,10 +1009,12 @@ class Recorder:
         return out
 
 
-def collapse(eval_success, reached):
+def collapse(eval_success, reached, task_episodes):
     """'reached 0.9 ... ended at 0.29' if a run that reached 0.9 evaluation success ends below COLLAPSED_BELOW
-    (the mean of its last 10 episodes), else None."""
-    if reached is None or len(eval_success) == 0:
+    (the mean of its last 10 episodes), else None.  Only for a run long enough to tell: at least half its task's
+    default length (``task_episodes``: 50 in 1D, 150 in 2D), by when the studies' runs have settled, and 10
+    episodes past the first 90%, so that the end it is judged by is not the episodes that reached it."""
+    if reached is None or len(eval_success) < max(reached + 10, task_episodes // 2):
         return None
     final = float(np.mean(eval_success[-10:]))
     if not final < COLLAPSED_BELOW:
@@ -1284,8 +1288,20 @@ def train_stoppable(cfg):
     return train(cfg, should_stop=lambda: bool(stop))
 
 
-def ignore_signals():
-    """A worker between tasks outlives the stop signals: the stop is for its task (train_stoppable)."""
+def die_with_parent():
+    """Linux: a worker process is killed when its parent dies, so that no orphan outlives a killed command."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def start_worker():
+    """A worker of run_seeds: it dies with its parent, and between tasks outlives the stop signals (the stop is
+    for its task, train_stoppable)."""
+    die_with_parent()
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
 
@@ -1295,11 +1311,16 @@ def usable_cpus():
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def workers_for(jobs, n_runs):
+    """Worker processes for n_runs runs: never more than asked, than runs, or than usable CPUs."""
+    return max(1, min(jobs, n_runs, usable_cpus()))
+
+
 def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
     """Train every config, in at most ``jobs`` worker processes (never more than the runs or usable CPUs), and
     return the histories in input order.  A run seeds itself from its config, so ``jobs`` changes no number.
     Once ``should_stop()``, no run starts and the running ones stop at their last finished episode."""
-    workers, histories = max(1, min(jobs, len(configs), usable_cpus())), {}
+    workers, histories = workers_for(jobs, len(configs)), {}
     if workers == 1:
         for i, cfg in enumerate(configs):
             if not should_stop():
@@ -1308,7 +1329,7 @@ def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
         return [histories[i] for i in sorted(histories)]
     import concurrent.futures
 
-    with concurrent.futures.ProcessPoolExecutor(workers, initializer=ignore_signals) as pool:
+    with concurrent.futures.ProcessPoolExecutor(workers, initializer=start_worker) as pool:
         pending, stopping = {pool.submit(train_stoppable, cfg): i for i, cfg in enumerate(configs)}, False
         while pending:
             done, _ = concurrent.futures.wait(pending, timeout=0.2, return_when="FIRST_COMPLETED")

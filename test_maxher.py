@@ -774,6 +774,22 @@ def test_first_reach_and_trailing_mean_by_hand():
     assert np.isnan(m[0]) and m[1:].tolist() == [0.5, 0.5, 1.0]
 
 
+def test_collapsed_only_for_a_completed_run_long_enough_to_tell():
+    """Catches "collapsed" said of a run too short to tell (a 3-episode run that touched 0.9) or of one that was
+    interrupted, and a collapse of a full-length run that goes unsaid."""
+    curve = [0.0] * 20 + [0.9] + [0.2] * 79  # 100 episodes: 0.9 once at episode 21, then 0.2
+    assert maxher.collapse(curve, 21, 100) == "it reached 0.9 evaluation success at episode 21 but ended at 0.20"
+    assert maxher.collapse(curve[:49], 21, 100) is None  # shorter than half the task's 100 episodes
+    assert maxher.collapse(curve[:30], 21, 50) is None  # not 10 episodes past the first 90%
+    assert maxher.collapse([0.0, 0.9, 0.55], 2, 300) is None  # the 3-episode maze run
+    assert maxher.collapse([0.9] * 100, 1, 100) is None and maxher.collapse([0.2] * 100, None, 100) is None
+    whole = train(Config(dim=1, strategy="max", seed=0))  # the default 1D run of seed 0 collapses
+    assert whole["collapsed"]
+    stops = iter([False] * int(whole["train_length"][:-3].sum()) + [True])  # the same run, stopped 3 episodes early
+    cut = train(Config(dim=1, strategy="max", seed=0), should_stop=lambda: next(stops, True))
+    assert cut["interrupted"] and len(cut["episode"]) == 97 and cut["collapsed"] is None
+
+
 def test_sustained_success_by_hand():
     """Catches a 'sustained' measure that counts a run that reaches 90% once and falls back."""
     assert maxher.sustained_from([0.1, 0.95, 0.3, 0.9, 1.0]) == 4
@@ -1380,7 +1396,7 @@ def test_a_stop_reaches_the_updates_after_an_episode():
         def __init__(self):
             super().__init__(dim=1, max_steps=5)
 
-    hist = train(Config(dim=1, strategy="final", episodes=2, updates=10 ** 9, batch_size=4, n_eval=0, seed=0),
+    hist = train(Config(dim=1, strategy="final", episodes=2, updates=maxher.MAX_UPDATES, batch_size=4, n_eval=0, seed=0),
                  env_factory=Five, should_stop=stop_after_three)
     assert hist["interrupted"] and len(hist["episode"]) == 0
 
@@ -1429,7 +1445,7 @@ def test_the_standalone_command_line_writes_csv_and_png_and_exits_0_even_for_a_c
                                                                                            monkeypatch):
     """Catches the mission's command losing its CSV or figure, a CSV that is not the history, and a completed
     run that learned poorly ("collapsed") counted as a failure (exit 1) instead of a warning."""
-    monkeypatch.setattr(maxher, "collapse", lambda curve, reached: "it reached 0.9 but ended at 0.10 (forced)")
+    monkeypatch.setattr(maxher, "collapse", lambda curve, reached, n: "it reached 0.9 but ended at 0.10 (forced)")
     code = maxher.standalone_main(["--dim", "1", "--strategy", "final", "--episodes", "12", "--seeds", "2",
                                    "--jobs", "1", "--out", str(tmp_path)])
     out, err = capsys.readouterr()

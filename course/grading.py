@@ -504,7 +504,7 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
     """Grade every submission in ``submitted`` into the folder ``out``; returns {student: result}."""
     import nbformat
 
-    from tooling import runs
+    from maxher import die_with_parent, workers_for
 
     with open(source, "rb") as f:
         teacher = nbformat.reads(f.read().decode("utf-8"), as_version=4)
@@ -516,10 +516,10 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
     keys = reference_keys(teacher, opts)
     work = [(s, name, raw, w, teacher, keys, opts) for s, (name, raw, w) in students.items()]
     results = {}
-    workers = runs.workers_for(jobs, len(work))
+    workers = workers_for(jobs, len(work))
     # spawn, not fork: the grader's process runs nbclient's threads and event loop, which a fork would copy mid-use
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                                initializer=runs.die_with_parent) as pool:
+                                                initializer=die_with_parent) as pool:
         for student, result in pool.map(_grade_in_worker, work):
             results[student] = result
             auto = sum(r[2] for r in result["rows"] if r[4] == "auto")

@@ -170,7 +170,10 @@ def check_sweep(configs, n_runs, jobs):
             made = env_fields(cfg)
             if made not in limits:
                 env = make_env(cfg)  # for a Gymnasium env: are the extras installed, is the id known
-                dims[task_of(cfg)], limits[made] = check_env(env), episode_limit(env, cfg)
+                try:
+                    dims[task_of(cfg)], limits[made] = check_env(env), episode_limit(env, cfg)
+                except ValueError as err:  # name the env whose contract is broken
+                    raise ValueError(str(err) if cfg.env == "point" else f"env {cfg.env!r}: {err}") from None
             parts = memory_estimate(cfg, dims[task_of(cfg)], limits[made])
             largest = max(largest, parts, key=lambda p: sum(p.values()))
         check_memory(largest, copies=workers_for(jobs, n_runs), extra=n_runs * history_bytes(configs[0]))
@@ -327,8 +330,10 @@ def train_main(args, given):
     """Train what the flags ask for (or what --resume's plan lists), save as it goes, report."""
     with contextlib.ExitStack() as hold:
         remote = None
-        if args.dask:  # before any folder is made: a wrong address, or no distributed, leaves nothing behind
+        if args.dask is not None:  # before any folder is made: a wrong address, or no distributed, leaves nothing
             try:
+                if args.dask != "local":
+                    cluster.parse_address(args.dask)  # its form first, before any import, lookup or connection
                 cluster.distributed()
             except ValueError as err:
                 raise UsageError(str(err)) from None
@@ -385,7 +390,7 @@ def train_locked(args, folder, configs, dims, remote=None):
         def should_stop():
             return stop.is_set() or bool(write_error)
 
-        if todo and args.dask:
+        if todo and args.dask is not None:
             with contextlib.ExitStack() as local:  # --dask local: a LocalCluster of no more workers than runs
                 executor, stop_runs = remote or on_cluster(local, "local", workers_for(args.jobs, len(todo)))
                 run_many(todo, on_done=run_done, should_stop=should_stop, on_fail=run_failed, executor=executor,
@@ -428,8 +433,9 @@ def report(folder, configs, failed, stop, no_plot, strict=False):
                 f"maxher.py: {'' if h.get('failed') else 'warning: '}{run_name(h['config'])} diverged: {h['diverged']}; "
                 f"its results so far are in {where} (README, errata; studies/README.md, 'Why the paper saw no advantage')")
         elif h.get("collapsed"):
-            warnings.append(f"maxher.py: warning: {run_name(h['config'])} collapsed: {h['collapsed']} "
-                            "(studies/README.md, 'Why 1D runs collapse')")
+            paper_1d = h["config"].get("env") == "point" and h["config"].get("dim") == 1
+            why = "studies/README.md, 'Why 1D runs collapse'" if paper_1d else "it learned the task, then lost it"
+            warnings.append(f"maxher.py: warning: {run_name(h['config'])} collapsed: {h['collapsed']} ({why})")
     cut = [h for h in histories if h["interrupted"]]
     for line in problems + warnings:
         print(line, file=sys.stderr)

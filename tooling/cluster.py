@@ -7,14 +7,23 @@
 ``executor`` is the client's ``concurrent.futures`` view (``Client.get_executor``),
 ``stop`` a ``distributed.Event`` that running runs poll (tooling.runs.Polled), so a
 sweep on a cluster saves, stops and resumes as a local one does (README, "Sweeps
-on a cluster").  A worker that dies takes its run with it: Dask runs it again on
+on a cluster"); ``stop.workers()`` counts the scheduler's workers.  An address is
+checked before it is used: its form before any name lookup (parse_address), then
+that a Dask scheduler answers there within 10 s (probe_scheduler).  A worker that dies takes its run with it: Dask runs it again on
 another worker up to ``distributed.scheduler.allowed-failures`` times (Dask's
 default 3), then the run fails with one line (``KilledWorker: ...``).
 """
 
 import contextlib
+import re
 import signal
+import socket
+import struct
 import uuid
+
+HANDSHAKE_WAIT = 10.0  # seconds a scheduler has to open its handshake (the documented limit of --dask ADDRESS)
+ADDRESS = re.compile(r"(?:tcp://)?(?P<host>\[[0-9a-fA-F:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252}[A-Za-z0-9])?):"
+                     r"(?P<port>[0-9]{1,5})")
 
 
 def distributed():
@@ -27,6 +36,56 @@ def distributed():
     return dd
 
 
+def parse_address(address):
+    """(host, port) of a scheduler address, tcp://HOST:PORT or HOST:PORT; ValueError for anything else, before
+    any name lookup or connection."""
+    m = ADDRESS.fullmatch(address or "")
+    if not m or not 0 < int(m["port"]) < 65536:
+        raise ValueError(f"--dask {address!r} is not a scheduler address: give tcp://HOST:PORT (a `dask scheduler` "
+                         "prints it) or 'local'")
+    return m["host"].strip("[]"), int(m["port"])
+
+
+def probe_scheduler(address, wait=HANDSHAKE_WAIT):
+    """ValueError, naming the address, unless a Dask scheduler listens there: a scheduler speaks first, a frame
+    whose first 8 bytes are its small length (distributed/comm/tcp.py); an HTTP server or a silent peer does not."""
+    host, port = parse_address(address)
+    try:
+        with socket.create_connection((host, port), timeout=wait) as conn:
+            conn.settimeout(wait)
+            head = b""
+            while len(head) < 8:
+                chunk = conn.recv(8 - len(head))
+                if not chunk:
+                    raise ValueError(f"--dask {address}: the peer closed the connection without a Dask handshake")
+                head += chunk
+    except socket.timeout:
+        raise ValueError(f"--dask {address}: something answers there, but no Dask scheduler: it sent no handshake "
+                         f"within {wait:g} s") from None
+    except OSError as err:
+        raise ValueError(f"--dask {address}: no Dask scheduler answered there ({err.strerror or err})") from None
+    if not 0 < struct.unpack("<Q", head)[0] < 2 ** 24:
+        raise ValueError(f"--dask {address}: something answers there, but not a Dask scheduler (it sent "
+                         f"{head!r})")
+
+
+@contextlib.contextmanager
+def quiet_dask():
+    """Within the block, Dask's own log lines (tracebacks of a lost scheduler, "Failed to reconnect") are not
+    printed: the sweep reports what happened to each run in one line of its own."""
+    import logging
+
+    names = ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]
+    levels = {name: logging.getLogger(name).level for name in names}
+    for name in names:
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for name, level in levels.items():
+            logging.getLogger(name).setLevel(level)
+
+
 @contextlib.contextmanager
 def connect(address, workers=1):
     """(executor, stop) for the scheduler at ``address``, or for a LocalCluster of ``workers`` single-threaded
@@ -34,6 +93,7 @@ def connect(address, workers=1):
     ValueError, naming the address, if no scheduler answers there within 10 s."""
     dd = distributed()
     with contextlib.ExitStack() as stack:
+        stack.enter_context(quiet_dask())
         if address == "local":
             # The workers are started ignoring SIGINT, which stays so across exec: a terminal's Ctrl-C reaches
             # the whole process group, and the sweep stops its runs itself (``stop``), keeping what they did.
@@ -44,6 +104,7 @@ def connect(address, workers=1):
             finally:
                 signal.signal(signal.SIGINT, previous)
         else:
+            probe_scheduler(address)  # first: Dask itself would hang on a silent peer, or read HTTP as a length
             target = address
         try:
             client = stack.enter_context(dd.Client(target, timeout="10s", set_as_default=False))
@@ -51,4 +112,5 @@ def connect(address, workers=1):
             raise ValueError(f"--dask {address}: no Dask scheduler answered there ({type(err).__name__}: "
                              f"{' '.join(str(err).split())[:160]})") from None
         stop = dd.Event(f"maxher-stop-{uuid.uuid4().hex}", client=client)
+        stop.workers = lambda: len(client.nthreads())  # how many workers the scheduler has now (run_many asks)
         yield client.get_executor(), stop

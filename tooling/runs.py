@@ -19,8 +19,8 @@ import zipfile
 
 import numpy as np
 
-from maxher import (METRICS, STOP_SIGNALS, STRATEGIES, Agent, by_strategy, metrics_csv, never, run_notes, sustained_from,
-                    usable_cpus)
+from maxher import (METRICS, STOP_SIGNALS, STRATEGIES, Agent, by_strategy, die_with_parent, metrics_csv, never, run_notes,
+                    sustained_from, workers_for)
 from nets import atomic_write, atomic_write_text
 from tooling import json_text
 from tooling.checks import checked_train
@@ -62,16 +62,6 @@ def stop_on_signals():
 
 class RunFailed(RuntimeError):
     """A run ended without a history: its worker died (killed, out of memory) or its training raised."""
-
-
-def die_with_parent():
-    """Linux: a worker is killed when its parent dies, so that no orphan outlives a killed sweep."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
 def _run_in_worker(cfg, conn, stop):
@@ -230,28 +220,49 @@ def train_submitted(cfg, digest, stop):
         return "failed", f"{type(err).__name__}: {err}"
 
 
+STOP_GRACE = 10.0  # seconds the running runs of a cluster have, after a stop, to come back at their last episode
+WORKERLESS = 30.0  # seconds a cluster may have no worker at all before its unfinished runs are given up
+
+
 def _run_on(executor, configs, should_stop, stop, outcomes):
     """run_many's work with an executor: submit every run, hand each over as it arrives, and on a stop set
-    ``stop`` (or, without one, stop waiting and cancel what has not started)."""
+    ``stop`` (or, without one, stop waiting and cancel what has not started).  A run whose task is cancelled (a
+    lost scheduler), or still out STOP_GRACE seconds after a stop or WORKERLESS seconds into a cluster without
+    workers (``stop.workers()``), is a failed run: it is never silently dropped, and the wait always ends."""
     import concurrent.futures as cf
+    import time
 
     digest = code_digest()
     futures = {executor.submit(train_submitted, cfg, digest, stop): i for i, cfg in enumerate(configs)}
-    pending, stopping = set(futures), False
+    pending, stopping, deadline, alone_since, asked = set(futures), False, None, None, 0.0
     try:
         while pending:
+            now = time.monotonic()
             if not stopping and should_stop():
                 stopping = True
                 if stop is None:  # what has not started never will; what runs is left to the executor's owner
                     break
                 stop.set()  # the queued runs return unstarted, the running ones at their last finished episode
+                deadline = now + STOP_GRACE
+            if hasattr(stop, "workers") and now >= asked + 5:  # a cluster with no worker never finishes a run
+                asked = now
+                alone_since = (alone_since or now) if _workers(stop) == 0 else None
+            why = ("no Dask worker answered within {:g} s of the stop".format(STOP_GRACE) if deadline and now >= deadline
+                   else f"the Dask cluster has had no worker for {WORKERLESS:g} s" if alone_since and
+                   now - alone_since >= WORKERLESS else None)
+            if why:
+                for future in sorted(pending, key=futures.get):
+                    outcomes.lost(configs[futures[future]], why)
+                break
             done, pending = cf.wait(pending, timeout=0.1, return_when=cf.FIRST_COMPLETED)
             for future in sorted(done, key=futures.get):
                 i = futures[future]
-                if future.cancelled():
-                    continue
-                err = future.exception()
-                status, result = ("failed", f"{type(err).__name__}: {err}") if err else future.result()
+                try:
+                    status, result = future.result()
+                except cf.CancelledError:  # not by us: the scheduler was lost, or the client closed
+                    status, result = "failed", "its Dask task was cancelled (the scheduler was lost or restarted)"
+                except Exception as err:  # noqa: BLE001  (a worker that died too often: KilledWorker)
+                    status, result = "failed", f"{type(err).__name__}: {err}"
                 if status == "not started":
                     continue
                 if status == "ok":
@@ -264,9 +275,12 @@ def _run_on(executor, configs, should_stop, stop, outcomes):
     return outcomes.histories()
 
 
-def workers_for(jobs, n_runs):
-    """Worker processes for n_runs runs: never more than asked, than runs, or than usable CPUs."""
-    return max(1, min(jobs, n_runs, usable_cpus()))
+def _workers(stop):
+    """``stop.workers()``, the cluster's workers now; -1 (unknown) if the scheduler cannot be asked."""
+    try:
+        return stop.workers()
+    except Exception:  # noqa: BLE001  (a lost scheduler: the cancelled tasks say so)
+        return -1
 
 
 def recorded_config(cfg):

@@ -92,7 +92,7 @@ def test_workers_never_outnumber_runs_or_usable_cpus(monkeypatch):
             return started[-1]
 
     monkeypatch.setattr(runs.multiprocessing, "get_context", Counting)
-    monkeypatch.setattr(runs, "usable_cpus", lambda: 2)
+    monkeypatch.setattr(maxher, "usable_cpus", lambda: 2)
     hists = run_many([Config(episodes=1, n_eval=0, seed=s) for s in range(5)], jobs=6)
     assert [h["config"]["seed"] for h in hists] == list(range(5)) and len(started) == 5
     assert max(alive_at_start) <= 1  # two workers: at most one other alive when one starts
@@ -257,8 +257,8 @@ def test_cli_bad_input_exits_2_with_one_line_and_no_traceback(flags, fragment, t
     assert not any(tmp_path.iterdir())  # refused up front: no run folder, so nothing was trained
 
 
-@pytest.mark.parametrize("where, fragment", [("file", "cannot make a run folder there (File exists)"),
-                                              ("/dev/null", "cannot make a run folder there"),
+@pytest.mark.parametrize("where, fragment", [("file", "cannot make a run folder there (it is a file, not a folder)"),
+                                              ("/dev/null", "cannot make a run folder there (it is a device, not a folder)"),
                                               ("/dev/null/sub", "Not a directory"),
                                               ("/proc/maxher-runs", "cannot make a run folder there")])
 def test_cli_unusable_out_folder_is_one_line(where, fragment, tmp_path):

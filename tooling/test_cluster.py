@@ -5,12 +5,15 @@ Run:  python -m pytest -q tooling/test_cluster.py
 """
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import os
+import re
 import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +25,7 @@ from tooling.test_cli import interrupted_cli, metrics, run_cli
 distributed = pytest.importorskip("distributed", reason="Dask's distributed is an optional extra "
                                                         "(pip install -r requirements-extra.txt)")
 
+ROOT = Path(__file__).resolve().parent.parent
 SWEEP = [Config(dim=1, strategy=s, seed=seed, episodes=15) for s in ("future", "max") for seed in (0, 1)]
 
 
@@ -117,3 +121,132 @@ def test_a_wrong_address_or_no_distributed_is_one_line_and_exit_2(tmp_path, monk
     monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
     with pytest.raises(ValueError, match="--dask needs Dask's distributed, an optional extra"):
         cluster.distributed()
+
+
+# -- A cluster that goes away, and addresses that are not a scheduler (all on 127.0.0.1) --------------------------
+def free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("address", ["notanaddress", "", "tcp://127.0.0.1", "127.0.0.1:99999", "tcp://host name:1",
+                                     "http://127.0.0.1:8786"])
+def test_a_malformed_address_is_refused_before_any_lookup(address, tmp_path, monkeypatch):
+    """Catches --dask notanaddress reaching a name lookup (it lived 23 s and printed Client.__del__'s traceback),
+    and --dask '' training on the local pool with exit 0."""
+    import socket
+
+    def no_lookup(*args, **kwargs):
+        raise AssertionError("a name was looked up")
+
+    monkeypatch.setattr(socket, "getaddrinfo", no_lookup)
+    monkeypatch.setattr(socket, "create_connection", no_lookup)
+    with pytest.raises(ValueError, match="is not a scheduler address: give tcp://HOST:PORT"):
+        cluster.parse_address(address)
+    proc = run_cli("--episodes", "2", "--dask", address, "--out", tmp_path / "a")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "is not a scheduler address" in proc.stderr and not (tmp_path / "a").exists()
+
+
+@pytest.mark.parametrize("peer, fragment", [
+    ("silent", "something answers there, but no Dask scheduler: it sent no handshake within 1 s"),
+    ("http", "something answers there, but not a Dask scheduler (it sent b'HTTP/1.0'"),
+    ("hangs up", "the peer closed the connection without a Dask handshake"),
+])
+def test_an_address_that_is_not_a_scheduler_is_one_line_within_the_limit(peer, fragment):
+    """Catches a peer that is not Dask hanging the sweep with no output (an HTTP server: still silent at 90 s), or
+    its bytes read as a frame length ("Unable to allocate 3.07 EiB")."""
+    import socket
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+
+        def answer():
+            conn, _ = server.accept()
+            with conn:
+                if peer == "http":
+                    conn.sendall(b"HTTP/1.0 400 Bad Request\r\n\r\n")
+                if peer != "hangs up":
+                    time.sleep(3)
+
+        thread = threading.Thread(target=answer, daemon=True)
+        thread.start()
+        with pytest.raises(ValueError, match=re.escape(fragment)):
+            cluster.probe_scheduler(address, wait=1)
+        thread.join()
+
+
+@pytest.fixture
+def scheduler(tmp_path):
+    """A `dask scheduler` and a `dask worker` of 2 processes on 127.0.0.1, each in a process group of its own:
+    (address, the scheduler's process, the worker's process); all killed at the end."""
+    import subprocess
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    bin_dir = os.path.dirname(sys.executable)
+    sched = subprocess.Popen([os.path.join(bin_dir, "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--no-dashboard"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
+    worker = subprocess.Popen([os.path.join(bin_dir, "dask"), "worker", address, "--nthreads", "1", "--nworkers", "2",
+                               "--no-dashboard"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        with distributed.Client(address, timeout="60s") as client:
+            while len(client.nthreads()) < 2 and time.time() < deadline:
+                time.sleep(0.2)
+        yield address, sched, worker
+    finally:
+        for proc in (sched, worker):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def started_cli(tmp_path, *flags):
+    """The CLI in its own session, once its plan.json is written."""
+    import subprocess
+
+    proc = subprocess.Popen([sys.executable, str(ROOT / "maxher.py"), *map(str, flags), "--out", str(tmp_path),
+                             "--quiet", "--no-plot"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 600
+    while not list(tmp_path.glob("*/plan.json")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    return proc
+
+
+def test_a_lost_scheduler_fails_every_unfinished_run_in_one_line_each_and_exits_1(scheduler, tmp_path):
+    """Catches a sweep that loses its scheduler exiting 0 with every run dropped (cancelled futures skipped), or
+    printing Dask's CancelledError traceback."""
+    address, sched, _ = scheduler
+    proc = started_cli(tmp_path, "--seeds", "4", "--episodes", "300", "--dim", "2", "--jobs", "2", "--dask", address)
+    time.sleep(3)
+    os.killpg(sched.pid, signal.SIGKILL)
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 1, err
+    assert "Traceback" not in err and "Failed to reconnect" not in err, err
+    lost = [line for line in err.splitlines() if "its Dask task was cancelled (the scheduler was lost" in line]
+    assert 1 <= len(lost) <= 4 and "to run them again: python maxher.py --resume" in err, err
+
+
+def test_a_stop_with_no_live_worker_returns_within_seconds(scheduler, tmp_path):
+    """Catches a stop that waits for ever for a worker to say "not started" (and a Ctrl-C that then does nothing)."""
+    address, _, worker = scheduler
+    proc = started_cli(tmp_path, "--seeds", "4", "--episodes", "300", "--dim", "2", "--jobs", "2", "--dask", address)
+    time.sleep(3)
+    os.killpg(worker.pid, signal.SIGKILL)
+    time.sleep(2)
+    os.kill(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=600)  # a hang guard only: the grace is runs.STOP_GRACE
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err, err
+    assert err.count(f"failed: no Dask worker answered within {runs.STOP_GRACE:g} s of the stop") == 4, err
+    assert "maxher.py: stopped by SIGINT: " in err and "--resume" in err

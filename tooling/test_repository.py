@@ -222,17 +222,18 @@ def quoted_numbers(text):
 
 
 def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_cites():
-    """Catches a sentence of the notebook's experiments (sections 5-9 and the summary) quoting a number that
+    """Catches a sentence of the notebooks' experiments (sections 5-9 and the summary) quoting a number that
     neither the outputs of its own section nor the READMEs or saved results it cites hold (a number left
     behind when the runs moved)."""
     import nbformat
 
-    nb = nbformat.read(HERE / "experiments.ipynb", as_version=4)
-    sections, current = {}, None
-    for c in nb.cells:
-        if c.cell_type == "markdown" and c.source.startswith("## "):
-            current = c.source.split("\n")[0]
-        sections.setdefault(current, []).append(c)
+    sections = {}
+    for path in (HERE / "experiments.ipynb", HERE / "studies" / "beyond_the_paper.ipynb"):  # its sections 8 and 9
+        current = None
+        for c in nbformat.read(path, as_version=4).cells:
+            if c.cell_type == "markdown" and c.source.startswith("## "):
+                current = c.source.split("\n")[0]
+            sections.setdefault(current, []).append(c)
     def outputs_of(cells):
         return " ".join(printed(c) + "".join(o.get("data", {}).get("text/markdown", "") for o in c.get("outputs", []))
                         for c in cells if c.cell_type == "code")
