@@ -472,6 +472,8 @@ def test_the_assignment_folder_holds_every_module_the_exercises_import():
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
             else:
                 continue
+            if path == "maxher.py":  # its main() hands the command line to tooling/ where it is, else keeps its own
+                names = [n for n in names if n.split(".")[0] != "tooling"]
             todo += [p for p in map(path_of, names) if p]
     assert {"maxher.py", "course/classroom.py"} <= needed and not any(p.startswith(("tooling/", "studies/"))
                                                                      for p in needed)  # the core and classroom only

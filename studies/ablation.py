@@ -13,7 +13,6 @@ medians show it, and the probability that *one* seed per method shows it (exactl
 combination of one run per strategy), which is what a comparison of single runs would see.
 """
 
-import argparse
 import itertools
 import os
 
@@ -25,7 +24,8 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import PAPER, Config
-from studies.sweep import bootstrap_ci, load_saved, progress_path, study_configs, train_groups, write_results
+from studies.sweep import (bootstrap_ci, open_study, progress_path, study_configs, study_parser, train_groups,
+                           write_results)
 
 STRATEGIES = ("none", "final", "future", "max")
 DEFAULTS = {k: getattr(Config(), k) for k in PAPER}
@@ -104,14 +104,8 @@ def critic_lines(runs):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=20)
-    p.add_argument("--seed0", type=int, default=5000, help="the first seed (the saved study: 5000, 5001, ...)")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: Config's, 300 in 2D)")
+    p = study_parser("python -m studies.ablation", __doc__.splitlines()[0], 20, 5000, "studies/results/ablation")
     p.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", default="studies/results/ablation")
-    p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables, train nothing")
     p.add_argument("--add", nargs="+", default=[], metavar="SETTING", choices=list(SETTINGS),
                    help="with --from: train these settings on the saved seeds (replacing any saved runs of them) and "
                    "merge them, in SETTINGS order")
@@ -119,8 +113,8 @@ def main(argv=None):
     if args.add and not args.source:
         p.error("--add needs --from")
     out = os.path.splitext(args.source)[0] if args.source else args.out
+    saved = open_study(p, args)
     if args.source:
-        saved = load_saved(args.source)
         runs, seeds, seed0 = saved["runs"], saved["seeds"], saved.get("seed0", 5000)
         if args.add:
             groups = {setting: study_configs(Config(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,

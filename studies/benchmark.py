@@ -53,6 +53,7 @@ import maxher
 from maxher import Agent, Config, Episode, evaluate, max_her_scores, q_value, train
 from nets import atomic_write_text
 from tooling import json_text
+from tooling.checks import checked_train, make_env
 from tooling.runs import run_many
 
 
@@ -104,7 +105,7 @@ def max_her_double_loop(ep, agent, env, gamma, bounds):
 
 def max_her_rows(lengths, repeats):
     cfg = Config(dim=2).resolved()
-    env = maxher.make_env(cfg)
+    env = make_env(cfg)
     agent = Agent(2, 2, 2, cfg, np.random.default_rng(0))
     bounds = maxher.target_bounds(cfg, env.reward_range)
     rows = []
@@ -134,7 +135,7 @@ def torch_throughput(cfg, repeats):
     cfg = cfg.resolved()
 
     def run():
-        env = maxher.make_env(cfg)
+        env = make_env(cfg)
         rng = np.random.default_rng(cfg.seed)
         torch.manual_seed(cfg.seed)
         d, h = cfg.dim, cfg.hidden
@@ -202,7 +203,7 @@ def gradient_buffer_gain(cfg, repeats):
     cfg = cfg.resolved()
     rng = np.random.default_rng(0)
     agent = Agent(cfg.dim, cfg.dim, cfg.dim, cfg, rng)
-    bounds = maxher.target_bounds(cfg, maxher.make_env(cfg).reward_range)
+    bounds = maxher.target_bounds(cfg, make_env(cfg).reward_range)
     batch = maxher.Batch(rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)), rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)),
                          np.full(cfg.batch_size, -1.0), rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)),
                          rng.uniform(-1, 1, (cfg.batch_size, cfg.dim)), np.zeros(cfg.batch_size))
@@ -298,7 +299,7 @@ def maze_scoring(repeats):
     """Max HER's scoring of one T = 300 episode with the maze's networks, in batches and whole."""
     cfg = Config(env="PointMaze_UMaze-v3").resolved()
     try:
-        env, rewards = maxher.make_env(cfg), "PointMaze_UMaze-v3"
+        env, rewards = make_env(cfg), "PointMaze_UMaze-v3"
     except ValueError:  # no extras: the same rewards in NumPy
         env, rewards = MazeRewards(), "a NumPy copy of PointMaze's (extras not installed)"
     rng = np.random.default_rng(0)
@@ -321,7 +322,7 @@ def maze_scoring(repeats):
 def maze_costs(repeats):
     """The maze defaults' costs (README, "Maze defaults"), or None without the extras."""
     try:
-        maxher.make_env(Config(env="PointMaze_UMaze-v3"))
+        make_env(Config(env="PointMaze_UMaze-v3"))
     except ValueError:
         return None
 
@@ -335,10 +336,10 @@ def maze_costs(repeats):
         return median_time(lambda: [maxher.optimise(agent, b, cfg, bounds) for _ in range(50)], repeats) / 50
 
     cfg = Config(env="PointMaze_UMaze-v3").resolved()
-    envs = [maxher.make_env(cfg) for _ in range(cfg.n_eval)]
+    envs = [make_env(cfg) for _ in range(cfg.n_eval)]
     actor = Agent(4, 2, 2, cfg, np.random.default_rng(0)).actor
     evaluation = median_time(lambda: evaluate(actor, envs, np.arange(cfg.n_eval)), repeats)
-    run = train(Config(env="PointMaze_UMaze-v3", strategy="future", episodes=10, n_eval=0, seed=100))
+    run = checked_train(Config(env="PointMaze_UMaze-v3", strategy="future", episodes=10, n_eval=0, seed=100))
     episode = run["wall_time"][-1] / 10
     return {"step_ms_2x64_batch128": 1e3 * step_s(64, 2, 128), "step_ms_3x256_batch256": 1e3 * step_s(256, 3, 256),
             "evaluation_s": evaluation, "future_episode_s": episode,
@@ -452,7 +453,7 @@ def maze_max_against_future(then, now, tmp, episodes=100, target=1.3, repeats=3)
     of ``repeats`` runs made in turn; None without the extras.  Per episode the costs do not change along a run (300
     steps each), so 100 episodes stand for 300."""
     try:
-        maxher.make_env(Config(env="PointMaze_UMaze-v3"))
+        make_env(Config(env="PointMaze_UMaze-v3"))
     except ValueError:
         return None
     flags = ["--env", "PointMaze_UMaze-v3", "--episodes", str(episodes), "--seed", "100", "--no-plot"]
@@ -570,7 +571,7 @@ def main(argv=None):
         "Max HER scoring, T=200": peak_memory_mb(lambda: max_her_scores(
             random_episode(200, np.random.default_rng(0)), Agent(2, 2, 2, Config(dim=2).resolved(),
                                                                  np.random.default_rng(0)),
-            maxher.make_env(Config(dim=2)), 0.98, (-50.0, 100.0))),
+            make_env(Config(dim=2)), 0.98, (-50.0, 100.0))),
     }
     result["max_her_at_maze_T"] = maze_scoring(reps)
     result["in_place_forward"] = in_place_forward_gain(reps)

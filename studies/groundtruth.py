@@ -20,7 +20,6 @@ tables give, per strategy, the mean over seeds with a bootstrap 95% CI at a few 
 the area under each curve (its mean over the snapshots), with the difference against `max`.
 """
 
-import argparse
 import glob
 import os
 
@@ -32,9 +31,9 @@ if __name__ == "__main__":
 import numpy as np
 
 from maxher import STRATEGIES, Config
-from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, load_saved, progress_path, study_configs, train_groups,
-                           write_results)
 from nets import atomic_write
+from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, open_study, progress_path, study_configs, study_parser,
+                           train_groups, write_results)
 from maxher import COLOURS
 from tooling.runs import run_many
 
@@ -229,16 +228,10 @@ def remedies_report(seeds, jobs):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=20, help="seeds per strategy and task")
-    p.add_argument("--seed0", type=int, default=None, help="the first seed (the saved study: 2000; --remedies: 100)")
+    p = study_parser("python -m studies.groundtruth", __doc__.splitlines()[0], 20, None, "studies/results/groundtruth")
     p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=list(STRATEGIES))
     p.add_argument("--tasks", nargs="+", default=["1D", "2D"], choices=["1D", "2D"])
-    p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: Config's, per dim)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", default="studies/results/groundtruth", help="writes OUT.json and OUT.md")
     p.add_argument("--figure", default="docs/groundtruth.png")
-    p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables and figure, train nothing")
     p.add_argument("--collapse", metavar="RUN_DIR", help="report what the final networks of a 1D run folder do")
     p.add_argument("--remedies", action="store_true", help="try the field's remedies on 6 1D seeds (the tuning seeds "
                    "100-105 unless --seed0)")
@@ -251,8 +244,8 @@ def main(argv=None):
         print(f"final evaluation success (mean over seeds {first}-{first + 5}), runs that sustain 90%")
         remedies_report(range(first, first + 6), args.jobs)
         return
+    saved = open_study(p, args)
     if args.source:
-        saved = load_saved(args.source)
         runs, seeds, first = saved["runs"], saved["seeds"], saved.get("seed0", 2000)
     else:
         seeds = args.seeds

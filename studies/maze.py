@@ -18,7 +18,6 @@ Max HER run in this process, recording each episode's chosen goal: the same numb
 study's run of that seed (the recorder only reads).
 """
 
-import argparse
 import dataclasses
 import os
 
@@ -30,11 +29,12 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import Config
-from studies.sweep import (analyse, load_saved, markdown, progress_path, run_numbers, study_configs, train_groups,
-                           write_results)
+from maxher import COLOURS, STRATEGIES, Config, save_figure
 from nets import atomic_write
-from maxher import COLOURS, save_figure
+from studies.sweep import (analyse, markdown, open_study, progress_path, run_numbers, study_configs, study_parser,
+                           train_groups,
+                           write_results)
+from tooling.checks import checked_train, make_env
 from tooling.plots import draw_walls
 
 STRATEGIES = ("none", "final", "future", "max", "max-soft")
@@ -119,7 +119,7 @@ def record_max_her_goals(cfg, env_factory=None):
 
     maxher.STRATEGIES["max (recorded)"] = dataclasses.replace(maxher.STRATEGIES["max"], relabel=spying)
     try:
-        hist = maxher.train(dataclasses.replace(cfg, strategy="max (recorded)"), env_factory=env_factory)
+        hist = checked_train(dataclasses.replace(cfg, strategy="max (recorded)"), env_factory=env_factory)
     finally:
         del maxher.STRATEGIES["max (recorded)"]
     return records, hist
@@ -179,19 +179,15 @@ def load_goals(path):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description="Goal strategies on Gymnasium-Robotics' PointMaze, over seeds.")
+    p = study_parser("python -m studies.maze", "Goal strategies on Gymnasium-Robotics' PointMaze, over seeds.", 10,
+                     FIRST_SEED, "studies/results/maze")
     p.add_argument("--env", default="PointMaze_UMaze-v3")
-    p.add_argument("--seeds", type=int, default=10, help="seeds per strategy")
-    p.add_argument("--seed0", type=int, default=FIRST_SEED, help=f"the first seed (the saved study: {FIRST_SEED}, ...)")
-    p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), help="must include future")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: the maze default, 300)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", default="studies/results/maze", help="writes OUT.json and OUT.md")
+    p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=list(STRATEGIES),
+                   help="must include future")
     p.add_argument("--figures", help="writes FIGURES_curves.png and FIGURES_goals.png (default: docs/ and OUT's name)")
-    p.add_argument("--from", dest="source", help="a saved OUT.json: tables and curves again, train nothing")
     p.add_argument("--no-goals", action="store_true", help="skip the goal figure (one more Max HER run)")
     p.add_argument("--record-goals", action="store_true", help="with --from: record the goal figure's run anyway")
-    p.add_argument("--add", nargs="+", default=[], metavar="STRATEGY",
+    p.add_argument("--add", nargs="+", default=[], metavar="STRATEGY", choices=list(STRATEGIES),
                    help="with --from: train these strategies too, on the saved seeds and episodes, and merge them")
     args = p.parse_args(argv)
     import matplotlib
@@ -202,8 +198,8 @@ def main(argv=None):
     if args.add and not args.source:
         p.error("--add needs --from")
     out = os.path.splitext(args.source)[0] if args.source else args.out
+    saved = open_study(p, args)
     if args.source:
-        saved = load_saved(args.source)
         runs, seeds, env_id, seed0 = saved["runs"], saved["seeds"], saved["env"], saved.get("seed0", FIRST_SEED)
         base = Config(env=env_id, episodes=max(r["episodes"] for r in runs))  # the saved study's episodes
         new = [s for s in args.add if s not in {r["strategy"] for r in runs}]
@@ -215,9 +211,9 @@ def main(argv=None):
         seeds, env_id, seed0 = args.seeds, args.env, args.seed0
         base = Config(env=env_id, episodes=args.episodes)
         try:
-            maxher.make_env(base)
+            make_env(base)
         except ValueError as err:  # the extras are missing, or the id is unknown
-            p.exit(2, f"maze.py: error: {err}\n")
+            p.error(str(err))
         configs = study_configs(base, args.strategies, range(seed0, seed0 + seeds))
         runs = train_groups({env_id: configs}, args.jobs, numbers, progress_path(out))[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
@@ -236,7 +232,7 @@ def main(argv=None):
         records, _ = record_max_her_goals(dataclasses.replace(base, strategy="max", seed=seed0))
         save_goals(records, goals)
     if os.path.exists(goals) and not args.no_goals:
-        records, walls = load_goals(goals), maxher.make_env(Config(env=env_id)).walls()
+        records, walls = load_goals(goals), make_env(Config(env=env_id)).walls()
         save_figure(plot_max_her_goals(records, walls, env_id), figures + "_goals.png")
         write_results(out, saved, text + "\n" + goal_summary(records) + "\n")
 

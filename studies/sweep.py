@@ -19,8 +19,8 @@ Per task and strategy, over the seeds:
 Everything is NumPy; nothing here is used by training.
 """
 
-import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -34,7 +34,7 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import Config
+from maxher import STRATEGIES, Config, Parser, count_type
 from nets import atomic_write_text
 from tooling import finite_or_none
 from tooling.runs import code_digest, run_many, stop_on_signals
@@ -163,25 +163,37 @@ def progress_key(group, cfg, digest):
     return json.dumps([group, dataclasses.asdict(cfg.resolved()), digest], sort_keys=True)
 
 
+def line_digest(key, numbers):
+    """SHA-256 of a progress line's key and numbers, as canonical JSON: what the line was written with."""
+    return hashlib.sha256(json.dumps([key, numbers], sort_keys=True).encode()).hexdigest()
+
+
 def progress_line(key, numbers):
-    return json.dumps({"key": key, "numbers": numbers}) + "\n"
+    return json.dumps({"key": key, "numbers": numbers, "sha256": line_digest(key, numbers)}) + "\n"
 
 
 def read_progress(path):
-    """{key: numbers} of a progress file; {} if there is none.  A line cut short (the study was killed while
-    writing it) is skipped: that run is trained again."""
+    """{key: numbers} of a progress file; {} if there is none.  A line is reused only if it is whole and its
+    numbers (a dict) and key match its SHA-256; any other line -- cut short by a kill, edited by hand, of an
+    older format -- is dropped with one line saying so, and its run is trained again.  The digest catches an
+    edit, not a forgery: whoever recomputes it can change a line unseen (it is a checksum, not a signature)."""
     try:
         with open(path) as f:
             lines = f.read().splitlines()
     except FileNotFoundError:
         return {}
     done = {}
-    for line in lines:
+    for n, line in enumerate(lines, 1):
         try:
             entry = json.loads(line)
-            done[entry["key"]] = entry["numbers"]
+            ok = isinstance(entry["numbers"], dict) and entry["sha256"] == line_digest(entry["key"], entry["numbers"])
         except (ValueError, KeyError, TypeError):
-            continue
+            ok, entry = False, None
+        if ok:
+            done[entry["key"]] = entry["numbers"]
+        elif n < len(lines) or line.endswith("}"):  # not merely the last line, cut short by a kill
+            print(f"{path}, line {n}: not a whole line of a run's numbers matching its digest (edited?); that run "
+                  "is trained again", file=sys.stderr, flush=True)
     return done
 
 
@@ -286,22 +298,51 @@ def markdown(table, seeds):
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------
+# A study's command line: the CLI's standard (one line and exit 2 for bad input, before any training)
+# ----------------------------------------------------------------------------
+def study_parser(prog, description, seeds, seed0, out):
+    """A study's parser with the flags every study has, each checked as the CLI checks it: --seeds, --seed0,
+    --episodes, --jobs, --out and --from."""
+    p = Parser(prog=prog, description=description)
+    p.add_argument("--seeds", type=count_type(1), default=seeds, help="seeds per strategy (and task)")
+    p.add_argument("--seed0", type=count_type(0), default=seed0, help="the first seed (the saved study's default)")
+    p.add_argument("--episodes", type=count_type(1), default=None, help="episodes per run (default: Config's)")
+    p.add_argument("--jobs", type=count_type(1), default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--out", default=out, help="writes OUT.json and OUT.md")
+    p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables, train nothing")
+    return p
+
+
+def open_study(p, args):
+    """The saved study of --from, or None; before any training, one line and exit 2 if --from cannot be read or
+    --out's files (its progress file among them) cannot be written."""
+    if args.source:
+        try:
+            return load_saved(args.source)
+        except (OSError, ValueError) as err:
+            p.error(f"--from {args.source}: {getattr(err, 'strerror', None) or err}")
+    try:
+        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        atomic_write_text(args.out + ".probe", "")
+        os.remove(args.out + ".probe")
+    except OSError as err:
+        p.error(f"--out {args.out}: its files cannot be written there ({err.strerror or err})")
+    return None
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description="Bellman-error goal variants against future, over many seeds.")
-    p.add_argument("--seeds", type=int, default=20, help="seeds per strategy and task")
-    p.add_argument("--seed0", type=int, default=1000, help="the first seed (the saved study: 1000, 1001, ...)")
-    p.add_argument("--strategies", nargs="+", default=list(VARIANTS), help="must include future")
+    p = study_parser("python -m studies.sweep", "Bellman-error goal variants against future, over many seeds.", 20,
+                     1000, "studies/results/sweep")
+    p.add_argument("--strategies", nargs="+", default=list(VARIANTS), choices=list(STRATEGIES),
+                   help="must include future")
     p.add_argument("--tasks", nargs="+", default=["1D", "2D", "2D-hard"], choices=["1D", "2D", "2D-hard"])
     p.add_argument("--hard-tolerance", type=float, default=0.02, help="goal tolerance of 2D-hard")
-    p.add_argument("--episodes", type=int, default=None, help="episodes per run (default: Config's, per dim)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", default="studies/results/sweep", help="writes OUT.json and OUT.md")
-    p.add_argument("--from", dest="source", help="a saved OUT.json: recompute the tables, train nothing")
     args = p.parse_args(argv)
     if "future" not in args.strategies:
         p.error("--strategies must include future, the baseline")
+    saved = open_study(p, args)
     if args.source:
-        saved = load_saved(args.source)
         runs, seeds, args.hard_tolerance = saved["runs"], saved["seeds"], saved["hard_tolerance"]
         args.seed0 = saved.get("seed0", 1000)
     else:

@@ -268,6 +268,51 @@ def test_a_killed_study_resumes_from_its_progress_file_to_the_same_numbers(tmp_p
     assert not Path(progress).exists()
 
 
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda e: e["numbers"].update(final_success=1.0, episodes_to_90=1), "line 1: not a whole line"),  # the case
+    (lambda e: e.update(numbers="1.0"), "line 1: not a whole line"),  # it gave a TypeError after retraining
+    (lambda e: e.pop("sha256"), "line 1: not a whole line"),
+])
+def test_a_tampered_progress_line_is_trained_again_and_said(tmp_path, monkeypatch, capsys, edit, fragment):
+    """Catches a hand-edited progress line trusted (one edit moved future's median episodes to 90% from 41 to 27)
+    and a line whose numbers are not a dict crashing the study after the other runs were retrained."""
+    groups = {"1D": [Config(dim=1, episodes=3, n_eval=2, strategy="future", seed=k) for k in (0, 1)]}
+    progress = str(tmp_path / "s.partial.jsonl")
+    whole = sweep.train_groups(groups, 1, sweep.run_numbers, progress)
+    lines = Path(progress).read_text().splitlines()
+    entry = json.loads(lines[0])
+    edit(entry)
+    Path(progress).write_text(json.dumps(entry) + "\n" + lines[1] + "\n")
+    trained, run_many = [], sweep.run_many
+    monkeypatch.setattr(sweep, "run_many", lambda configs, *a, **k: trained.extend(configs) or run_many(configs, *a, **k))
+    capsys.readouterr()
+    assert sweep.train_groups(groups, 1, sweep.run_numbers, progress) == whole  # the true numbers again
+    assert trained == groups["1D"][:1]  # the tampered run, and only it, trained again
+    err = capsys.readouterr().err
+    assert fragment in err and "that run is trained again" in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("flags, fragment", [
+    (["--seeds", "0"], "--seeds: expected a positive integer, got '0'"),
+    (["--seeds", "-2"], "--seeds: expected a positive integer, got '-2'"),
+    (["--episodes", "0"], "--episodes: expected a positive integer, got '0'"),
+    (["--jobs", "0"], "--jobs: expected a positive integer, got '0'"),
+    (["--strategies", "future", "bogus"], "--strategies: invalid choice: 'bogus'"),
+    (["--strategies", "max"], "--strategies must include future"),
+    (["--from", "/nonexistent.json"], "--from /nonexistent.json: No such file or directory"),
+    (["--out", "/proc/nope/x"], "--out /proc/nope/x: its files cannot be written there"),
+])
+def test_a_study_refuses_bad_input_in_one_line_before_any_training(flags, fragment, tmp_path):
+    """Catches a study that trains on bad input, ends in a traceback (KeyError: 'future'), or writes its progress
+    file where it cannot and loses the finished runs."""
+    out = ["--out", str(tmp_path / "s")] if "--out" not in flags else []
+    proc = subprocess.run([sys.executable, "-m", "studies.sweep", *flags, *out, "--tasks", "1D"], cwd=HERE,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and fragment in proc.stderr, proc.stderr
+    assert not any(tmp_path.iterdir())  # nothing trained, nothing written
+
+
 def test_ctrl_c_stops_a_study_with_one_line_and_the_same_command_finishes_it_bit_for_bit(tmp_path):
     """Catches a study that prints a traceback on Ctrl-C, ends with status 0, keeps a run cut short, or
     whose rerun trains again what was kept or gives other numbers than an unbroken study."""
