@@ -188,7 +188,7 @@ class PointGoalEnv:
 # ----------------------------------------------------------------------------
 # Running a policy in these envs: the paper's evaluation (Sec. VI-A) and the grids of Fig. 5 and 6
 # ----------------------------------------------------------------------------
-def rollouts(act, envs, seeds, record=False):
+def rollouts(act, envs, seeds, record=False, poll=lambda: None):
     """Run one noise-free episode of the policy ``act(o, g) -> a`` (batched) in each env (reset with its seed), in
     lockstep: the evaluation of Sec. VI-A.
 
@@ -197,13 +197,14 @@ def rollouts(act, envs, seeds, record=False):
     """
     obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
     if one_point_task(envs):
-        return evaluate_point(act, envs[0], obs, record)
+        return evaluate_point(act, envs[0], obs, record, poll)
     n = len(envs)
     success, ret = np.zeros(n, dtype=bool), np.zeros(n)
     paths = [[o["achieved_goal"]] for o in obs]
     goals = [o["desired_goal"] for o in obs]
     active = list(range(n))
     while active:
+        poll()  # the caller's stop (raises), once a lockstep step
         o = np.stack([obs[i]["observation"] for i in active])
         g = np.stack([obs[i]["desired_goal"] for i in active])
         a = act(o, g)  # (n_active, act_dim)
@@ -230,7 +231,7 @@ def one_point_task(envs):
     return all(type(e) is PointGoalEnv for e in envs) and len({task(e) for e in envs}) == 1
 
 
-def evaluate_point(act, env, obs, record):
+def evaluate_point(act, env, obs, record, poll=lambda: None):
     """evaluate() for PointGoalEnvs of one task, just reset to ``obs``: every episode moved in one batch per step
     with env.move, compute_terminated and compute_reward, the numbers of stepping each env (tested) at a
     fraction of the cost (evaluation was about 45% of a default 2D run).  The envs themselves are not stepped."""
@@ -241,6 +242,7 @@ def evaluate_point(act, env, obs, record):
     paths = [[o["achieved_goal"]] for o in obs]
     active, t = np.arange(n), 0
     while active.size:
+        poll()  # the caller's stop (raises), once a lockstep step
         here, there = pos[active], goal[active]
         a = act(here, there)  # (n_active, act_dim)
         here = pos[active] = env.move(here, a)

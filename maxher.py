@@ -448,6 +448,11 @@ def update_targets(agent, cfg):
     soft_update(agent.actor_targ, agent.actor, cfg.tau)  # Eq. (7): mu'; update the target networks
 
 
+def never():
+    """A should_stop (or poll) that never stops."""
+    return False
+
+
 # ----------------------------------------------------------------------------
 # Episodes and hindsight relabelling
 # ----------------------------------------------------------------------------
@@ -514,6 +519,7 @@ class RelabelContext:
     alpha: float = None  # max-soft's exponent (Config.alpha)
     terminal: bool = True  # Config.terminal_in_target: False scores with Alg. 1's printed target (erratum 5)
     critic: str = "target"  # the critic inside the scores' target: "target" (theta^Q') or "online" (erratum 3)
+    poll: Callable = never  # raises Interrupted once the run is asked to stop (Schedule.poll): long scorings check it
 
 
 # -- Goal strategies: one registry, one signature  relabel(ep, ctx) -> (t, goals) --
@@ -571,7 +577,7 @@ def max_her_rows(T):
     return T * T if T * T <= MAX_HER_WHOLE else MAX_HER_ROWS
 
 
-def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target", rows=None):
+def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target", rows=None, poll=never):
     """Max HER (Alg. 1, bottom; Eq. 9-10).  Returns (g_new, delta for every candidate).
 
     Candidates g^_i = ag[i], i = 1..T: every state the episode reached.  For each,
@@ -591,6 +597,7 @@ def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target"
     delta = np.empty(T)
     per = max(1, (rows or max_her_rows(T)) // T)  # candidates per batch
     for c in range(0, T, per):
+        poll()  # a stop reaches a long episode's scoring between its batches
         block = cand[c:c + per]  # (n, goal_dim)
         t = np.tile(np.arange(T), len(block))  # row i*T + t pairs candidate c+i with transition t   (n*T,)
         g = np.repeat(block, T, axis=0)  # (n*T, goal_dim)
@@ -601,7 +608,7 @@ def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target"
 
 def relabel_max(ep, ctx):
     """Max HER: the whole episode replayed with the candidate of largest delta."""
-    g_new, _ = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
+    g_new, _ = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic, poll=ctx.poll)
     return np.arange(ep.T), np.repeat(g_new[None], ep.T, axis=0)
 
 
@@ -616,7 +623,7 @@ def relabel_max_soft(ep, ctx):
     changes where it is accurate but not the Bellman target of any (s, a, g) -- because the
     tasks here are deterministic (studies/README.md, "Beyond the paper").
     """
-    _, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
+    _, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic, poll=ctx.poll)
     top = delta.max()
     p = (delta / top) ** ctx.alpha if top > 0 else np.ones(ep.T)  # scaled by the max: no overflow
     t = np.repeat(np.arange(ep.T), ctx.k)
@@ -762,10 +769,6 @@ class Interrupted(Exception):
     """Training was asked to stop (Ctrl-C or SIGTERM): the unfinished episode is dropped."""
 
 
-def never():
-    return False
-
-
 class Schedule:
     """When and on what the agent learns, called by train() at Algorithm 1's points.
 
@@ -823,10 +826,10 @@ class Schedule:
         return losses
 
 
-def relabel_context(cfg, rng, agent, env, bounds, archive):
+def relabel_context(cfg, rng, agent, env, bounds, archive, poll=never):
     """What the strategies may read this episode (RelabelContext), from the run's config."""
     return RelabelContext(rng=rng, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma, bounds=bounds, seen=archive.seen(),
-                          alpha=cfg.alpha, terminal=cfg.terminal_in_target, critic=cfg.max_her_critic)
+                          alpha=cfg.alpha, terminal=cfg.terminal_in_target, critic=cfg.max_her_critic, poll=poll)
 
 
 def make_env(cfg):
@@ -870,6 +873,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
     archive = GoalArchive(goal_dim, cfg.buffer_size)  # every achieved goal so far, for `random`
     log = (recorder or Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
+    log.poll = schedule.poll  # a stop reaches the evaluation episodes too
     env_seed = int(rng.env.integers(2 ** 63))
     try:
         for m in range(1, cfg.episodes + 1):  # for episode = 1, M
@@ -885,7 +889,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
                 o = obs["observation"]
             episode = E.episode()
             archive.add(episode.ag[1:])
-            ctx = relabel_context(cfg, rng.relabel, agent, env, bounds, archive)
+            ctx = relabel_context(cfg, rng.relabel, agent, env, bounds, archive, schedule.poll)
             t, goals = relabel(episode, ctx)  # the strategy's new goals (Max HER: g_new = arg max delta, Eq. 9-10)
             new = relabelled_transitions(episode, t, goals, env)  # compute r^_t (and done^_t) for the new goals
             schedule.store(episode, new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
@@ -931,6 +935,7 @@ class Recorder:
         self.rows = {m: [] for m in METRICS}
         self.snapshots = {"episode": [], "q": [], "axes": None, "truth": []}
         self.diverged = self.failed = None  # failed: why the run could not complete (a non-finite loss)
+        self.poll = never  # train() sets its Schedule.poll: a stop reaches the evaluation episodes
         self.interrupted = False
         self.above = 0  # consecutive episodes with the critic loss beyond what Q's range allows
         reward_range = getattr(env, "reward_range", None)
@@ -953,7 +958,7 @@ class Recorder:
         due = (episode - 1) % self.cfg.eval_every == 0 or episode == self.cfg.episodes  # the first, every k-th, the last
         if self.eval_envs and due:
             ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
-                          record=snapshot and self.measures_q_star)  # the paths only against_q_star reads
+                          record=snapshot and self.measures_q_star, poll=self.poll)  # paths: against_q_star's
             row["eval_success"], row["eval_return"] = ev["success"].mean(), ev["return"].mean()
         elif self.eval_envs:  # between evaluations: the latest one
             row["eval_success"], row["eval_return"] = self.rows["eval_success"][-1], self.rows["eval_return"][-1]
@@ -1060,9 +1065,9 @@ def relabel_stats(ep, goals, done):
     return float(np.mean(done)), when, float(np.mean(distance)), float(spread)
 
 
-def evaluate(actor, envs, seeds, record=False):
+def evaluate(actor, envs, seeds, record=False, poll=never):
     """envs.rollouts of the actor's policy mu(s, g): one noise-free episode in each env (Sec. VI-A)."""
-    return rollouts(lambda o, g: policy(actor, o, g)[0], envs, seeds, record)
+    return rollouts(lambda o, g: policy(actor, o, g)[0], envs, seeds, record, poll)
 
 
 def q_landscape(critic, env, n=41):

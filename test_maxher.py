@@ -785,8 +785,9 @@ def test_collapsed_only_for_a_completed_run_long_enough_to_tell():
     assert maxher.collapse([0.9] * 100, 1, 100) is None and maxher.collapse([0.2] * 100, None, 100) is None
     whole = train(Config(dim=1, strategy="max", seed=0))  # the default 1D run of seed 0 collapses
     assert whole["collapsed"]
-    stops = iter([False] * int(whole["train_length"][:-3].sum()) + [True])  # the same run, stopped 3 episodes early
-    cut = train(Config(dim=1, strategy="max", seed=0), should_stop=lambda: next(stops, True))
+    done = []  # the same run, stopped 3 episodes early
+    cut = train(Config(dim=1, strategy="max", seed=0), callback=lambda m, row: done.append(m),
+                should_stop=lambda: len(done) >= 97)
     assert cut["interrupted"] and len(cut["episode"]) == 97 and cut["collapsed"] is None
 
 
@@ -957,9 +958,9 @@ def test_eval_every_k_evaluates_the_first_every_kth_and_last_episode(monkeypatch
     calls = []
     real = maxher.evaluate
 
-    def counting(actor, envs, seeds, record=False):
+    def counting(actor, envs, seeds, record=False, poll=maxher.never):
         calls.append(len(calls))
-        return real(actor, envs, seeds, record)
+        return real(actor, envs, seeds, record, poll)
 
     monkeypatch.setattr(maxher, "evaluate", counting)
     hist = train(Config(strategy="future", hidden=8, episodes=8, batch_size=8, n_eval=2, eval_every=3),
@@ -1399,6 +1400,44 @@ def test_a_stop_reaches_the_updates_after_an_episode():
     hist = train(Config(dim=1, strategy="final", episodes=2, updates=maxher.MAX_UPDATES, batch_size=4, n_eval=0, seed=0),
                  env_factory=Five, should_stop=stop_after_three)
     assert hist["interrupted"] and len(hist["episode"]) == 0
+
+
+def test_a_stop_reaches_max_her_scoring_and_the_evaluation_episodes():
+    """Catches the two other loops that can run long (Max HER's scoring of a T = 600 episode, evaluation) never
+    asking whether to stop, and train() not handing them its stop."""
+    def stop_at(n):
+        calls = []
+
+        def poll():
+            calls.append(1)
+            if len(calls) >= n:
+                raise maxher.Interrupted
+        return poll, calls
+
+    rng = np.random.default_rng(0)
+    ep = Episode(rng.normal(size=(31, 2)), rng.normal(size=(31, 2)), rng.uniform(-1, 1, (30, 2)), rng.normal(size=2))
+    agent = Agent(2, 2, 2, Config(dim=2).resolved(), rng)
+    poll, calls = stop_at(3)
+    with pytest.raises(maxher.Interrupted):
+        max_her_scores(ep, agent, PointGoalEnv(dim=2), 0.98, (-50, 100), rows=30 * 5, poll=poll)  # 5 per batch
+    assert len(calls) == 3  # stopped at its third batch of six
+    poll, calls = stop_at(1)  # T = 30: one batch, one poll
+    with pytest.raises(maxher.Interrupted):  # the registry's max hands the context's poll to the scoring
+        STRATEGIES["max"].relabel(ep, RelabelContext(rng=np.random.default_rng(0), k=4, agent=agent,
+                                                     env=PointGoalEnv(dim=2), gamma=0.98, bounds=(-50, 100), poll=poll))
+    poll, calls = stop_at(5)
+    with pytest.raises(maxher.Interrupted):
+        maxher.evaluate(agent.actor, [PointGoalEnv(dim=2) for _ in range(3)], [0, 1, 2], poll=poll)
+    assert len(calls) == 5
+    seen = []
+
+    class Watching(maxher.Recorder):
+        def record(self, *args):
+            seen.append(self.poll)
+            return super().record(*args)
+
+    train(Config(dim=1, episodes=1, n_eval=1), recorder=Watching, should_stop=lambda: False)
+    assert seen and seen[0].__func__ is maxher.Schedule.poll  # train() handed its stop to the recorder
 
 
 def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure(tmp_path):
