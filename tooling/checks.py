@@ -228,6 +228,8 @@ class Guard:
         try:
             return getattr(self.env, method)(*args, **kwargs)
         except Exception as err:
+            if isinstance(err, ValueError) and str(err).startswith("the env's"):
+                raise  # the adapter's own check (tooling/gymgoal.py), which says what is wrong already
             raise ValueError(f"the env's {method}() raised {type(err).__name__}: {err}") from err
 
     def _observation(self, obs, method):
@@ -242,7 +244,7 @@ class Guard:
                 raise ValueError(f"{method} returned {key} of shape {value.shape}; its observation_space says "
                                  f"{expected}")
             if not (np.issubdtype(value.dtype, np.number) and np.all(np.isfinite(value))):
-                raise ValueError(f"the env's {method} returned a {key} that is not finite numbers: "
+                raise ValueError(f"the env's {method} returned a non-finite {key}: "
                                  f"{np.array2string(value, threshold=6)} (an env fault, not the algorithm's)")
         return obs
 

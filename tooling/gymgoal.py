@@ -66,7 +66,7 @@ def make(env_id, max_steps=None, continuing=True):
     if max_steps is not None:
         kwargs["max_episode_steps"] = max_steps
     try:
-        env = gymnasium.make(env_id, **kwargs)
+        env = gymnasium.make(env_id, disable_env_checker=True, **kwargs)  # the Guard checks every call, in one line
     except gymnasium.error.Error as err:  # an unknown id or version
         raise ValueError(f"env {env_id!r}: {err}") from None
     except Exception as err:  # the env's own code failed: e.g. FetchReach's AssertionError under MuJoCo 4
@@ -114,16 +114,18 @@ class GoalEnvAdapter:
         self.never_terminates = (maze and self.continuing) or robot
 
     @staticmethod
-    def _info(info):
+    def _info(info, method):
+        if not isinstance(info, dict):  # the env's fault: name it before reading it (the Guard checks the rest)
+            raise ValueError(f"the env's {method}() returned info {info!r} ({type(info).__name__}), not a dict")
         return {**info, "is_success": bool(info.get("is_success", info.get("success", False)))}
 
     def reset(self, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        return obs, self._info(info)
+        return obs, self._info(info, "reset")
 
     def step(self, action):
         obs, r, terminated, truncated, info = self.env.step(action)
-        return obs, float(r), bool(terminated), bool(truncated), self._info(info)
+        return obs, float(r), bool(terminated), bool(truncated), self._info(info, "step")
 
     def compute_reward(self, achieved_goal, desired_goal, info):
         return np.asarray(self.env.unwrapped.compute_reward(achieved_goal, desired_goal, info), dtype=np.float64)

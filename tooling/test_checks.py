@@ -102,8 +102,8 @@ class Broken(TinyGoalEnv):
     ("achieved_goal changing shape mid-episode", "step() returned achieved_goal of shape (2,); its observation_space "
      "says (1,)"),
     ("compute_terminated returning a list", None),  # of the right length: taken as the array it means
-    ("a NaN observation from reset", "the env's reset() returned a observation that is not finite numbers"),
-    ("an inf desired_goal from step", "the env's step() returned a desired_goal that is not finite numbers"),
+    ("a NaN observation from reset", "the env's reset() returned a non-finite observation: [nan nan]"),
+    ("an inf desired_goal from step", "the env's step() returned a non-finite desired_goal: [inf]"),
     ("a NaN reward", "the env's step() returned the reward nan (an env fault"),
     ("a NaN from compute_reward", "the env's compute_reward() returned a value that is not finite"),
     ("info None", "step() must return info as a dict, got None (NoneType)"),
@@ -230,11 +230,12 @@ def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
 
     monkeypatch.setattr(gymgoal, "_import_robotics", lambda env_id: FakeGymnasium)
     env = gymgoal.make("PointMaze_UMaze-v3", max_steps=50, continuing=False)
-    assert made[-1] == ("PointMaze_UMaze-v3", {"continuing_task": False, "max_episode_steps": 50})
+    assert made[-1] == ("PointMaze_UMaze-v3", {"disable_env_checker": True, "continuing_task": False,
+                                               "max_episode_steps": 50})  # the Guard checks in its checker's place
     assert env.reward_range == (0.0, 1.0) and not env.continuing
     assert gymgoal.make("PointMaze_UMazeDense-v3").reward_range is None
-    assert made[-1][1] == {"continuing_task": True}  # the env's own time limit
-    assert gymgoal.make("FetchReach-v4").reward_range == (-1.0, 0.0) and made[-1][1] == {}  # baselines' clip
+    assert made[-1][1] == {"disable_env_checker": True, "continuing_task": True}  # the env's own time limit
+    assert gymgoal.make("FetchReach-v4").reward_range == (-1.0, 0.0) and made[-1][1] == {"disable_env_checker": True}  # baselines' clip
     assert gymgoal.make("FetchReachDense-v4").reward_range is None
     with pytest.raises(ValueError, match="env 'PointMaze_Nope-v3': Environment `PointMaze_Nope-v3` doesn't exist"):
         gymgoal.make("PointMaze_Nope-v3")
@@ -255,3 +256,73 @@ def test_maze_stand_in_trains_with_the_right_terminal_flags(continuing):
         assert np.all(hist["relabel_success"] > 0) and np.all(hist["train_length"] <= 12)
     lucky = hist["train_success"].astype(bool)
     assert lucky.any() and np.all(hist["train_return"][lucky] > 0)  # success comes from info["success"]
+
+
+FAULTY_ENVS = """'''Goal envs that break as a real env might: NaN or inf values, info None, an exception (the env-fault tests).'''
+import gymnasium as gym
+import numpy as np
+
+
+class Faulty(gym.Env):
+    def __init__(self, fault):
+        box = gym.spaces.Box(-2.0, 2.0, (1,), np.float64)
+        self.observation_space = gym.spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.fault, self.t = fault, 0
+
+    def _obs(self, value=0.0):
+        return {"observation": np.array([value]), "achieved_goal": np.zeros(1), "desired_goal": np.ones(1)}
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(np.nan if self.fault == "reset" else 0.0), {}
+
+    def step(self, action):
+        self.t += 1
+        late = self.t == 3
+        if late and self.fault == "raise":
+            raise RuntimeError("the simulator's solver blew up")
+        obs = self._obs(np.inf if late and self.fault == "step" else 0.0)
+        reward = float("nan") if late and self.fault == "reward" else -1.0
+        info = None if late and self.fault == "info" else {}
+        return obs, reward, False, self.t >= 5, info
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return -np.ones(np.shape(achieved_goal)[:-1])
+
+    def compute_terminated(self, achieved_goal, desired_goal, info):
+        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
+
+
+for fault in ("reset", "step", "reward", "info", "raise"):
+    gym.register(f"Faulty{fault.capitalize()}-v0", entry_point=lambda fault=fault: Faulty(fault), max_episode_steps=5)
+"""
+
+
+@pytest.mark.parametrize("fault, fragment", [
+    ("Reset", "the env's reset() returned a non-finite observation: [nan]"),
+    ("Step", "the env's step() returned a non-finite observation: [inf]"),
+    ("Reward", "the env's step() returned the reward nan"),
+    ("Info", "the env's step() returned info None (NoneType), not a dict"),
+    ("Raise", "the env's step() raised RuntimeError: the simulator's solver blew up"),
+])
+@pytest.mark.parametrize("seeds", ["1", "2"])
+def test_an_env_fault_is_named_as_the_envs_in_one_line_in_a_run_as_in_a_sweep(fault, fragment, seeds, tmp_path):
+    """Catches a NaN or inf from a Gymnasium env reported as the algorithm diverging (and sent to the paper's
+    errata), a NaN observation reported as "action must be finite", and info None as a 29-line traceback in a
+    single run where a sweep gave one line."""
+    pytest.importorskip("gymnasium", reason="gymnasium is an optional extra (pip install -r requirements-test.txt)")
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "faultyenvs.py").write_text(FAULTY_ENVS)
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run([sys.executable, str(root / "maxher.py"), "--env", f"faultyenvs:Faulty{fault}-v0", "--seeds",
+                           seeds, "--episodes", "5", "--quiet", "--no-plot", "--out", str(tmp_path / "runs")],
+                          capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
+                                                                            "PYTHONPATH": str(tmp_path)})
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and "diverged" not in proc.stderr, proc.stderr
+    failed = [line for line in proc.stderr.splitlines() if " failed: ValueError: " in line]
+    assert len(failed) == int(seeds) and all(fragment in line for line in failed), proc.stderr
