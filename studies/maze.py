@@ -29,7 +29,7 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import COLOURS, STRATEGIES, Config, save_figure
+from maxher import COLOURS, Config, save_figure
 from nets import atomic_write
 from studies.sweep import (analyse, markdown, open_study, progress_path, run_numbers, study_configs, study_parser,
                            train_groups,
@@ -182,12 +182,12 @@ def main(argv=None):
     p = study_parser("python -m studies.maze", "Goal strategies on Gymnasium-Robotics' PointMaze, over seeds.", 10,
                      FIRST_SEED, "studies/results/maze")
     p.add_argument("--env", default="PointMaze_UMaze-v3")
-    p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=list(STRATEGIES),
+    p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=list(maxher.STRATEGIES),
                    help="must include future")
     p.add_argument("--figures", help="writes FIGURES_curves.png and FIGURES_goals.png (default: docs/ and OUT's name)")
     p.add_argument("--no-goals", action="store_true", help="skip the goal figure (one more Max HER run)")
     p.add_argument("--record-goals", action="store_true", help="with --from: record the goal figure's run anyway")
-    p.add_argument("--add", nargs="+", default=[], metavar="STRATEGY", choices=list(STRATEGIES),
+    p.add_argument("--add", nargs="+", default=[], metavar="STRATEGY", choices=list(maxher.STRATEGIES),
                    help="with --from: train these strategies too, on the saved seeds and episodes, and merge them")
     args = p.parse_args(argv)
     import matplotlib

@@ -432,6 +432,18 @@ def metrics(run_dir):
     return out
 
 
+def test_a_closed_terminal_sighup_saves_like_sigterm(tmp_path):
+    """Catches SIGHUP (a closed terminal, sent to the whole group) killing the runs in progress without saving
+    their finished episodes, where SIGTERM saves them."""
+    flags = ["--dim", "1", "--strategy", "max", "--seeds", "4", "--episodes", "100", "--jobs", "2", "--quiet"]
+    code, out, err, left = interrupted_cli(tmp_path, flags, signal.SIGHUP, to_group=True, after_saved=1)
+    assert code == 128 + signal.SIGHUP and not left, (code, left, err)
+    assert "maxher.py: stopped by SIGHUP: " in err and "--resume" in err and "Traceback" not in err
+    (run,) = tmp_path.iterdir()
+    saved = [json.loads(p.read_text()) for p in run.glob("max/seed*/summary.json")]
+    assert any(not s["interrupted"] for s in saved) and any(s["interrupted"] for s in saved), saved
+
+
 def test_ctrl_c_on_a_single_run_keeps_every_finished_episode(tmp_path):
     """Catches Ctrl-C losing every finished episode, leaving an empty folder, a traceback or a half-written file."""
     code, out, err, left = interrupted_cli(tmp_path, ["--dim", "2", "--episodes", "300", "--quiet"],
@@ -448,7 +460,7 @@ def test_ctrl_c_on_a_single_run_keeps_every_finished_episode(tmp_path):
     assert not list(tmp_path.rglob(".tmp-*"))
 
 
-@pytest.mark.parametrize("sig, to_group", [(signal.SIGINT, True), (signal.SIGTERM, False), (signal.SIGHUP, True)])
+@pytest.mark.parametrize("sig, to_group", [(signal.SIGINT, True), (signal.SIGTERM, False)])
 def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_bit(tmp_path, sig, to_group):
     """Catches a sweep that runs its queue after Ctrl-C, discards finished runs, leaves orphan workers on
     SIGTERM, or resumes into numbers that differ from an uninterrupted sweep."""

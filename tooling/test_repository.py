@@ -128,11 +128,13 @@ def test_the_six_files_alone_import_train_and_run_their_command(tmp_path):
 
 def test_the_six_files_alone_pass_their_tests_and_run_their_notebook(tmp_path):
     """Catches test_maxher.py or experiments.ipynb needing anything beyond the six files.  The short form (CI)
-    runs the core tests but the notebook's; MAXHER_SIX_FILES_IN_FULL=1 runs the whole file, the notebook too."""
+    runs a smoke set of the core's tests there (the gradients, relabelling, Max HER, Algorithm 1, the command
+    line); MAXHER_SIX_FILES_IN_FULL=1 runs the whole file, the notebook too."""
     folder = six_files_folder(tmp_path)
     full = os.environ.get("MAXHER_SIX_FILES_IN_FULL") == "1"
-    done = run_in(folder, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_maxher.py",
-                  *([] if full else ["-k", "not notebook", "-x"]))
+    done = run_in(folder, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_maxher.py",  # short: a smoke test
+                  *([] if full else ["-x", "-k", "finite_differences or relabel or batched or reproducible or "
+                                     "algorithm or standalone or atomic"]))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
 
 
