@@ -776,12 +776,13 @@ class Schedule:
     transitions stored in R.  OpenAI baselines' recipe (Fetch; docs/reference.md), by Config: ``updates``
     steps after each episode instead, the targets once after them (``target_update``), ``future``'s goals
     drawn at minibatch time instead of stored (``replay_k``), the input statistics updated with what is
-    stored (``normalise``).  ``should_stop`` is polled after every environment step and before each
-    of the per-episode updates, so a stop reaches them too.
+    stored (``normalise``).  ``poll`` (``should_stop``) runs after every environment step and before each
+    per-episode update; train() hands it to Max HER's scoring and the evaluation episodes too.
     """
 
     def __init__(self, cfg, agent, buffer, env, rng, bounds, should_stop=never):
-        self.cfg, self.agent, self.buffer, self.rng, self.bounds, self.should_stop = cfg, agent, buffer, rng, bounds, should_stop
+        self.cfg, self.agent, self.buffer, self.rng, self.bounds = cfg, agent, buffer, rng, bounds
+        self.should_stop = should_stop
         self.future = MinibatchFuture(1 - 1 / (1 + cfg.replay_k), env) if cfg.replay_k else None
         self.steps_in_episode = 0  # optimisation steps since the episode began
 
@@ -853,8 +854,8 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
 
     ``env_factory()`` builds a goal environment: the paper's task for ``cfg`` by default, or any env
     with Gymnasium's goal-env API (checked at every call by the repository's tooling.checks.checked_train).
-    ``callback(episode, row)`` is called after every episode with its metrics.  ``should_stop()`` is
-    polled before every optimisation step and environment step: once it is true, training stops, the
+    ``callback(episode, row)`` is called after every episode with its metrics.  ``should_stop()`` is polled
+    at every env step, update, scoring batch and evaluation step (Schedule.poll): once true, training stops, the
     unfinished episode is dropped and the history is marked "interrupted".  ``recorder`` is built as
     recorder(cfg, env, eval_envs, eval_rng) (default Recorder) and called once at the end of each episode.
     """
