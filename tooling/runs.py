@@ -220,21 +220,23 @@ def train_submitted(cfg, digest, stop):
         return "failed", f"{type(err).__name__}: {err}"
 
 
-STOP_GRACE = 10.0  # seconds the running runs of a cluster have, after a stop, to come back at their last episode
+STOP_GRACE = 10.0  # seconds after a stop by which a cluster with no live worker gives up its unfinished runs
+STOP_LIMIT = 120.0  # ... and one with live workers (they bring their runs back at their last finished episode)
 WORKERLESS = 30.0  # seconds a cluster may have no worker at all before its unfinished runs are given up
 
 
 def _run_on(executor, configs, should_stop, stop, outcomes):
     """run_many's work with an executor: submit every run, hand each over as it arrives, and on a stop set
     ``stop`` (or, without one, stop waiting and cancel what has not started).  A run whose task is cancelled (a
-    lost scheduler), or still out STOP_GRACE seconds after a stop or WORKERLESS seconds into a cluster without
-    workers (``stop.workers()``), is a failed run: it is never silently dropped, and the wait always ends."""
+    lost scheduler), or still out after a stop (STOP_GRACE seconds if the cluster has no live worker,
+    ``stop.workers()``, else STOP_LIMIT), or WORKERLESS seconds into a cluster without workers, is a failed run:
+    it is never silently dropped, and the wait always ends."""
     import concurrent.futures as cf
     import time
 
     digest = code_digest()
     futures = {executor.submit(train_submitted, cfg, digest, stop): i for i, cfg in enumerate(configs)}
-    pending, stopping, deadline, alone_since, asked = set(futures), False, None, None, 0.0
+    pending, stopping, deadline, alone_since, asked, workers = set(futures), False, None, None, 0.0, -1
     try:
         while pending:
             now = time.monotonic()
@@ -244,11 +246,12 @@ def _run_on(executor, configs, should_stop, stop, outcomes):
                     break
                 stop.set()  # the queued runs return unstarted, the running ones at their last finished episode
                 deadline = now + STOP_GRACE
-            if hasattr(stop, "workers") and now >= asked + 5:  # a cluster with no worker never finishes a run
-                asked = now
-                alone_since = (alone_since or now) if _workers(stop) == 0 else None
-            why = ("no Dask worker answered within {:g} s of the stop".format(STOP_GRACE) if deadline and now >= deadline
-                   else f"the Dask cluster has had no worker for {WORKERLESS:g} s" if alone_since and
+            if hasattr(stop, "workers") and now >= asked + (1 if stopping else 5):  # no worker: no run ever ends
+                asked, workers = now, _workers(stop)
+                alone_since = (alone_since or now) if workers == 0 else None
+            late = deadline and now >= deadline + (0 if workers <= 0 else STOP_LIMIT - STOP_GRACE)
+            why = ("no Dask worker brought it back within {:.0f} s of the stop".format(now - deadline + STOP_GRACE)
+                   if late else f"the Dask cluster has had no worker for {WORKERLESS:g} s" if alone_since and
                    now - alone_since >= WORKERLESS else None)
             if why:
                 for future in sorted(pending, key=futures.get):

@@ -248,5 +248,5 @@ def test_a_stop_with_no_live_worker_returns_within_seconds(scheduler, tmp_path):
     out, err = proc.communicate(timeout=600)  # a hang guard only: the grace is runs.STOP_GRACE
     assert proc.returncode == 130, err
     assert "Traceback" not in err, err
-    assert err.count(f"failed: no Dask worker answered within {runs.STOP_GRACE:g} s of the stop") == 4, err
+    assert err.count("failed: no Dask worker brought it back within 1") == 4, err  # 10 s and a poll's part
     assert "maxher.py: stopped by SIGINT: " in err and "--resume" in err
