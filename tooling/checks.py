@@ -36,10 +36,11 @@ def checked_train(cfg, env_factory=None, recorder=None, **kwargs):
     if not isinstance(cfg, maxher.Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
     make = guarded(env_factory or functools.partial(make_env, cfg), cfg)
-    preflight(cfg, make())
+    probed = [make()]  # the env preflight probes is train()'s first, its training env: built once, not twice
+    preflight(cfg, probed[0])
     if recorder is None and cfg.ground_truth:
         from tooling.record import GroundTruthRecorder as recorder
-    return maxher.train(cfg, env_factory=make, recorder=recorder, **kwargs)
+    return maxher.train(cfg, env_factory=lambda: probed.pop() if probed else make(), recorder=recorder, **kwargs)
 
 
 def preflight(cfg, env):

@@ -20,13 +20,13 @@ import time
 import numpy as np
 
 from maxher import (PAPER, STRATEGIES, Agent, Config, Parser, by_strategy, config_flags, count_type, evaluate,
-                    plot_curves, save_figure, summary_table)
+                    plot_curves, save_figure, summary_table, workers_for)
 from nets import atomic_write_text
 from tooling import cluster, gymgoal, json_text
 from tooling.checks import (check_env, check_memory, checked_train, episode_limit, history_bytes, make_env,
                             memory_estimate, recorded_paths)
 from tooling.plots import plot_trajectories, task_label
-from tooling.runs import load_saved, mismatch, run_folder, run_many, save_run, stop_on_signals, summarize, workers_for
+from tooling.runs import load_saved, mismatch, run_folder, run_many, save_run, stop_on_signals, summarize
 
 
 class UsageError(Exception):
