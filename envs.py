@@ -192,14 +192,15 @@ def rollouts(act, envs, seeds, record=False, poll=lambda: None):
     """Run one noise-free episode of the policy ``act(o, g) -> a`` (batched) in each env (reset with its seed), in
     lockstep: the evaluation of Sec. VI-A.
 
-    Returns success (n,), return (n,) and, if ``record``, each episode's
-    achieved goals (list of (T_i+1, goal_dim)) and desired goal.
+    Returns success (n,): the goal was reached at some step; final (n,): ``info["is_success"]`` of the last step,
+    the field's measure on Fetch (OpenAI baselines, Stable-Baselines3); return (n,); and, if ``record``, each
+    episode's achieved goals (list of (T_i+1, goal_dim)) and desired goal.
     """
     obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
     if one_point_task(envs):
         return evaluate_point(act, envs[0], obs, record, poll)
     n = len(envs)
-    success, ret = np.zeros(n, dtype=bool), np.zeros(n)
+    success, final, ret = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n)
     paths = [[o["achieved_goal"]] for o in obs]
     goals = [o["desired_goal"] for o in obs]
     active = list(range(n))
@@ -212,13 +213,14 @@ def rollouts(act, envs, seeds, record=False, poll=lambda: None):
         for row, i in enumerate(active):
             obs[i], r, terminated, truncated, info = envs[i].step(a[row])
             ret[i] += r
-            success[i] |= bool(info.get("is_success", terminated))
+            final[i] = bool(info.get("is_success", terminated))  # the last step's, once the episode is over
+            success[i] |= final[i]
             if record:
                 paths[i].append(obs[i]["achieved_goal"])
             if not (terminated or truncated):
                 still.append(i)
         active = still
-    out = {"success": success, "return": ret}
+    out = {"success": success, "final": final, "return": ret}
     if record:
         out["paths"] = [np.array(p) for p in paths]
         out["goals"] = np.array(goals)
@@ -254,7 +256,7 @@ def evaluate_point(act, env, obs, record, poll=lambda: None):
             for i in active:
                 paths[i].append(pos[i].copy())
         active = active[~reached & (t < env.max_steps)]  # terminated, or truncated by the step limit
-    out = {"success": success, "return": ret}
+    out = {"success": success, "final": success.copy(), "return": ret}  # an episode ends at its goal: final = reached
     if record:
         out["paths"] = [np.array(p) for p in paths]
         out["goals"] = goal

@@ -122,6 +122,8 @@ class Config:
     replay_k: int = _field(None, "future only: store no relabelled copies, but give each sampled transition, with "
                            "probability 1 - 1/(1 + replay_k), a goal achieved later in its episode, drawn at minibatch "
                            "time (OpenAI baselines' HER: 4); needs updates > 0; 0: future as the paper (k stored goals)")
+    dtype: str = _field(None, "the networks' numbers, 'float64' or 'float32': parameters, activations, gradients and "
+                        "Adam's moments (replay, the input statistics and the targets' rewards stay float64)")
     ground_truth: bool = _field(False, "at each snapshot, also measure the critic against the optimal Q* and the "
                                 "policy's steps beyond the fewest (the paper's tasks; needs the repository's "
                                 "tooling/record.py: studies/groundtruth.py)")
@@ -149,7 +151,7 @@ class Config:
 # max_steps None keeps the env's own time limit (300 for PointMaze_UMaze-v3); "fetch" is for Gymnasium-Robotics' Fetch
 # envs (50 steps), which take OpenAI baselines' HER recipe (docs/reference.md): the rest leave it off.
 PLAIN = dict(eps_start=1.0, action_l2=0.0, action_noise=0.0, normalise=False, updates=0, target_update="step",
-             replay_k=0)
+             replay_k=0, dtype="float64")
 TASK_DEFAULTS = {
     1: dict(episodes=100, hidden=4, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1,
             **PLAIN),
@@ -159,7 +161,7 @@ TASK_DEFAULTS = {
                 eval_every=5, **PLAIN),
     "fetch": dict(episodes=200, hidden=256, depth=3, max_steps=None, lr_critic=1e-3, batch_size=256, eps_min=0.3,
                   eval_every=5, eps_start=0.3, action_l2=1.0, action_noise=0.2, normalise=True, updates=20,
-                  target_update="episode", replay_k=4),
+                  target_update="episode", replay_k=4, dtype="float32"),
 }
 TASK_FIELDS = tuple(TASK_DEFAULTS[1])
 OFF_AT_ZERO = ("updates", "replay_k")  # the counts among them for which 0 means "not used"
@@ -208,6 +210,7 @@ def check_config(cfg):
          "optimisation step per environment step; at Fetch's size a step takes about 30 ms, so the bound is about "
          "5 minutes an episode)"),
         (value["target_update"] in ("step", "episode"), "target_update must be 'step' or 'episode'"),
+        (value["dtype"] in ("float64", "float32"), f"dtype must be 'float64' or 'float32', got {value['dtype']!r}"),
         (value["replay_k"] >= 0, "replay_k must be non-negative (0: future stores its k goals, as the paper)"),
         (not value["replay_k"] or cfg.strategy == "future", "replay_k draws future's goals at minibatch time: it "
          f"needs strategy 'future', not {cfg.strategy!r}"),
@@ -233,8 +236,8 @@ class Agent:
     def __init__(self, obs_dim, act_dim, goal_dim, cfg, rng):
         hidden = [cfg.hidden] * cfg.depth
         self.obs_dim, self.act_dim, self.goal_dim = obs_dim, act_dim, goal_dim
-        self.actor = MLP([obs_dim + goal_dim, *hidden, act_dim], out_activation="tanh", rng=rng)
-        self.critic = MLP([obs_dim + act_dim + goal_dim, *hidden, 1], rng=rng)
+        self.actor = MLP([obs_dim + goal_dim, *hidden, act_dim], out_activation="tanh", rng=rng, dtype=cfg.dtype)
+        self.critic = MLP([obs_dim + act_dim + goal_dim, *hidden, 1], rng=rng, dtype=cfg.dtype)
         self.obs_norm = self.goal_norm = None
         if cfg.normalise:  # not the paper: s and g enter both networks as running z-scores (OpenAI baselines' HER)
             self.obs_norm, self.goal_norm = RunningNorm(obs_dim, cfg.norm_clip), RunningNorm(goal_dim, cfg.norm_clip)
@@ -917,7 +920,10 @@ DIVERGED_SPAN, DIVERGED_EPISODES, COLLAPSED_BELOW = 100.0, 5, 0.6
 
 METRICS = ("train_return", "train_success", "train_length", "epsilon", "critic_loss",
            "actor_loss", "eval_success", "eval_return", "relabel_success", "relabel_time",
-           "relabel_distance", "relabel_spread", "wall_time")
+           "relabel_distance", "relabel_spread", "wall_time", "eval_success_any", "eval_success_last")
+# eval_success is the task's own measure, env.success_at: "any" (the goal reached at some step: the paper's tasks,
+# PointMaze) or "last" (info["is_success"] at the last step: Fetch, as OpenAI baselines and Stable-Baselines3 report).
+EVALUATED = ("eval_success", "eval_return", "eval_success_any", "eval_success_last")
 
 
 class Recorder:
@@ -933,6 +939,8 @@ class Recorder:
             raise ValueError("ground_truth needs the repository's tooling.record.GroundTruthRecorder (the closed-"
                              "form Q*): pass it as train(cfg, recorder=...), or use python maxher.py there")
         self.cfg, self.env, self.eval_envs, self.eval_rng = cfg, env, eval_envs, eval_rng
+        self.success_at = getattr(env, "success_at", "any")  # the task's measure of eval_success (METRICS)
+        require((self.success_at in ("any", "last"), f"env.success_at must be 'any' or 'last', got {self.success_at!r}"))
         self.rows = {m: [] for m in METRICS}
         self.snapshots = {"episode": [], "q": [], "axes": None, "truth": []}
         self.diverged = self.failed = None  # failed: why the run could not complete (a non-finite loss)
@@ -954,15 +962,16 @@ class Recorder:
         row["critic_loss"], row["actor_loss"] = np.mean(E.losses, axis=0) if E.losses else (np.nan, np.nan)
         every = self.cfg.snapshot_every
         snapshot = every and (episode % every == 0 or episode in (1, self.cfg.episodes))
-        row["eval_success"] = row["eval_return"] = np.nan
+        row.update(dict.fromkeys(EVALUATED, np.nan))
         ev = None
         due = (episode - 1) % self.cfg.eval_every == 0 or episode == self.cfg.episodes  # the first, every k-th, the last
         if self.eval_envs and due:
             ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
                           record=snapshot and self.measures_q_star, poll=self.poll)  # paths: against_q_star's
-            row["eval_success"], row["eval_return"] = ev["success"].mean(), ev["return"].mean()
+            row["eval_success_any"], row["eval_success_last"] = ev["success"].mean(), ev["final"].mean()
+            row["eval_success"], row["eval_return"] = row[f"eval_success_{self.success_at}"], ev["return"].mean()
         elif self.eval_envs:  # between evaluations: the latest one
-            row["eval_success"], row["eval_return"] = self.rows["eval_success"][-1], self.rows["eval_return"][-1]
+            row.update({m: self.rows[m][-1] for m in EVALUATED})
         (row["relabel_success"], row["relabel_time"], row["relabel_distance"],
          row["relabel_spread"]) = relabel_stats(ep, relabelled.g, relabelled.done)
         row["wall_time"] = time.perf_counter() - self.start

@@ -1,6 +1,6 @@
 """Tiny multilayer perceptrons with hand-written backprop, Adam, and Eq. (7).
 
-Everything here is NumPy, float64, and written to be read beside the paper:
+Everything here is NumPy, float64 (or float32 by choice: MLP's dtype), and written to be read beside the paper:
 
     MLP.forward(x)          -> (y, cache)      nothing is kept on the object
     MLP.backward(dy, cache) -> (grads, dx)     grads mirrors MLP.params
@@ -42,12 +42,12 @@ class Params(dict):
     Entries come in (weight, bias) pairs, one per layer; ``layers`` lists the pairs.
     """
 
-    def __init__(self, shapes, flat=None):
-        """``shapes``: ((name, shape), ...) in layer order; ``flat``: the vector to view (default zeros)."""
+    def __init__(self, shapes, flat=None, dtype=np.float64):
+        """``shapes``: ((name, shape), ...) in layer order; ``flat``: the vector to view (default zeros of dtype)."""
         super().__init__()
         self.shapes = tuple((name, tuple(shape)) for name, shape in shapes)
         spans, size = _layout(self.shapes)
-        self.flat = np.zeros(size) if flat is None else flat
+        self.flat = np.zeros(size, dtype=dtype) if flat is None else flat
         for (name, shape), (start, stop) in zip(self.shapes, spans):
             super().__setitem__(name, self.flat[start:stop].reshape(shape))
         views = list(self.values())
@@ -64,7 +64,7 @@ class Params(dict):
         return Params, (self.shapes, self.flat)
 
     def zeros_like(self):
-        return Params(self.shapes)
+        return Params(self.shapes, np.zeros_like(self.flat))
 
     def copy(self):
         return Params(self.shapes, self.flat.copy())
@@ -79,9 +79,13 @@ class MLP:
     Initialisation is PyTorch's default for ``nn.Linear`` (the paper's networks
     were PyTorch ones): every weight and bias ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
     Weights are stored as ``(n_in, n_out)`` so a layer is ``x @ W + b``.
+
+    ``dtype`` float32 (not the paper; Config.dtype) keeps the parameters, activations, gradients and Adam's
+    moments in float32: the same initial draws, rounded, and matrix products about twice as fast at Fetch's size
+    (studies/benchmark.py).  Inputs and output gradients of any dtype are cast to it on the way in.
     """
 
-    def __init__(self, sizes, out_activation=None, rng=None):
+    def __init__(self, sizes, out_activation=None, rng=None, dtype=np.float64):
         if out_activation not in (None, "tanh"):
             raise ValueError(f"out_activation must be None or 'tanh', got {out_activation!r}")
         if len(sizes) < 2 or any(int(n) < 1 for n in sizes):
@@ -93,7 +97,7 @@ class MLP:
         shapes = []
         for i, (m, n) in enumerate(zip(self.sizes[:-1], self.sizes[1:]), start=1):
             shapes += [(f"W{i}", (m, n)), (f"b{i}", (n,))]
-        self.params = Params(shapes)
+        self.params = Params(shapes, dtype=dtype)
         rng = np.random.default_rng() if rng is None else rng
         for i, m in enumerate(self.sizes[:-1], start=1):
             bound = 1.0 / np.sqrt(m)
@@ -103,6 +107,7 @@ class MLP:
     def forward(self, x):
         """x: (B, n_in) -> y: (B, n_out), cache for backward."""
         h = x if self.inputs is None else self.inputs(x)  # as is, unless the inputs are normalised
+        h = h.astype(self.params.flat.dtype, copy=False)  # the network's dtype (float64: h itself, no copy)
         cache = [h]  # the input of every layer, then the output
         for i, (W, b) in enumerate(self.params.layers, start=1):
             z = h @ W  # affine map, (B, n_i): z = h W + b, with the sum and the activation written
@@ -128,6 +133,7 @@ class MLP:
         return, instead of a new one.
         """
         grads = None
+        dy = dy.astype(self.params.flat.dtype, copy=False)  # the network's dtype (float64: dy itself, no copy)
         if param_grads:
             grads = self.params.zeros_like() if out is None else out
         dz = dy * (1.0 - cache[-1] ** 2) if self.out_activation == "tanh" else dy  # backprop through tanh

@@ -65,6 +65,72 @@ def test_mlp_backward_matches_finite_differences(sizes, out_activation):
     assert rel_error(dx, numerical_grad(loss, x)) < 1e-6
 
 
+def normwise_error(a, b):
+    """||a - b|| / ||b||: how far a is from b as a whole, which stays meaningful where single entries cancel to ~0."""
+    return float(np.linalg.norm(np.ravel(a) - np.ravel(b)) / np.linalg.norm(np.ravel(b)))
+
+
+# float32's unit roundoff is 2^-24 ~ 6e-8.  A layer's product sums at most a few dozen rounded terms, each about
+# that far off, and a backward pass chains a few layers (measured: about 1.2e-7, 2 u).  The bound 2e-5 is 300 u:
+# loose enough for any BLAS's order of summation, and 10,000 times below what a wrong formula gives (~0.1 or more).
+FLOAT32_GRADIENT_TOLERANCE = 2e-5
+
+
+@pytest.mark.parametrize("out_activation", [None, "tanh"])
+def test_float32_backward_matches_float64_finite_differences(out_activation):
+    """Catches a float32 backward pass that is wrong (a missing mask, a dtype cast in the wrong place), or that
+    silently runs in float64: its gradients against float64 centred differences of the same network, whose
+    parameters are the float32 ones exactly."""
+    rng = np.random.default_rng(5)
+    net32 = MLP([4, 9, 9, 3], out_activation=out_activation, rng=rng, dtype=np.float32)
+    net64 = MLP([4, 9, 9, 3], out_activation=out_activation, rng=rng)
+    net64.params.flat[:] = net32.params.flat  # float32 numbers, held in float64
+    x, w = rng.normal(size=(6, 4)), rng.normal(size=(6, 3))
+    y, cache = net32.forward(x)
+    grads, dx = net32.backward(w, cache)
+    assert y.dtype == grads.flat.dtype == dx.dtype == np.float32 and all(c.dtype == np.float32 for c in cache)
+    loss = lambda: np.sum(w * net64.forward(x)[0])  # noqa: E731
+    for name in net64.params:
+        assert normwise_error(grads[name], numerical_grad(loss, net64.params[name])) < FLOAT32_GRADIENT_TOLERANCE, name
+    assert normwise_error(dx, numerical_grad(loss, x)) < FLOAT32_GRADIENT_TOLERANCE
+    wrong = net32.backward(w * 0 + 1, cache)[0]  # the gradient of another loss: the check can tell
+    assert normwise_error(wrong.flat, net32.backward(w, cache)[0].flat) > 0.1
+
+
+def test_float32_adam_and_soft_update_follow_the_float64_ones():
+    """Catches float32 Adam moments that drift from float64 Adam (a lost bias correction, an eps in the wrong dtype)
+    or that are promoted to float64: 200 steps on the same float32 gradients, and Eq. (7) on the result."""
+    rng = np.random.default_rng(6)
+    nets32 = [MLP([3, 5, 2], rng=np.random.default_rng(1), dtype=np.float32) for _ in range(2)]
+    nets64 = [MLP([3, 5, 2], rng=np.random.default_rng(1)) for _ in range(2)]
+    for a, b in zip(nets64, nets32):
+        a.params.flat[:] = b.params.flat
+    opt32, opt64 = Adam(nets32[0].params, lr=1e-2), Adam(nets64[0].params, lr=1e-2)
+    g32, g64 = nets32[0].params.zeros_like(), nets64[0].params.zeros_like()
+    for _ in range(200):
+        g32.flat[:] = rng.normal(size=g32.flat.shape)
+        g64.flat[:] = g32.flat
+        opt32.step(g32), opt64.step(g64)
+    assert opt32.m.dtype == opt32.v.dtype == nets32[0].params.flat.dtype == np.float32
+    moved = nets64[0].params.flat - nets64[1].params.flat  # 200 steps of about lr each
+    assert normwise_error(nets32[0].params.flat - nets32[1].params.flat, moved) < 1e-4
+    soft_update(nets32[1], nets32[0], 0.05), soft_update(nets64[1], nets64[0], 0.05)
+    assert nets32[1].params.flat.dtype == np.float32
+    assert normwise_error(nets32[1].params.flat, nets64[1].params.flat) < 1e-6
+
+
+def test_float32_runs_train_in_float32_and_float64_stays_the_default():
+    """Catches Config.dtype not reaching the networks, their optimisers or gradient buffers, and a default that is
+    not float64 on the paper's tasks."""
+    assert Config(dim=1).resolved().dtype == Config(dim=2).resolved().dtype == "float64"
+    agent = train(Config(dim=1, strategy="future", episodes=3, dtype="float32", seed=1))["agent"]
+    for net, opt, grads in ((agent.actor, agent.actor_opt, agent.actor_grads),
+                            (agent.critic, agent.critic_opt, agent.critic_grads)):
+        assert {net.params.flat.dtype, opt.m.dtype, opt.v.dtype, grads.flat.dtype} == {np.dtype(np.float32)}
+    with pytest.raises(ValueError, match="dtype must be 'float64' or 'float32', got 'float16'"):
+        Config(dtype="float16")
+
+
 def test_forward_keeps_nothing_on_the_network():
     """Two forwards, then the two backwards out of order: each uses its own cache."""
     rng = np.random.default_rng(0)

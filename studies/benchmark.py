@@ -197,6 +197,123 @@ def torch_throughput(cfg, repeats):
     return float(np.median(counts)) / seconds
 
 
+# ----------------------------------------------------------------------------
+# One optimisation step at Fetch's scale: NumPy float64 / float32 against PyTorch float32 / float64
+# ----------------------------------------------------------------------------
+FETCH_DIMS = (10, 4, 3)  # FetchReach's observation, action and goal sizes
+
+
+def fetch_step_batch(rng, n):
+    """A minibatch of FetchReach's sizes (float64, as the replay buffer holds it) and some input statistics."""
+    o_dim, a_dim, g_dim = FETCH_DIMS
+    return maxher.Batch(rng.normal(size=(n, o_dim)), rng.uniform(-1, 1, (n, a_dim)), np.where(rng.random(n) < 0.8, -1.0, 0.0),
+                        rng.normal(size=(n, o_dim)), rng.normal(size=(n, g_dim)), np.zeros(n))
+
+
+def numpy_fetch_step(dtype, rng):
+    """step(): one critic update, one actor update and the target update (Eq. 4-7) on one minibatch, with the Fetch
+    recipe's agent (3 x 256, batch 256, normalised inputs, action_l2) in ``dtype``."""
+    cfg = Config(env="FetchReach-v4", strategy="future", dtype=dtype).resolved()
+    agent = Agent(*FETCH_DIMS, cfg, np.random.default_rng(0))
+    agent.observe(rng.normal(size=(1000, FETCH_DIMS[0])), rng.normal(size=(1000, FETCH_DIMS[2])))
+    batch, bounds = fetch_step_batch(rng, cfg.batch_size), maxher.target_bounds(cfg, (-1.0, 0.0))
+
+    def step():
+        maxher.optimise(agent, batch, cfg, bounds)
+        maxher.update_targets(agent, cfg)
+    return step
+
+
+def torch_fetch_step(dtype, rng):
+    """The same step with PyTorch networks (one thread), written as a PyTorch user would; None without torch."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    torch.set_num_threads(1)
+    cfg = Config(env="FetchReach-v4", strategy="future").resolved()
+    o_dim, a_dim, g_dim = FETCH_DIMS
+    tdtype = {"float32": torch.float32, "float64": torch.float64}[dtype]
+
+    def mlp(n_in, n_out, tanh):
+        layers, n = [], n_in
+        for _ in range(cfg.depth):
+            layers += [torch.nn.Linear(n, cfg.hidden), torch.nn.ReLU()]
+            n = cfg.hidden
+        layers += [torch.nn.Linear(n, n_out)] + ([torch.nn.Tanh()] if tanh else [])
+        return torch.nn.Sequential(*layers).to(tdtype)
+
+    actor, critic = mlp(o_dim + g_dim, a_dim, True), mlp(o_dim + a_dim + g_dim, 1, False)
+    actor_t, critic_t = mlp(o_dim + g_dim, a_dim, True), mlp(o_dim + a_dim + g_dim, 1, False)
+    actor_t.load_state_dict(actor.state_dict()), critic_t.load_state_dict(critic.state_dict())
+    opt_a = torch.optim.Adam(actor.parameters(), lr=cfg.lr_actor)
+    opt_q = torch.optim.Adam(critic.parameters(), lr=cfg.lr_critic)
+    stats = [(torch.as_tensor(rng.normal(size=d), dtype=tdtype), torch.as_tensor(rng.uniform(0.5, 2, d), dtype=tdtype))
+             for d in (o_dim, g_dim)]
+    norm = lambda x, m_s: ((x.clamp(-200, 200) - m_s[0]) / m_s[1]).clamp(-cfg.norm_clip, cfg.norm_clip)  # noqa: E731
+    bo, ba, br, bo2, bg, bd = (torch.as_tensor(x, dtype=tdtype) for x in fetch_step_batch(rng, cfg.batch_size))
+    lo, hi = maxher.target_bounds(cfg, (-1.0, 0.0))
+
+    def step():
+        o, o2, g = norm(bo, stats[0]), norm(bo2, stats[0]), norm(bg, stats[1])
+        with torch.no_grad():
+            y = br + cfg.gamma * (1 - bd) * critic_t(torch.cat([o2, actor_t(torch.cat([o2, g], 1)), g], 1))[:, 0]
+            y = y.clamp(lo, hi)
+        loss_q = ((critic(torch.cat([o, ba, g], 1))[:, 0] - y) ** 2).mean()
+        opt_q.zero_grad()
+        loss_q.backward()
+        opt_q.step()
+        a = actor(torch.cat([o, g], 1))
+        loss_pi = -critic(torch.cat([o, a, g], 1)).mean() + cfg.action_l2 * (a ** 2).mean()
+        opt_a.zero_grad()
+        loss_pi.backward()
+        opt_a.step()
+        with torch.no_grad():
+            for net, targ in ((critic, critic_t), (actor, actor_t)):
+                for p, pt in zip(net.parameters(), targ.parameters()):
+                    pt.mul_(1 - cfg.tau).add_(cfg.tau * p)
+    return step
+
+
+def fetch_step_against_torch(rounds=7, steps=40):
+    """Milliseconds per optimisation step at Fetch's scale, NumPy float64 and float32 and (if importable) PyTorch
+    float32 and float64, timed in interleaved rounds (each round runs every variant ``steps`` times, in turn), so
+    that a busy spell hits all of them alike: the median over the rounds, and each round's float32 ratio."""
+    rng = np.random.default_rng(0)
+    variants = {"numpy float64": numpy_fetch_step("float64", rng), "numpy float32": numpy_fetch_step("float32", rng),
+                "torch float32": torch_fetch_step("float32", rng), "torch float64": torch_fetch_step("float64", rng)}
+    variants = {name: step for name, step in variants.items() if step is not None}
+    times = {name: [] for name in variants}
+    for name, step in variants.items():  # warm-up: allocation, BLAS's first calls
+        for _ in range(5):
+            step()
+    for _ in range(rounds):
+        for name, step in variants.items():
+            start = time.perf_counter()
+            for _ in range(steps):
+                step()
+            times[name].append(1e3 * (time.perf_counter() - start) / steps)
+    out = {"ms_per_step": {name: statistics.median(t) for name, t in times.items()}, "rounds": times,
+           "steps_per_round": steps, "torch": None}
+    if "torch float32" in times:
+        import torch
+        out["torch"] = torch.__version__
+        out["numpy32_over_torch32_by_round"] = [a / b for a, b in zip(times["numpy float32"], times["torch float32"])]
+        out["numpy32_over_torch32"] = statistics.median(out["numpy32_over_torch32_by_round"])
+    return out
+
+
+def print_fetch_step(r):
+    print("one optimisation step at Fetch's scale (3 x 256, batch 256, one thread; critic, actor and targets), "
+          "median ms over interleaved rounds: " + ", ".join(f"{k} {v:.1f}" for k, v in r["ms_per_step"].items()))
+    if r["torch"] is None:
+        print("PyTorch is not installed here: no ratio (install its CPU wheel in a scratch venv and run this there)")
+    else:
+        by_round = ", ".join(f"{x:.2f}" for x in r["numpy32_over_torch32_by_round"])
+        print(f"NumPy float32 over PyTorch {r['torch']} float32: {r['numpy32_over_torch32']:.2f}x the time "
+              f"(rounds: {by_round}); below 1 is faster")
+
+
 def gradient_buffer_gain(cfg, repeats):
     """Time of one optimisation step with the reused gradient buffers (as train does) and with
     fresh arrays (backward without out=), and the saving as a share of a whole training step."""
@@ -505,10 +622,22 @@ def main(argv=None):
                         "baseline), back to back; written to studies/results/against.json")
     p.add_argument("--maze-only", action="store_true",
                    help="with --against: time only the maze's max over future again, keeping the other rows saved")
+    p.add_argument("--fetch-step", action="store_true", help="only time one optimisation step at Fetch's scale, NumPy "
+                   "float64 and float32 against PyTorch's (if importable), back to back; written to "
+                   "studies/results/fetch_step.json")
     p.add_argument("--dask", action="store_true", help="only time a sweep on a Dask LocalCluster against the local "
                    "pool, 1 and 2 workers (needs distributed); written to studies/results/dask.json")
     args = p.parse_args(argv)
     reps = 2 if args.quick else 5
+    if args.fetch_step:
+        result = fetch_step_against_torch(rounds=3 if args.quick else 9)
+        result["machine"] = {"python": platform.python_version(), "numpy": np.__version__,
+                             "processor": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+        print_fetch_step(result)
+        out = os.path.join(os.path.dirname(args.out), "fetch_step.json")
+        atomic_write_text(out, json_text(result))
+        print(f"written: {out}")
+        return
     if args.dask:
         result = dask_against_pool()
         if result is None:

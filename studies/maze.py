@@ -41,19 +41,29 @@ STRATEGIES = ("none", "final", "future", "max", "max-soft")
 FIRST_SEED = 3000
 
 
-def steps_to(hist, level):
-    """Environment steps of training when evaluation success first reached ``level``; None if it never did."""
-    reached = np.flatnonzero(hist["eval_success"] >= level)
+def steps_to(hist, level, measure="eval_success"):
+    """Environment steps of training when evaluation success (``measure``) first reached ``level``; None if never."""
+    reached = np.flatnonzero(hist[measure] >= level)
     return float(np.cumsum(hist["train_length"])[reached[0]]) if len(reached) else None
 
 
 def numbers(hist):
-    """sweep.run_numbers, plus what the maze's and Fetch's tables and curves need."""
+    """sweep.run_numbers, plus what the maze's and Fetch's tables and curves need: eval_success is the task's
+    measure (maxher.METRICS; Fetch: success at the last step), eval_success_any the goal reached at any step."""
     out = run_numbers(hist)
     out.update(wall_time=float(hist["wall_time"][-1]) if len(hist["wall_time"]) else 0.0,
                eval_success=hist["eval_success"].tolist(), steps_to_90=steps_to(hist, 0.9),
-               steps_to_95=steps_to(hist, 0.95))
+               steps_to_95=steps_to(hist, 0.95), eval_success_any=hist["eval_success_any"].tolist(),
+               steps_to_90_any=steps_to(hist, 0.9, "eval_success_any"), dtype=hist["config"]["dtype"])
     return out
+
+
+def measure_line(env):
+    """Which success the tables and curves report, for ``env`` (its success_at, maxher.METRICS)."""
+    if getattr(env, "success_at", "any") == "last":
+        return ("Success is `info[\"is_success\"]` at the last step of each of the 10 noise-free evaluation "
+                "episodes, the field's measure (OpenAI baselines, Stable-Baselines3).")
+    return "Success is the goal reached at some step of each of the 10 noise-free evaluation episodes."
 
 
 def cost_lines(runs):
@@ -217,7 +227,8 @@ def main(argv=None):
         configs = study_configs(base, args.strategies, range(seed0, seed0 + seeds))
         runs = train_groups({env_id: configs}, args.jobs, numbers, progress_path(out))[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
-    text = markdown(table, seeds) + "\n" + "\n".join(cost_lines(runs)) + "\n"
+    text = measure_line(make_env(Config(env=env_id))) + "\n\n" + markdown(table, seeds) + "\n" + \
+        "\n".join(cost_lines(runs)) + "\n"
     if all("steps_to_95" in r for r in runs):  # studies saved before these were recorded lack them
         text += "\n" + "\n".join(steps_lines(runs)) + "\n"
     figures = args.figures or os.path.join("docs", os.path.basename(out))

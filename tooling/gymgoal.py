@@ -112,6 +112,9 @@ class GoalEnvAdapter:
         # envs/maze/maze_v4.py), and for a robot env (Fetch), whose is always False (envs/robot_env.py); both answer
         # one pair at a time, which row by row cost Max HER 20 ms per 16,384 rows.
         self.never_terminates = (maze and self.continuing) or robot
+        # The evaluation's measure (maxher.METRICS): a robot env's (Fetch) is the field's, is_success at the last step
+        # (OpenAI baselines, Stable-Baselines3); the others' is their own, the goal reached at some step.
+        self.success_at = "last" if robot else "any"
 
     @staticmethod
     def _info(info, method):

@@ -182,15 +182,29 @@ class Outcomes:
         return [self.out[i] for i in sorted(self.out)]
 
 
-def code_digest():
-    """A digest of the algorithm's files: a worker elsewhere must train with the same code."""
+def code_digest(folder=None):
+    """A digest of the algorithm's code (maxher.py, nets.py, envs.py): a worker elsewhere must train with the same
+    code, and a kept run (a study's progress file, a checkpoint) is trained again once the code changes.
+
+    It is the code as Python parses it, without comments and docstrings (ast.unparse of the tree with every
+    docstring removed): an edit to the prose, or to the layout of a line, keeps the runs; any change a run could
+    see, down to one constant, does not.  ``folder``: where the three files are (default: this repository).
+    """
+    import ast
     import hashlib
 
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    here = folder or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     digest = hashlib.sha256()
     for name in ("maxher.py", "nets.py", "envs.py"):
-        with open(os.path.join(here, name), "rb") as f:
-            digest.update(f.read())
+        with open(os.path.join(here, name), encoding="utf-8") as f:
+            tree = ast.parse(f.read())
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
+                    and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+        digest.update(ast.unparse(tree).encode())
     return digest.hexdigest()
 
 

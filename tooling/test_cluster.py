@@ -250,3 +250,4 @@ def test_a_stop_with_no_live_worker_returns_within_seconds(scheduler, tmp_path):
     assert "Traceback" not in err, err
     assert err.count("failed: no Dask worker brought it back within 1") == 4, err  # 10 s and a poll's part
     assert "maxher.py: stopped by SIGINT: " in err and "--resume" in err
+

@@ -20,6 +20,7 @@ import pytest
 import maxher
 from maxher import Agent, Config
 from test_maxher import printed
+from tooling import runs
 
 HERE = Path(__file__).resolve().parent.parent
 SIX = ("README.md", "maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py")
@@ -262,3 +263,22 @@ def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_c
                            for v, d, p in values), \
                     f"{value:g}{'%' if pct else ''} in {title!r} ('{c.source[:50]}...') is printed nowhere it cites"
     assert checked > 50  # the sections still quote their numbers
+
+
+def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
+    """Catches a digest of the files' bytes (a docstring edit would retrain every kept run) and a digest that misses a
+    change of code (a kept run of other code would be reused): maxher.py edited three ways in a copy."""
+    for name in ("maxher.py", "nets.py", "envs.py"):
+        shutil.copy(HERE / name, tmp_path / name)
+    before = runs.code_digest(str(tmp_path))
+    assert before == runs.code_digest()
+    source = (tmp_path / "maxher.py").read_text()
+    edits = {"a docstring and a comment": source.replace('"""Every hyperparameter of a run.', '"""Each hyperparameter.')
+             .replace("# line 3: initialise replay buffer R", "# line 3: R, empty"),
+             "a layout": source.replace("DIVERGED_SPAN, DIVERGED_EPISODES, COLLAPSED_BELOW = 100.0, 5, 0.6",
+                                        "DIVERGED_SPAN, DIVERGED_EPISODES, COLLAPSED_BELOW = (100.0, 5, 0.6)"),
+             "a constant": source.replace("COLLAPSED_BELOW = 100.0, 5, 0.6", "COLLAPSED_BELOW = 100.0, 5, 0.61")}
+    for what, text in edits.items():
+        assert text != source, what
+        (tmp_path / "maxher.py").write_text(text)
+        assert (runs.code_digest(str(tmp_path)) == before) == (what != "a constant"), what
