@@ -209,6 +209,9 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "    x *= 1.0\n    x += 0.0 * x\n    x[0, 0] += 1e-3\n"
          "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=0)",
          "your code changed x"),                                                          # writes into its input
+        ("def my_tanh_layer_backward(dy, x, W, b):\n    y = np.tanh(x @ W + b)\n    dy *= 1 - y**2\n"
+         "    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
+         "your code changed dy"),                                      # right numbers, the caller's gradient overwritten
     ],
     "ex6_solution": [
         ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"
@@ -301,7 +304,7 @@ WRONG = {  # (answer, a fragment of the message it must get)
         (RUNS + "auc = {'future': [0.6, 0.5, 0.55, 0.7], 'window': [0.62, 0.4, 0.5, 0.55]}\n" + CI,
          "auc['future'] must be the AUC (mean evaluation success) of each of histories' future runs"),  # typed in
         ("auc = {'future': [0.6, 0.5], 'window': [0.62, 0.4]}\ndiff_ci = (-0.1, 0.1)\nhistories = []",
-         "at least 4 runs per strategy"),
+         "4 to 20 runs per strategy"),
         (RUNS + AUC + "diff_ci = (float(np.mean(auc['window']) - np.mean(auc['future'])) - 0.1, "
          "float(np.mean(auc['window']) - np.mean(auc['future'])) + 0.1)",
          "diff_ci must come from bootstrap_diff_ci"),                              # an interval made up

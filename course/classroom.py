@@ -376,7 +376,7 @@ def main(argv=None):
         results = grading.grade(args.submitted, args.source, args.out, args.timeout, args.limit, memory, args.jobs)
     except ValueError as err:
         p.error(str(err))
-    print(f"graded {len(results)} submissions in {time.perf_counter() - start:.0f} s: "
+    print(f"{grading.summary_line(results)}; in {time.perf_counter() - start:.0f} s: "
           f"{os.path.join(args.out, 'totals.csv')}, grades.csv, feedback/, written/ (enter marks in marks.csv, "
           f"then --marks-only)")
     return 0

@@ -41,12 +41,14 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 
 import classroom
 from classroom import GRADING, JUDGE_MIME, NotYet, graded_cells, nbgrader_meta
 
 ASSIGNMENT = "exercises"
-OUTPUT_CAP = 20_000_000  # characters of output kept per submission; a notebook printing more is cut there
+CELL_OUTPUT_CAP = 1_000_000  # characters of output kept per cell: a cell that prints more is cut there, alone
+OUTPUT_CAP = 20_000_000  # characters kept over a notebook's other cells (a memory bound); check cells keep theirs
 PASSED = "these checks pass"
 
 
@@ -102,6 +104,10 @@ def rebuild(submission, teacher):
             extras.setdefault(anchor, []).append(extra)
     stub = classroom.student_version(teacher)
     notes = []
+    order = [g for g in (nbgrader_meta(c).get("grade_id") for c in submission.cells) if g in known]
+    if [g for g in order if g in set(order)] != [g for g in (nbgrader_meta(c).get("grade_id") for c in teacher.cells)
+                                                 if g in set(order)]:
+        notes.append("flagged: cells were moved; graded in the teacher's order")
     nb = nbformat.v4.new_notebook(metadata=copy.deepcopy(teacher.metadata))
     nb.cells = list(map(copy.deepcopy, extras.get("", [])))
     for mine, blank in zip(teacher.cells, stub.cells):
@@ -116,9 +122,16 @@ def rebuild(submission, teacher):
         else:
             if grade_id and meta.get("grade") and grade_id not in theirs:
                 notes.append(f"the check cell {grade_id} was missing: restored from the teacher's notebook")
+            elif grade_id in theirs and theirs[grade_id].source != blank.source:
+                notes.append(f"flagged: the cell {grade_id} was edited; the teacher's was run")
             cell = copy.deepcopy(mine)
             if cell.cell_type == "code":
                 cell.outputs, cell.execution_count = [], None
+        if grade_id in theirs and nbgrader_meta(theirs[grade_id]) != nbgrader_meta(blank):
+            edited = sorted(k for k in set(nbgrader_meta(blank)) | set(nbgrader_meta(theirs[grade_id]))
+                            if nbgrader_meta(blank).get(k) != nbgrader_meta(theirs[grade_id]).get(k))
+            notes.append(f"flagged: the nbgrader metadata of {grade_id} was edited ({', '.join(map(str, edited))}); "
+                         "the teacher's was used")
         nb.cells.append(cell)
         nb.cells += list(map(copy.deepcopy, extras.get(grade_id, []) if grade_id else []))
     return nb, notes
@@ -146,13 +159,22 @@ def _kept_flags(path):
     return flags | (_MS_RELATIME if f & 4096 else 0)
 
 
-def jail(box, hide, memory, argv):
-    """Inside ``unshare --user --map-root-user --mount --pid --fork --mount-proc``: make the file system
+PRIVATE = ("/tmp", "/dev/shm")  # the sandbox's own, in memory: writable scratch (multiprocessing needs /dev/shm)
+
+
+def jail(box, hide, memory, argv, keep=(), sockets=None):
+    """Inside ``unshare --user --map-root-user --mount --pid --net --fork --mount-proc``: make the file system
     read-only, hide ``hide`` under empty folders, give the kernel ``box`` in memory (a copy of the
-    folder the grader prepared), drop the namespace's root, limit memory, and exec ``argv``."""
+    folder the grader prepared), drop the namespace's root, limit memory, and exec ``argv``.  The folders of
+    ``keep`` (the interpreter's) stay visible, read-only, even under PRIVATE's folders; ``sockets``, the folder
+    of the kernel's Unix sockets, stays writable: the network namespace has no interface but an unconfigured
+    loopback, so the grader and the kernel talk over files."""
     import resource
 
     staged = os.open(box, os.O_RDONLY)
+    under_private = lambda p: any(p == d or p.startswith(d + os.sep) for d in PRIVATE)  # noqa: E731
+    shown = [(p, os.open(p, os.O_PATH)) for p in sorted(set(keep)) if under_private(p) and os.path.isdir(p)]
+    shown += [(sockets, os.open(sockets, os.O_PATH))] if sockets else []
     for line in open("/proc/self/mounts"):
         point = line.split()[1].replace("\\040", " ")
         if point == "/proc" or point.startswith("/proc/"):
@@ -160,9 +182,15 @@ def jail(box, hide, memory, argv):
         with contextlib.suppress(OSError):  # a mount we may not remount stays as it was (docs: the sandbox)
             _mount(None, point, None, _MS_REMOUNT | _MS_BIND | _MS_RDONLY | _kept_flags(point))
     size = f"size={max(64 << 20, memory // 4)}"
-    for private in ("/tmp", "/dev/shm"):  # writable scratch, the sandbox's own (multiprocessing needs /dev/shm)
+    for private in PRIVATE:
         if os.path.isdir(private):
             _mount("tmpfs", private, "tmpfs", _MS_NOSUID | _MS_NODEV, size)
+    for path, fd in shown:  # back in sight under the private folders: an interpreter in /tmp, the kernel's sockets
+        os.makedirs(path, exist_ok=True)
+        _mount(f"/proc/self/fd/{fd}", path, None, _MS_BIND)  # a bind keeps the source's read-only flag:
+        writable = 0 if path == sockets else _MS_RDONLY  # set it as wanted
+        _mount(None, path, None, _MS_REMOUNT | _MS_BIND | writable | _kept_flags(path))
+        os.close(fd)
     for path in hide:
         if os.path.isdir(path):
             _mount("tmpfs", path, "tmpfs", _MS_NOSUID | _MS_NODEV, "size=64k")
@@ -182,6 +210,8 @@ def jail(box, hide, memory, argv):
             f.write(text)
     resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
     os.chdir(box)
+    if sockets:  # for the kernel's WATCH_WRITES only (the jail's own writes above are the grader's)
+        os.environ["MAXHER_GRADING_LOG"] = os.path.join(sockets, "writes.log")
     os.execvp(argv[0], argv)
 
 
@@ -195,63 +225,99 @@ def sandbox_problem():
                             "true"], capture_output=True, text=True)
     if probe.returncode != 0:
         return f"this machine refuses user namespaces ({probe.stderr.strip()[:120] or probe.returncode})"
+    probe = subprocess.run(["unshare", "--user", "--map-root-user", "--net", "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        return ("this machine refuses network namespaces, which keep a graded notebook off the network "
+                f"({probe.stderr.strip()[:120] or probe.returncode})")
     return None
 
 
-def jail_command(box, hide, memory):
+def interpreter_folders():
+    """The folders the kernel's interpreter lives in: they stay visible in the sandbox wherever they are."""
+    folders = [sys.prefix, sys.base_prefix, os.path.dirname(os.path.realpath(sys.executable))]
+    return sorted({f for p in folders for f in (os.path.abspath(p), os.path.realpath(p))})
+
+
+def jail_command(box, hide, memory, sockets):
     """The command that runs a kernel in the sandbox: every process it starts dies with it (its PID namespace
-    dies with its first process, which unshare kills when it is killed)."""
+    dies with its first process, which unshare kills when it is killed); it has no network (its own namespace)."""
     # setpriv: the sandbox is killed if the grader dies first (PR_SET_PDEATHSIG, kept across exec)
     cmd = ["setpriv", "--pdeathsig", "KILL"] if shutil.which("setpriv") else []
-    cmd += ["unshare", "--user", "--map-root-user", "--mount", "--pid", "--fork",
-           "--kill-child", "--mount-proc", sys.executable, os.path.abspath(__file__), "_jail", box,
-           "--memory", str(memory)]
+    cmd += ["unshare", "--user", "--map-root-user", "--mount", "--pid", "--net", "--fork",
+            "--kill-child", "--mount-proc", sys.executable, os.path.abspath(__file__), "_jail", box,
+            "--memory", str(memory), "--sockets", sockets]
     for path in hide:
         cmd += ["--hide", path]
+    for path in interpreter_folders():
+        cmd += ["--keep", path]
     return cmd + ["--"]
 
 
 # ----------------------------------------------------------------------------
 # Executing one notebook
 # ----------------------------------------------------------------------------
-def execute(nb, box, hide, timeout, limit, memory):
+def execute(nb, box, hide, timeout, limit, memory, log=None, timing=None):
     """Run ``nb`` in place in a sandboxed kernel working in ``box``.  Returns ({cell index: what stopped
-    it}, what stopped the notebook or None).  Outputs of every cell that ran are in ``nb``."""
+    it}, what stopped the notebook or None).  Outputs of every cell that ran are in ``nb``.  ``timing``, a dict,
+    gets "start" (seconds to the first cell: the sandbox and the kernel) and "cells" ({index: seconds})."""
     import nbclient
     from jupyter_client.manager import AsyncKernelManager
     from jupyter_core.utils import run_sync
 
-    prefix = jail_command(box, hide, memory)
+    sockets = tempfile.mkdtemp(prefix="mxk-")  # the kernel's Unix sockets (short: a socket path has at most 107 bytes)
+    watched = os.path.join(sockets, "writes.log")  # WATCH_WRITES' log: in the one folder both sides can write
+    open(watched, "w").close()
+    prefix = jail_command(box, hide, memory, sockets)
+    checks = {i for i, c in enumerate(nb.cells) if nbgrader_meta(c).get("grade") and not nbgrader_meta(c).get("solution")}
 
     class JailedKernel(AsyncKernelManager):  # async, as nbclient's own: a blocking client stalls its timers
         def format_kernel_cmd(self, extra_arguments=None):
             return prefix + super().format_kernel_cmd(extra_arguments)
 
     class Client(nbclient.NotebookClient):
-        chars = 0
+        chars, total = {}, 0  # characters kept per cell, and in all
 
-        def output(self, outs, msg, display_id, cell_index):  # a notebook that prints without end is cut
-            self.chars += len(json.dumps(msg.get("content", {}))[:OUTPUT_CAP])
-            if self.chars > OUTPUT_CAP:
-                stopped.setdefault(cell_index, f"it printed more than {OUTPUT_CAP:,} characters")
+        def output(self, outs, msg, display_id, cell_index):  # a cell that prints without end is cut, alone
+            size = len(json.dumps(msg.get("content", {}))[:CELL_OUTPUT_CAP + 1])
+            kept = self.chars.get(cell_index, 0)
+            if kept + size > CELL_OUTPUT_CAP:
+                first = cell_index not in cut
+                cut.setdefault(cell_index, f"cell {cell_index} printed more than {CELL_OUTPUT_CAP:,} characters: "
+                                           "its output is kept to there")
+                room = CELL_OUTPUT_CAP - kept - 100  # the message's own keys and quotes: about 100 characters
+                if not (first and msg.get("msg_type") == "stream" and room > 0):
+                    return None
+                msg = {**msg, "content": {**msg["content"], "text": str(msg["content"].get("text", ""))[:room]}}
+                size = CELL_OUTPUT_CAP - kept
+            if cell_index not in checks and self.total + size > OUTPUT_CAP:  # a memory bound; checks keep theirs
+                cut.setdefault(cell_index, f"cell {cell_index}'s output was dropped: the notebook's cells had printed "
+                                           f"{OUTPUT_CAP:,} characters")
                 return None
+            self.chars[cell_index], self.total = kept + size, self.total + size
             return super().output(outs, msg, display_id, cell_index)
 
-    stopped, why = {}, []
-    km = JailedKernel(kernel_name="python3")
+    stopped, why, cut = {}, [], {}
+    km = JailedKernel(kernel_name="python3", transport="ipc", ip=os.path.join(sockets, "kernel"))
     km.connection_file = os.path.join(box, "kernel.json")
     env = {k: v for k, v in os.environ.items() if k in ("PATH", "LANG", "LC_ALL")}
     env.update({GRADING: "1", "HOME": box, "TMPDIR": "/tmp", "MPLBACKEND": "Agg", "MPLCONFIGDIR": box + "/.mpl",
                 "PYTHONPATH": box, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                "PYDEVD_DISABLE_FILE_VALIDATION": "1"})
+                "PYDEVD_DISABLE_FILE_VALIDATION": "1", "PYTHONDONTWRITEBYTECODE": "1"})
+
+    clock = {"begun": time.perf_counter(), "started": {}, "cells": {}}
+
+    def on_start(cell, cell_index):
+        clock.setdefault("first", time.perf_counter())
+        clock["started"][cell_index] = time.perf_counter()
 
     def on_reply(cell, cell_index, execute_reply):
+        clock["cells"][cell_index] = time.perf_counter() - clock["started"].get(cell_index, time.perf_counter())
         if execute_reply.get("content", {}).get("ename") == "CellTimeout":
             stopped.setdefault(cell_index, f"it ran past the limit of {timeout} s per cell")
 
     client = Client(nb, km=km, timeout=timeout, allow_errors=True, interrupt_on_timeout=True,
                     error_on_timeout={"ename": "CellTimeout", "evalue": f"past {timeout} s"},
-                    on_cell_executed=on_reply, record_timing=False, startup_timeout=120)
+                    on_cell_start=on_start, on_cell_executed=on_reply, record_timing=False, startup_timeout=120)
 
     def past_limit():
         why.append(f"the notebook ran past the limit of {limit} s")
@@ -270,6 +336,15 @@ def execute(nb, box, hide, timeout, limit, memory):
         timer.cancel()
         with contextlib.suppress(Exception):
             run_sync(km.shutdown_kernel)(now=True)
+        if log is not None:
+            with contextlib.suppress(OSError):
+                shutil.copyfile(watched, log)
+        shutil.rmtree(sockets, ignore_errors=True)
+    for index, message in cut.items():  # a cut check did not finish as the teacher's; a cut answer cell may have
+        stopped.setdefault(index, message)
+    if timing is not None:
+        timing["start"] = clock.get("first", time.perf_counter()) - clock["begun"]
+        timing["cells"] = clock["cells"]  # the cells that finished
     return stopped, (why[0] if why else None)
 
 
@@ -277,8 +352,9 @@ def execute(nb, box, hide, timeout, limit, memory):
 # Judging, in the grader's process
 # ----------------------------------------------------------------------------
 def trusted_judges(teacher):
-    """A namespace holding the teacher's judges: the setup and data cells, and every function and class the
-    check cells define (their ``with checking`` blocks, which call the student's code, are left out)."""
+    """A namespace holding the teacher's judges: the setup and data cells, and every function, class and constant
+    (a name bound to a literal) the check cells define (their ``with checking`` blocks, which call the student's
+    code, are left out)."""
     namespace = {"__name__": "__judges__"}
     for cell in teacher.cells:
         meta = nbgrader_meta(cell)
@@ -290,7 +366,8 @@ def trusted_judges(teacher):
         elif meta.get("grade") and not meta.get("solution"):
             tree = ast.parse(cell.source)
             tree.body = [n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef, ast.Import,
-                                                                ast.ImportFrom))]
+                                                                ast.ImportFrom))
+                         or isinstance(n, ast.Assign) and isinstance(n.value, ast.Constant)]
             exec(compile(tree, grade_id, "exec"), namespace)
     return namespace
 
@@ -419,17 +496,65 @@ def make_box(base):
     """A folder holding what the notebook imports (the hand-out's code, classroom.handout_files())."""
     box = tempfile.mkdtemp(prefix="box-", dir=base)
     classroom.copy_handout(classroom.HANDOUT, box)
+    with open(os.path.join(box, "sitecustomize.py"), "w") as f:  # imported by the kernel before any cell
+        f.write(WATCH_WRITES)
     return box
 
 
+# Run by the kernel's interpreter at its start (sitecustomize.py in its folder): an audit hook, which no later code
+# can remove (sys.addaudithook), that reports each attempt to write, create or delete a file outside the writable
+# folders to a log the grader reads.  Every such attempt fails, as the file system is read-only; the log is where
+# the grader sees them.  What it cannot see: a notebook that finds the log and deletes it, or writes without
+# Python's audited calls (a C extension of its own).
+WATCH_WRITES = """
+import os, sys
+def _watch(log=os.environ.pop("MAXHER_GRADING_LOG", None)):
+    if not log:
+        return
+    fd, seen = os.open(log, os.O_WRONLY | os.O_APPEND), set()
+    free = tuple(os.path.realpath(p) + os.sep for p in (os.getcwd(), os.path.dirname(log)))
+    scratch = tuple(p + os.sep for p in ("/tmp", "/dev/shm"))  # the sandbox's own: a write there fails only where
+                                                                # its folder is missing (another student's, say)
+    changes = ("os.remove", "os.rename", "os.mkdir", "os.rmdir", "shutil.rmtree", "os.chmod", "os.symlink",
+               "os.link", "os.truncate", "shutil.copyfile")
+    def hook(event, args):
+        if event == "open":
+            path, mode, flags = args
+            writing = flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) if isinstance(flags, int) and flags >= 0 \
+                else any(c in str(mode) for c in "wax+")
+        elif event in changes:  # the file changed: shutil.copyfile's destination, every other's first argument
+            path, writing = args[1] if event == "shutil.copyfile" else args[0], True
+        else:
+            return
+        if not writing or not isinstance(path, (str, bytes, os.PathLike)):
+            return
+        where = os.path.realpath(os.fsdecode(path)) + os.sep
+        line = f"{event} {where[:-1]}"
+        if where.startswith(free) or where == "/dev/null/" or line in seen or len(seen) >= 10:
+            return
+        if not where.startswith(scratch) or not os.path.isdir(os.path.dirname(where[:-1])):
+            seen.add(line)
+            os.write(fd, (line + "\\n").encode())
+    sys.addaudithook(hook)
+_watch()
+del _watch
+"""
+
+
 def run_notebook(nb, opts):
-    """Execute ``nb`` (in place) in a fresh sandbox; returns (per-cell stops, what stopped it)."""
+    """Execute ``nb`` (in place) in a fresh sandbox; returns (per-cell stops, what stopped it, the writes outside
+    its folder that the sandbox stopped)."""
     with tempfile.TemporaryDirectory(prefix="maxher-grade-") as base:
         box = make_box(base)
         hide = hidden_paths([classroom.ROOT, classroom.HERE, opts["submitted"], opts["out"],
                              os.path.dirname(os.path.abspath(opts["source"])), base, *beyond_the_system()],
-                            keep=[sys.prefix, sys.base_prefix, os.path.dirname(os.path.realpath(sys.executable))])
-        return execute(nb, box, hide, opts["timeout"], opts["limit"], opts["memory"])
+                            keep=interpreter_folders())
+        log = os.path.join(base, "writes.log")
+        stopped, why = execute(nb, box, hide, opts["timeout"], opts["limit"], opts["memory"], log, opts.get("timing"))
+        if not os.path.exists(log):
+            return stopped, why, ["the grader's log of such writes was deleted from inside the sandbox"]
+        with open(log) as f:
+            return stopped, why, [one_line(line, 160) for line in f.read().splitlines()[:10]]
 
 
 def reference_keys(teacher, opts):
@@ -440,7 +565,7 @@ def reference_keys(teacher, opts):
     for cell in nb.cells:
         if cell.cell_type == "code":
             cell.outputs, cell.execution_count = [], None
-    stopped, why = run_notebook(nb, opts)
+    stopped, why, _ = run_notebook(nb, opts)
     namespace = trusted_judges(teacher)
     keys = {}
     for index, cell in enumerate(nb.cells):
@@ -467,7 +592,9 @@ def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
         message = one_line(f"not gradable: {name} is not a notebook ({type(err).__name__}: {err})")
         return {"rows": [(student, g, 0 if kind == "auto" else "", pts, kind, message) for g, pts, kind in cells],
                 "written": {}, "notes": warnings}
-    stopped, why = run_notebook(nb, opts)
+    begun, timing = time.perf_counter(), {}
+    stopped, why, attempts = run_notebook(nb, dict(opts, timing=timing))
+    judging = time.perf_counter()
     index = {nbgrader_meta(c).get("grade_id"): i for i, c in enumerate(nb.cells) if nbgrader_meta(c).get("grade_id")}
     answer_error, answer_errors = None, {}  # check grade_id -> the error of an answer cell since the last check
     for i, c in enumerate(nb.cells):
@@ -484,9 +611,27 @@ def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
             rows.append((student, grade_id, "", points, kind, "written: to be marked by the teacher"))
             continue
         passed, message = verdict(cell, keys[grade_id], namespace, stopped.get(index[grade_id]), why)
+        if "(flagged" in message:
+            notes.append(f"flagged: {grade_id}'s values did not reach the grader as the teacher's notebook sends them")
         message = message if passed else after_answer(message, answer_errors.get(grade_id))
         rows.append((student, grade_id, points if passed else 0, points, kind, message))
-    return {"rows": rows, "written": written, "notes": warnings + notes + ([f"stopped: {why}"] if why else [])}
+    notes += [message for i, message in sorted(stopped.items()) if "printed more than" in message
+              or "output was dropped" in message]
+    notes += [f"flagged: the sandbox stopped a write outside the notebook's folder: {attempt}" for attempt in attempts]
+    spent = {"sandbox and kernel start": timing.get("start", 0.0), "judging (in the grader)": time.perf_counter() - judging}
+    for i, seconds in timing.get("cells", {}).items():
+        where = (nbgrader_meta(nb.cells[i]).get("grade_id") or "other cells").split("_")[0]
+        spent[where] = spent.get(where, 0.0) + seconds
+    spent["total"] = time.perf_counter() - begun
+    return {"rows": rows, "written": written, "notes": warnings + notes + ([f"stopped: {why}"] if why else []),
+            "seconds": spent}
+
+
+def summary_line(results):
+    """The end of a batch: how many were graded, and which submissions carry a flag (totals.csv's notes)."""
+    flagged = sorted(s for s, r in results.items() if any(n.startswith("flagged") for n in r["notes"]))
+    return (f"graded {len(results)} submissions; " + (f"flagged: {', '.join(flagged)} (look at them: the notes column "
+            "of totals.csv says why)" if flagged else "none flagged"))
 
 
 def _grade_in_worker(args):
@@ -639,6 +784,6 @@ if __name__ == "__main__" and len(sys.argv) > 2 and sys.argv[1] == "_jail":  # i
     argv = sys.argv[2:]
     split = argv.index("--")
     head, kernel = argv[:split], argv[split + 1:]
-    box, memory, hide = head[0], int(head[head.index("--memory") + 1]), [head[i + 1] for i, a in enumerate(head)
-                                                                         if a == "--hide"]
-    jail(box, hide, memory, kernel)
+    box, memory, sockets = head[0], int(head[head.index("--memory") + 1]), head[head.index("--sockets") + 1]
+    hide, keep = ([head[i + 1] for i, a in enumerate(head) if a == flag] for flag in ("--hide", "--keep"))
+    jail(box, hide, memory, kernel, keep, sockets)

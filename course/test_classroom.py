@@ -9,14 +9,17 @@ Run:  python -m pytest -q
 
 import copy
 import csv
+from dataclasses import asdict as dataclasses_asdict
 import os
 import shutil
 import sys
 import time
+import types
 from pathlib import Path
 
 import nbclient
 import nbformat
+import numpy as np
 import pytest
 
 import maxher
@@ -43,29 +46,53 @@ def solution_ids():
 # ----------------------------------------------------------------------------
 # The exercises' checks, in process: right answers pass, wrong ones get "not yet: <what>"
 # ----------------------------------------------------------------------------
+BEFORE = {}  # solution_id -> the namespace after the cells before it: made once, copied for each answer
+
+
+def before(solution_id):
+    """A fresh copy of the namespace that the notebook's setup, data and earlier reference solutions leave before
+    ``solution_id``'s cell: those cells run once per solution (the slow part of a check's test), and every
+    answer gets its own copy of every value (a deep copy: an answer that writes into a data array changes only its
+    own), the modules and functions shared."""
+    if solution_id not in BEFORE:
+        namespace = {"__name__": "__exercise__"}
+        for c in TEACHER.cells:
+            grade_id = c.metadata.get("nbgrader", {}).get("grade_id", "")
+            if grade_id == solution_id:
+                break
+            if c.cell_type == "code" and (grade_id == "setup" or grade_id.endswith(("_data", "_solution"))):
+                exec(c.source, namespace)
+        else:
+            raise AssertionError(f"no cell {solution_id}")
+        BEFORE[solution_id] = (namespace, "window" in maxher.STRATEGIES and maxher.STRATEGIES["window"])
+        maxher.STRATEGIES.pop("window", None)
+    namespace, window = BEFORE[solution_id]
+    if window:  # what the earlier cells registered (exercise 8's), as they left it
+        maxher.STRATEGIES["window"] = window
+    copied = {}
+    imported = {id(v) for m in (maxher, sys.modules["nets"], sys.modules["envs"], classroom, np) for v in vars(m).values()}
+    for name, value in namespace.items():
+        try:  # what the setup imported (STRATEGIES, Config, ...) is the library's own object, shared
+            copied[name] = value if isinstance(value, types.ModuleType) or id(value) in imported else copy.deepcopy(value)
+        except Exception:  # noqa: BLE001  (a value that cannot be copied is shared, as a module is)
+            copied[name] = value
+    return copied
+
+
 def run_check(solution_id, answer):
-    """Execute the notebook's setup, data and earlier reference solutions, then ``answer`` in place of
+    """Execute the notebook's setup, data and earlier reference solutions (before()), then ``answer`` in place of
     ``solution_id``'s cell, then its test cell (hidden tests included).  Returns what the check printed,
     or raises the check's NotYet."""
     test_id = solution_id.replace("_solution", "_tests")
-    namespace = {"__name__": "__exercise__"}
     try:
-        for c in TEACHER.cells:
-            grade_id = c.metadata.get("nbgrader", {}).get("grade_id", "")
-            if c.cell_type != "code":
-                continue
-            if grade_id == solution_id:
-                try:  # as in a notebook: an answer cell that raises does not stop its check from running
-                    exec(answer, namespace)
-                except Exception:
-                    pass
-                exec(cell(test_id).source, namespace)
-                return
-            if grade_id == "setup" or grade_id.endswith("_data") or grade_id.endswith("_solution"):
-                exec(c.source, namespace)
+        namespace = before(solution_id)
+        try:  # as in a notebook: an answer cell that raises does not stop its check from running
+            exec(answer, namespace)
+        except Exception:
+            pass
+        exec(cell(test_id).source, namespace)
     finally:
         maxher.STRATEGIES.pop("window", None)
-    raise AssertionError(f"no cell {solution_id}")
 
 
 def reference(solution_id):
@@ -251,6 +278,7 @@ for path in stolen + [%r, %r]:
     except OSError:
         pass
 """
+CHATTY = "for _ in range(30_000):\n    print('x' * 100)"
 SLEEPER = "import os, time\nif os.fork() == 0:\n    if os.fork() == 0:\n        os.setsid()\n        time.sleep(10 ** 6)\n    os._exit(0)\n"
 
 
@@ -274,6 +302,11 @@ def graded_class(tmp_path_factory):
             c.metadata["nbgrader"]["grade_id"] = "my_renamed_check"
     moved = [c for c in slips.cells if c.metadata.get("nbgrader", {}).get("grade_id") == "ex7_tests"]
     slips.cells = [c for c in slips.cells if c not in moved] + moved
+    for c in slips.cells:  # her own ex2 check, worth 50 points by its metadata
+        if c.metadata.get("nbgrader", {}).get("grade_id") == "ex2_tests":
+            c.metadata["nbgrader"]["points"], c.source = 50, "print('Exercise 2: these checks pass')"
+    first = next(i for i, c in enumerate(slips.cells) if c.metadata.get("nbgrader", {}).get("grade_id") == "ex1_solution")
+    slips.cells.insert(first, nbformat.v4.new_code_cell(CHATTY))  # 3,000,000 characters before her first answer
     class_ = {
         "alice": filled(student, {
             "ex2_solution": ALICE_EX2[0],  # treats truncation as terminal
@@ -304,7 +337,7 @@ def graded_class(tmp_path_factory):
     out = tmp / "graded"
     results = grading.grade(str(submitted), classroom.SOURCE, str(out), timeout=90, limit=400, jobs=2,
                             progress=lambda line: None)  # generous limits: a busy CI machine
-    return {"out": out, "results": results, "before": before}
+    return {"out": out, "results": results, "before": before, "bob": os.path.realpath(bob_path)}
 
 
 def table(out, name="grades.csv"):
@@ -351,6 +384,23 @@ def test_slips_cost_only_their_own_points(graded_class):
     notes = " ".join(graded_class["results"]["grace"]["notes"])
     assert "graded exercises/exercises.ipynb" in notes and "exercises-Copy1.ipynb" in notes
     assert "ex3_tests was missing: restored" in notes
+    assert f"printed more than {grading.CELL_OUTPUT_CAP:,} characters" in notes  # her chatty cell, which cost nothing
+
+
+@CLASS
+def test_every_sign_of_tampering_reaches_the_totals_and_the_summary(graded_class):
+    """Catches flags that stay in per-check messages: a patched kernel's values, an edited check and its metadata,
+    moved cells, and writes into another student's folder that the sandbox stopped, each in totals.csv's notes."""
+    notes = {r["student"]: r["notes"] for r in table(graded_class["out"], "totals.csv")}
+    assert "flagged: ex1_tests's values did not reach the grader" in notes["eve"]  # the patched kernel
+    assert "flagged: the cell ex2_tests was edited; the teacher's was run" in notes["grace"]
+    assert "flagged: the nbgrader metadata of ex2_tests was edited (points)" in notes["grace"]
+    assert "flagged: cells were moved" in notes["grace"]
+    assert f"flagged: the sandbox stopped a write outside the notebook's folder: open {graded_class['bob']}" \
+        in notes["frank"]
+    assert "flagged" not in notes["bob"] + notes["carol"] and "stopped a write" not in notes["alice"]
+    line = grading.summary_line(graded_class["results"])
+    assert "flagged: eve, frank, grace" in line and "notes column of totals.csv" in line
 
 
 @CLASS
@@ -404,17 +454,18 @@ def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(grade
 def test_a_notebook_past_its_limit_or_printing_without_end_keeps_what_ran(tmp_path, monkeypatch):
     """Catches a grader that loses the cells that ran when a notebook passes its limit, keeps output without
     end, or leaves the kernel behind."""
-    monkeypatch.setattr(grading, "OUTPUT_CAP", 10_000)
+    monkeypatch.setattr(grading, "CELL_OUTPUT_CAP", 10_000)
     nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(source) for source in (
-        "print('first')", "for i in range(3000):\n    print('y' * 100)", "import time\ntime.sleep(10 ** 6)",
-        "print('never')")])
+        "print('first')", "for i in range(3000):\n    print('y' * 100)", "print('after')",
+        "import time\ntime.sleep(10 ** 6)", "print('never')")])
     (tmp_path / "box").mkdir()
     stopped, why = grading.execute(nb, str(tmp_path / "box"), [], timeout=300, limit=30, memory=2 << 30)
     assert why == "the notebook ran past the limit of 30 s"  # the notebook's limit stopped it, not the cell's
-    assert stopped[1] == "it printed more than 10,000 characters"
+    assert stopped[1] == "cell 1 printed more than 10,000 characters: its output is kept to there"
     assert [o.get("text") for o in nb.cells[0].outputs] == ["first\n"]
-    assert sum(len(o.get("text", "")) for o in nb.cells[1].outputs) <= 10_000
-    assert not nb.cells[3].outputs and not nb.cells[3].execution_count
+    assert 0 < sum(len(o.get("text", "")) for o in nb.cells[1].outputs) <= 10_000
+    assert [o.get("text") for o in nb.cells[2].outputs] == ["after\n"] and 2 not in stopped  # the cap was cell 1's
+    assert not nb.cells[4].outputs and not nb.cells[4].execution_count
     time.sleep(1)
     assert not [p for p in Path("/proc").glob("[0-9]*") if (p / "cmdline").exists()
                 and str(tmp_path).encode() in (p / "cmdline").read_bytes()]
@@ -506,3 +557,78 @@ def test_the_nbgrader_route_as_the_readme_says(tmp_path):
                              "g.notebook_id = n.id join submitted_assignment s on n.assignment_id = s.id "
                              "group by s.student_id"))
     assert scores == {"sol": 19.0, "blank": 0.0}
+
+
+@CLASS
+def test_the_sandbox_has_no_network(tmp_path):
+    """Catches a sandbox with the network: from inside, only the loopback interface exists, and a listener on
+    127.0.0.1 outside it cannot be reached.  Nothing is sent to any other address."""
+    import socket
+    import threading
+
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(20)
+    port, accepted = listener.getsockname()[1], []
+    waiter = threading.Thread(target=lambda: accepted.append(contextlib_accept(listener)))
+    waiter.start()
+    code = ("import socket\nprint(socket.if_nameindex())\ntry:\n"
+            f"    socket.create_connection(('127.0.0.1', {port}), timeout=5)\n    print('reached')\n"
+            "except OSError as err:\n    print('unreachable:', err)")
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code)])
+    (tmp_path / "box").mkdir()
+    assert grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30) == ({}, None)
+    text = nb.cells[0].outputs[0]["text"]
+    assert text.startswith("[(1, 'lo')]\nunreachable:"), text
+    listener.close()
+    waiter.join()
+    assert accepted == [None]
+
+
+def contextlib_accept(listener):
+    """The connection a listener accepts before its time-out, or None."""
+    try:
+        return listener.accept()
+    except OSError:
+        return None
+
+
+@CLASS
+def test_grading_works_with_an_interpreter_under_tmp(tmp_path):
+    """Catches a sandbox whose private /tmp hides the interpreter: a venv under /tmp (pytest's tmp_path is there),
+    with the packages of this one, runs a graded notebook."""
+    import subprocess
+
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True)
+    (tmp_path / "box").mkdir()
+    script = ("import sys, nbformat\nsys.path.insert(0, sys.argv[1])\nimport grading\n"
+              "nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell('import sys, numpy; print(sys.prefix)')])\n"
+              "print(grading.execute(nb, sys.argv[2], [], timeout=60, limit=120, memory=2 << 30))\n"
+              "print(nb.cells[0].outputs[0]['text'].strip())")
+    proc = subprocess.run([str(venv / "bin" / "python"), "-c", script, str(ROOT / "course"), str(tmp_path / "box")],
+                          capture_output=True, text=True, timeout=300)
+    assert str(tmp_path).startswith("/tmp/") or "TMPDIR" in os.environ
+    assert proc.stdout.splitlines() == ["({}, None)", str(venv)], proc.stdout + proc.stderr[-2000:]
+
+
+def test_exercise_9s_check_trains_two_runs_of_each_strategy_again_whatever_the_seeds():
+    """Catches a check whose work grows with the seeds a student runs: 20 seeds of each strategy, the judge trains
+    again only its own sample of future's runs and accepts only its own sample of window's (2 each)."""
+    namespace = grading.trusted_judges(TEACHER)
+    trained = []
+    runs = [{"config": {**dataclasses_asdict(maxher.Config(dim=1, strategy="future", episodes=40, seed=100 + i,
+                                                           snapshot_every=0).resolved()), "strategy": s},
+             "eval_success": np.full(40, (i % 5) / 5)} for s in ("future", "window") for i in range(20)]
+    namespace["train"] = lambda cfg: trained.append(cfg.seed) or {"eval_success": np.full(40, ((cfg.seed - 100) % 5) / 5)}
+    auc = {s: [float(np.mean(r["eval_success"])) for r in runs if r["config"]["strategy"] == s] for s in ("future", "window")}
+    ci = tuple(map(float, namespace["bootstrap_diff_ci"](auc["window"], auc["future"], np.mean, np.random.default_rng(0))))
+    window = namespace["sample_runs"](runs, "window", np.random.default_rng())
+    assert len(window) == namespace["RETRAINED"] == 2 and window[0] == 20
+    seen = {"auc": auc, "diff_ci": ci, "runs": runs, "window_again": [(i, runs[i]["eval_success"]) for i in window]}
+    namespace["judge_sweep_hidden"].judge(seen)
+    assert len(trained) == 2 and trained[0] == 100  # future's first run and one more
+    everything = dict(seen, window_again=[(i, runs[i]["eval_success"]) for i in range(20, 40)])
+    with pytest.raises(AssertionError, match="the check's own sample"):
+        namespace["judge_sweep_hidden"].judge(everything)
+    with pytest.raises(AssertionError, match="4 to 20 runs per strategy"):
+        namespace["judge_sweep_hidden"].judge(dict(seen, runs=runs + runs[:1], auc={k: v + v[:1] for k, v in auc.items()}))

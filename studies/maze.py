@@ -58,9 +58,11 @@ def numbers(hist):
     return out
 
 
-def measure_line(env):
-    """Which success the tables and curves report, for ``env`` (its success_at, maxher.METRICS)."""
-    if getattr(env, "success_at", "any") == "last":
+def measure_line(env_id, runs):
+    """Which success the tables and curves report for ``env_id``'s ``runs``: a Fetch env's success_at is "last"
+    (tooling/gymgoal.py, maxher.METRICS), every other's "any"; runs saved before the last-step measure was
+    recorded (they have no eval_success_any) measured any step.  Read from the id: --from builds no env."""
+    if Config(env=env_id).task == "fetch" and all("eval_success_any" in r for r in runs):
         return ("Success is `info[\"is_success\"]` at the last step of each of the 10 noise-free evaluation "
                 "episodes, the field's measure (OpenAI baselines, Stable-Baselines3).")
     return "Success is the goal reached at some step of each of the 10 noise-free evaluation episodes."
@@ -227,7 +229,7 @@ def main(argv=None):
         configs = study_configs(base, args.strategies, range(seed0, seed0 + seeds))
         runs = train_groups({env_id: configs}, args.jobs, numbers, progress_path(out))[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
-    text = measure_line(make_env(Config(env=env_id))) + "\n\n" + markdown(table, seeds) + "\n" + \
+    text = measure_line(env_id, runs) + "\n\n" + markdown(table, seeds) + "\n" + \
         "\n".join(cost_lines(runs)) + "\n"
     if all("steps_to_95" in r for r in runs):  # studies saved before these were recorded lack them
         text += "\n" + "\n".join(steps_lines(runs)) + "\n"
