@@ -116,6 +116,9 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "y must be r_hat + gamma (1 - done_hat) Q'"),                                     # bootstrapped past the goal
         ("raise NotImplementedError()", "name 'r_hat' is not defined (write your answer in the cell above"),
     ],
+    # Exercise 2's visible check sets both flags on its fourth transition but judges only the other three: the
+    # "truncation overrides terminal" mistake is the one the hidden check is for, and a visible check on it would
+    # hand out the answer to the one part of the exercise that needs thinking about what done means.
     "ex2_solution": [
         ("def my_target(r, q_next, gamma, terminated, truncated):\n    return np.where(truncated, r, r + gamma * q_next)",
          "a terminal transition (the goal was reached) must not bootstrap"),             # the wrong flag
