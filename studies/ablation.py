@@ -130,7 +130,7 @@ def main(argv=None):
     saved = {"seeds": seeds, "runs": runs, "table": table}
     if seed0 != 5000:  # not the default: say where the seeds start
         saved["seed0"] = seed0
-    write_results(out, saved, markdown(table, seeds, seed0, runs))
+    write_results(out, saved, markdown(table, seeds, seed0, runs), trained=not args.source or bool(args.add))
 
 if __name__ == "__main__":
     main()

@@ -259,7 +259,7 @@ def main(argv=None):
     saved = {"seeds": seeds, "runs": runs, "table": table}
     if first != 2000:  # not the default: say where the seeds start
         saved["seed0"] = first
-    write_results(out, saved, markdown(table, at, seeds))
+    write_results(out, saved, markdown(table, at, seeds), trained=not args.source)
     if args.figure:
         import matplotlib
 

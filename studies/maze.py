@@ -214,7 +214,7 @@ def main(argv=None):
     if args.source:
         runs, seeds, env_id, seed0 = saved["runs"], saved["seeds"], saved["env"], saved.get("seed0", FIRST_SEED)
         base = Config(env=env_id, episodes=max(r["episodes"] for r in runs))  # the saved study's episodes
-        new = [s for s in args.add if s not in {r["strategy"] for r in runs}]
+        new = [s for s in args.add if s not in {r["strategy"] for r in runs}]  # trained here: the rest is rebuilt
         if new:  # the same seeds and episodes as the saved runs; listed in registry order
             configs = study_configs(base, new, range(seed0, seed0 + seeds))
             runs += train_groups({env_id: configs}, args.jobs, numbers, progress_path(out))[env_id]
@@ -238,7 +238,8 @@ def main(argv=None):
     saved = {"env": env_id, "seeds": seeds, "runs": runs, "table": table}
     if seed0 != FIRST_SEED:
         saved["seed0"] = seed0
-    write_results(out, saved, text)  # before the goal figure's run: nothing trained is lost if it is stopped
+    trained = not args.source or bool(new)
+    write_results(out, saved, text, trained)  # before the goal figure's run: nothing trained is lost if it is stopped
     save_figure(plot_maze_curves(runs, env_id), figures + "_curves.png")
     goals = out + "_goals.npz"  # Max HER's goals in the first seed's run
     if (not args.source or args.record_goals) and "max" in args.strategies and not args.no_goals:
@@ -247,7 +248,7 @@ def main(argv=None):
     if os.path.exists(goals) and not args.no_goals:
         records, walls = load_goals(goals), make_env(Config(env=env_id)).walls()
         save_figure(plot_max_her_goals(records, walls, env_id), figures + "_goals.png")
-        write_results(out, saved, text + "\n" + goal_summary(records) + "\n")
+        write_results(out, saved, text + "\n" + goal_summary(records) + "\n", trained)
 
 
 if __name__ == "__main__":

@@ -211,12 +211,14 @@ def load_saved(path):
         return json.load(f)
 
 
-def write_results(out, saved, text):
-    """OUT.json (the per-run numbers and the tables) and OUT.md (the tables), atomically; prints the tables."""
+def write_results(out, saved, text, trained=True):
+    """OUT.json (the per-run numbers and the tables) and OUT.md (the tables), atomically; prints the tables.
+    ``trained``: whether this command trained the runs it writes (then its progress file is done with); a
+    rebuild with --from trains nothing, and leaves alone the progress file of a study of the same name."""
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     atomic_write_text(out + ".json", json.dumps(finite_or_none(saved), indent=1, allow_nan=False))  # strict JSON
     atomic_write_text(out + ".md", text)
-    if os.path.exists(progress_path(out)):  # its runs are all in OUT.json now
+    if trained and os.path.exists(progress_path(out)):  # its runs are all in OUT.json now
         os.remove(progress_path(out))
     print(text)
 
@@ -356,7 +358,7 @@ def main(argv=None):
     saved = {"seeds": seeds, "hard_tolerance": args.hard_tolerance, "runs": runs, "table": table}
     if args.seed0 != 1000:  # not the default: say where the seeds start
         saved["seed0"] = args.seed0
-    write_results(out, saved, markdown(table, seeds))
+    write_results(out, saved, markdown(table, seeds), trained=not args.source)
 
 if __name__ == "__main__":
     main()

@@ -371,14 +371,18 @@ def test_single_run_ordering_probability_by_hand():
       for name in ("maze", "maze_medium", "maze_umaze_mujoco337", "fetch_reach", "fetch_push")]])
 def test_every_study_rebuilds_its_saved_tables_from_its_saved_numbers(study, name, extra, tmp_path):
     """Catches a study whose committed tables no longer follow from its committed per-run numbers (a table edited
-    by hand, or analysis code changed without regenerating): --from on a copy of the numbers, without training."""
+    by hand, or analysis code changed without regenerating): --from on a copy of the numbers, without training;
+    and a rebuild that deletes the progress file of a study of the same name under way (it lost 13 FetchReach runs)."""
     import importlib
     import shutil
 
     module = importlib.import_module(f"studies.{study}")
     saved = HERE / "studies" / "results" / f"{name}.json"
     shutil.copy(saved, tmp_path / saved.name)
+    progress = tmp_path / f"{name}.partial.jsonl"  # a study of the same name under way, whose runs a rebuild keeps
+    progress.write_text("a line of a run that finished\n")
     module.main(["--from", str(tmp_path / saved.name), *(x.format(tmp=tmp_path) for x in extra)])
+    assert progress.read_text() == "a line of a run that finished\n"
     committed = saved.with_suffix(".md").read_text()
     rebuilt = (tmp_path / f"{name}.md").read_text()
     if "--no-goals" in extra:  # the goal figure's summary line needs the real maze (the optional extras)
