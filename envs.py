@@ -101,6 +101,13 @@ class PointGoalEnv:
         self._done = True
 
     # -- the Gymnasium goal-env interface ------------------------------------
+    @property
+    def np_random(self):
+        """The env's Generator, as Gymnasium's ``env.np_random`` (made on first use, like reset's)."""
+        if self._rng is None:
+            self._rng = np.random.default_rng()
+        return self._rng
+
     def reset(self, seed=None, options=None):
         """Start a new episode.  ``seed`` reseeds the env's Generator (as in Gymnasium).
 

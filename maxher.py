@@ -36,6 +36,7 @@ import dataclasses
 import functools
 import math
 import multiprocessing
+import pickle
 import signal
 import sys
 import time
@@ -830,6 +831,75 @@ class Schedule:
         return losses
 
 
+class RunState(NamedTuple):
+    """What train() holds from one episode to the next: all a checkpoint needs to go on bit for bit."""
+
+    cfg: "Config"
+    agent: Agent
+    buffer: "ReplayBuffer"
+    archive: "GoalArchive"
+    explore: "EpsilonGreedy"
+    rng: RunGenerators
+    log: "Recorder"
+    env: object  # the training env: its Generator (env.np_random) draws the next episode
+
+
+class Checkpoint:
+    """Episode-level checkpoints of one run in the file ``path``: every ``every`` episodes, the state between two
+    episodes (RunState: the networks, their optimisers and statistics, R, the archive, epsilon, every Generator,
+    the training env's Generator and the recorder's rows), written atomically with pickle.  A stopped run trained
+    again with the same checkpoint resumes after the last episode saved, with the numbers of a run never stopped.
+    ``key`` (the repository's: a digest of the code) must match the saved one, else the file is stale and the run
+    starts afresh.  A checkpoint is a pickle: load only your own."""
+
+    def __init__(self, path, every=50, key=None):
+        require((is_integer(every) and every >= 1, f"every must be a positive integer, got {every!r}"))
+        self.path, self.every, self.key = os.fspath(path), every, key
+
+    def save(self, state, episode):
+        """After episode ``episode``: write the checkpoint if it is due."""
+        if episode % self.every:
+            return
+        blob = {"episode": episode, "key": self.key, "config": dataclasses.asdict(state.cfg), "agent": state.agent,
+                "buffer": state.buffer, "archive": state.archive, "eps": state.explore.eps,
+                "rng": [g.bit_generator.state for g in state.rng], "env_rng": state.env.np_random.bit_generator.state,
+                "log": state.log.state()}
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        atomic_write(self.path, lambda f: pickle.dump(blob, f, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def restore(self, state):
+        """Put the saved state into ``state`` (in place); returns the last episode saved, 0 if there is no file."""
+        try:
+            with open(self.path, "rb") as f:
+                blob = pickle.load(f)
+        except FileNotFoundError:
+            return 0
+        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError) as err:
+            raise ValueError(f"{self.path} is not a readable checkpoint ({type(err).__name__}: {err})") from None
+        require((isinstance(blob, dict) and blob.get("config") == dataclasses.asdict(state.cfg),
+                 f"{self.path} is the checkpoint of another run (its config differs)"))
+        if blob.get("key") != self.key:  # made by other code: the run starts afresh (the next save replaces it)
+            return 0
+        for name in ("agent", "buffer", "archive"):  # in place: the schedule and the strategies hold these objects
+            vars(getattr(state, name)).update(vars(blob[name]))
+        state.explore.eps = blob["eps"]
+        for g, saved in zip(state.rng, blob["rng"]):
+            g.bit_generator.state = saved
+        state.env.np_random.bit_generator.state = blob["env_rng"]
+        state.log.load_state(blob["log"])
+        return blob["episode"]
+
+
+class NoCheckpoint:
+    """train()'s default: nothing saved, nothing restored."""
+
+    def save(self, state, episode):
+        pass
+
+    def restore(self, state):
+        return 0
+
+
 def relabel_context(cfg, rng, agent, env, bounds, archive, poll=never):
     """What the strategies may read this episode (RelabelContext), from the run's config."""
     return RelabelContext(rng=rng, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma, bounds=bounds, seen=archive.seen(),
@@ -852,7 +922,7 @@ def dims_of(env):
     return space["observation"].shape[0], env.action_space.shape[0], space["desired_goal"].shape[0]
 
 
-def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None):
+def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None, checkpoint=None):
     """Train one agent by Algorithm 1; returns the history (a dict of arrays, docs/reference.md).
 
     ``env_factory()`` builds a goal environment: the paper's task for ``cfg`` by default, or any env
@@ -861,6 +931,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     at every env step, update, scoring batch and evaluation step (Schedule.poll): once true, training stops, the
     unfinished episode is dropped and the history is marked "interrupted".  ``recorder`` is built as
     recorder(cfg, env, eval_envs, eval_rng) (default Recorder) and called once at the end of each episode.
+    ``checkpoint`` (a Checkpoint) is saved after the episodes it is due and, if its file exists, restored first.
     """
     if not isinstance(cfg, Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
@@ -879,8 +950,10 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     log = (recorder or Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
     log.poll = schedule.poll  # a stop reaches the evaluation episodes too
     env_seed = int(rng.env.integers(2 ** 63))
+    state, checkpoint = RunState(cfg, agent, buffer, archive, explore, rng, log, env), checkpoint or NoCheckpoint()
+    first = checkpoint.restore(state) + 1  # 1, or the episode after the checkpoint's
     try:
-        for m in range(1, cfg.episodes + 1):  # for episode = 1, M
+        for m in range(first, cfg.episodes + 1):  # for episode = 1, M
             E = EpisodeRecorder(env.reset(seed=env_seed if m == 1 else None)[0])  # E = []; reset: s_t, g
             o, g = E.obs[0], E.goal
             while not E.over:  # for t = 1, T
@@ -900,6 +973,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
             E.losses += schedule.after_episode()  # (OpenAI baselines' recipe: its updates; none in Alg. 1)
             explore.decay("episode")  # decay the exploration factor, if per episode (--eps-schedule episode)
             row = log.record(m, E, episode, new, agent, explore.eps)  # metrics, evaluation, Q snapshots
+            checkpoint.save(state, m)
             if callback is not None:
                 callback(m, row)
     except Diverged as err:
@@ -986,6 +1060,17 @@ class Recorder:
                 self.snapshots["axes"] = land[1:]
                 self.snapshots["truth"].append(self.against_q_star(agent, ev))
         return row
+
+    def state(self):
+        """What a checkpoint keeps of the recorder (its envs and clock aside): the rows, snapshots and marks."""
+        return {"rows": self.rows, "snapshots": self.snapshots, "diverged": self.diverged, "above": self.above,
+                "elapsed": time.perf_counter() - self.start}
+
+    def load_state(self, saved):
+        """Go on from a checkpoint's state(): wall_time counts on from the saved run's."""
+        self.rows, self.snapshots, self.diverged, self.above = (saved[k] for k in ("rows", "snapshots", "diverged",
+                                                                                     "above"))
+        self.start = time.perf_counter() - saved["elapsed"]
 
     def watch_divergence(self, episode, critic_loss):
         """Mark the run diverged once its critic loss has stayed beyond loss_limit for DIVERGED_EPISODES."""

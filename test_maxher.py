@@ -795,6 +795,45 @@ def test_epsilon_decays_per_step_or_per_episode():
     assert per_episode["epsilon"].tolist() == [0.5, 0.25, 0.125, 0.0625, 0.05, 0.05]
 
 
+@pytest.mark.parametrize("cfg", [Config(dim=1, strategy="max", episodes=12, seed=3),
+                                 Config(dim=2, strategy="random", episodes=12, seed=1),
+                                 Config(dim=2, strategy="future", episodes=12, seed=2, dtype="float32")],
+                         ids=["1D max", "2D random", "2D future float32"])
+def test_a_stopped_run_resumes_from_its_checkpoint_bit_for_bit(cfg, tmp_path):
+    """Catches a checkpoint that misses any state the next episodes read (a Generator, the env's, epsilon, R, the
+    archive random draws from, Adam's moments, the recorder's rows): a run stopped after episode 7, with a
+    checkpoint every 4 episodes, trained again from it, against the run never stopped."""
+    whole = train(cfg)
+    checkpoint, done = maxher.Checkpoint(tmp_path / "c.pkl", every=4), []
+    cut = train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 7, checkpoint=checkpoint)
+    assert cut["interrupted"] and len(cut["episode"]) == 7
+    seen = []
+    again = train(cfg, callback=lambda m, row: seen.append(m), checkpoint=checkpoint)
+    assert seen[0] == 5  # it went on from the checkpoint of episode 4, not from the start
+    for key in maxher.METRICS:
+        if key != "wall_time":
+            assert np.array_equal(whole[key], again[key], equal_nan=True), key
+    for net in ("actor", "critic", "actor_targ", "critic_targ"):
+        assert np.array_equal(getattr(whole["agent"], net).params.flat, getattr(again["agent"], net).params.flat)
+    assert np.array_equal(whole["agent"].critic_opt.v, again["agent"].critic_opt.v)
+
+
+def test_a_checkpoint_of_other_code_another_run_or_no_checkpoint_at_all(tmp_path):
+    """Catches a checkpoint reused by other code (its key) or another config, and a broken file read as one."""
+    cfg = Config(dim=1, strategy="future", episodes=4, seed=0)
+    train(cfg, checkpoint=maxher.Checkpoint(tmp_path / "c.pkl", every=2, key="code A"))
+    seen = []
+    train(cfg, callback=lambda m, row: seen.append(m), checkpoint=maxher.Checkpoint(tmp_path / "c.pkl", 2, "code B"))
+    assert seen == [1, 2, 3, 4]  # stale: trained afresh
+    with pytest.raises(ValueError, match="the checkpoint of another run"):
+        train(dataclasses.replace(cfg, seed=1), checkpoint=maxher.Checkpoint(tmp_path / "c.pkl", 2, "code B"))
+    (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(ValueError, match="bad.pkl is not a readable checkpoint"):
+        train(cfg, checkpoint=maxher.Checkpoint(tmp_path / "bad.pkl"))
+    with pytest.raises(ValueError, match="every must be a positive integer"):
+        maxher.Checkpoint(tmp_path / "c.pkl", every=0)
+
+
 def test_same_seed_same_numbers_bit_for_bit():
     """Catches hidden global randomness: the same seed must give the same numbers, another seed others."""
     def numbers(seed, strategy="max"):

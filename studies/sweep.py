@@ -19,11 +19,13 @@ Per task and strategy, over the seeds:
 Everything is NumPy; nothing here is used by training.
 """
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 
@@ -34,12 +36,13 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import STRATEGIES, Config, Parser, count_type
+from maxher import STRATEGIES, Checkpoint, Config, Parser, count_type
 from nets import atomic_write_text
 from tooling import finite_or_none
 from tooling.runs import code_digest, run_many, stop_on_signals
 
 VARIANTS = ("future", "episode", "max", "max-soft", "max-future", "future+max")  # episode: max-soft at alpha = 0
+CHECKPOINT_EVERY = 50  # episodes between an unfinished run's checkpoints (OUT.partial.jsonl.checkpoints/)
 
 
 # ----------------------------------------------------------------------------
@@ -130,16 +133,24 @@ def train_groups(groups, jobs, numbers, progress=None):
             keys = [progress_key(name, cfg, digest) for cfg in configs]
             todo = [cfg for cfg, key in zip(configs, keys) if key not in done]
 
+            def checkpoint(cfg, name=name):  # an unfinished run goes on from its last checkpoint when resumed
+                key = hashlib.sha256(progress_key(name, cfg, digest).encode()).hexdigest()[:20]
+                return Checkpoint(os.path.join(progress + ".checkpoints", key + ".pkl"), CHECKPOINT_EVERY, digest) \
+                    if progress else None
+
             def keep(_, hist, name=name):
                 if hist["interrupted"]:
                     return
-                key, row = progress_key(name, Config(**hist["config"]), digest), numbers(hist)
+                cfg = Config(**hist["config"])
+                key, row = progress_key(name, cfg, digest), numbers(hist)
                 done[key] = row
                 if progress:
                     append_line(progress, progress_line(key, row))
+                    with contextlib.suppress(FileNotFoundError):  # the run is whole in the progress file now
+                        os.remove(checkpoint(cfg).path)
 
             if todo:
-                run_many(todo, jobs, on_done=keep, should_stop=stop.is_set,
+                run_many(todo, jobs, on_done=keep, should_stop=stop.is_set, checkpoints=checkpoint,
                          on_fail=lambda cfg, why: failed.append(f"{cfg.strategy} seed {cfg.seed}: {why}"))
             if stop.is_set() or failed:
                 how = f"stopped by {signal.Signals(stop.signum).name}" if stop.is_set() else \
@@ -220,6 +231,8 @@ def write_results(out, saved, text, trained=True):
     atomic_write_text(out + ".md", text)
     if trained and os.path.exists(progress_path(out)):  # its runs are all in OUT.json now
         os.remove(progress_path(out))
+    if trained:
+        shutil.rmtree(progress_path(out) + ".checkpoints", ignore_errors=True)
     print(text)
 
 

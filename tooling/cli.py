@@ -26,7 +26,8 @@ from tooling import cluster, gymgoal, json_text
 from tooling.checks import (check_env, check_memory, checked_train, episode_limit, history_bytes, make_env,
                             memory_estimate, recorded_paths)
 from tooling.plots import plot_trajectories, task_label
-from tooling.runs import load_saved, mismatch, run_folder, run_many, save_run, stop_on_signals, summarize
+from tooling.runs import (CHECKPOINT, checkpoint_in, load_saved, mismatch, run_folder, run_many, save_run, stop_on_signals,
+                          summarize)
 
 
 class UsageError(Exception):
@@ -53,6 +54,9 @@ def build_parser():
                    "one could not complete (a CI gate)")
     p.add_argument("--eval", metavar="RUN_DIR", help="evaluate a trained run instead of training")
     p.add_argument("--eval-episodes", type=count_type(1), default=20, help="episodes for --eval")
+    p.add_argument("--checkpoint-every", type=count_type(0), default=50, metavar="N",
+                   help="save each unfinished run every N episodes, so that --resume goes on from there, bit for bit "
+                        "(0: none; default 50)")
     p.add_argument("--resume", metavar="RUN_DIR", help="finish an interrupted sweep, skipping its finished runs")
     return p
 
@@ -359,12 +363,16 @@ def train_locked(args, folder, configs, dims, remote=None):
         if why:
             if why not in ("not run", "it was interrupted"):
                 print(f"maxher.py: {run_name(cfg)} in {where}: {why}; training it again", file=sys.stderr)
+            elif args.checkpoint_every and os.path.exists(os.path.join(where, CHECKPOINT)):
+                print(f"maxher.py: {run_name(cfg)}: going on from its checkpoint ({os.path.join(where, CHECKPOINT)})",
+                      file=sys.stderr)
             probe_writable(where)
             todo.append(cfg)
     show = not args.quiet
     in_place = sys.stderr.isatty()  # a terminal: one line updated in place; a log: every 10%
     start, end = ("\r", "") if in_place else ("", "\n")
     write_error, failed = [], []
+    checkpoints = lambda cfg: checkpoint_in(run_folder(folder, cfg.strategy, cfg.seed), args.checkpoint_every)  # noqa: E731
 
     def progress(episode, row):
         total = todo[0].resolved().episodes
@@ -394,15 +402,16 @@ def train_locked(args, folder, configs, dims, remote=None):
             with contextlib.ExitStack() as local:  # --dask local: a LocalCluster of no more workers than runs
                 executor, stop_runs = remote or on_cluster(local, "local", workers_for(args.jobs, len(todo)))
                 run_many(todo, on_done=run_done, should_stop=should_stop, on_fail=run_failed, executor=executor,
-                         stop=stop_runs)
+                         stop=stop_runs, checkpoints=checkpoints)
         elif len(todo) == 1:
             try:
-                run_done(1, checked_train(todo[0], callback=progress, should_stop=should_stop))
+                run_done(1, checked_train(todo[0], callback=progress, should_stop=should_stop,
+                                          checkpoint=checkpoints(todo[0])))
             except Exception as err:  # a broken env, say: the run fails, the command reports it, as a sweep's worker
                 run_failed(todo[0], f"{type(err).__name__}: {err}")
         elif todo:
             run_many(todo, workers_for(args.jobs, len(todo)), on_done=run_done, should_stop=should_stop,
-                     on_fail=run_failed)
+                     on_fail=run_failed, checkpoints=checkpoints)
         if show and in_place:
             print(file=sys.stderr)
         if write_error:

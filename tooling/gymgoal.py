@@ -116,6 +116,11 @@ class GoalEnvAdapter:
         # (OpenAI baselines, Stable-Baselines3); the others' is their own, the goal reached at some step.
         self.success_at = "last" if robot else "any"
 
+    @property
+    def np_random(self):
+        """The env's Generator (Gymnasium's ``np_random``): what reset draws a new episode from."""
+        return self.env.np_random
+
     @staticmethod
     def _info(info, method):
         if not isinstance(info, dict):  # the env's fault: name it before reading it (the Guard checks the rest)

@@ -64,7 +64,7 @@ class RunFailed(RuntimeError):
     """A run ended without a history: its worker died (killed, out of memory) or its training raised."""
 
 
-def _run_in_worker(cfg, conn, stop):
+def _run_in_worker(cfg, conn, stop, checkpoint=None):
     """A worker process's whole life: train ``cfg``, send ("ok", history) or ("failed", why), exit.
 
     The parent's ``stop`` event, SIGINT and SIGTERM (from the terminal, or anyone) stop the run at
@@ -76,7 +76,7 @@ def _run_in_worker(cfg, conn, stop):
     for s in STOP_SIGNALS:
         signal.signal(s, flag.set)
     try:
-        result = ("ok", checked_train(cfg, should_stop=lambda: flag.is_set() or stop.is_set()))
+        result = ("ok", checked_train(cfg, should_stop=lambda: flag.is_set() or stop.is_set(), checkpoint=checkpoint))
     except Exception as err:  # a broken env, say: one line back to the parent, not a worker's traceback
         result = ("failed", f"{type(err).__name__}: {err}")
     conn.send(result)
@@ -90,7 +90,8 @@ def death(exitcode):
     return f"its worker exited with status {exitcode} before sending its history"
 
 
-def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, executor=None, stop=None):
+def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, executor=None, stop=None,
+             checkpoints=lambda cfg: None):
     """Train every config, in up to ``jobs`` worker processes (one process per run); histories in input order.
 
     Never more workers than runs or usable CPUs.  Each run seeds its own generators
@@ -105,10 +106,11 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
     ``get_executor()``; tooling/cluster.py) the runs are submitted to it instead,
     ``jobs`` is unused, and the same holds, with ``stop`` (an object with ``set()``
     and ``is_set()`` that the executor's workers can see) telling running runs to stop.
+    ``checkpoints(cfg)``: the run's maxher.Checkpoint, or None: a run stopped and trained again goes on from it.
     """
     outcomes = Outcomes(configs, on_done, on_fail)
     if executor is not None:
-        return _run_on(executor, configs, should_stop, stop, outcomes)
+        return _run_on(executor, configs, should_stop, stop, outcomes, checkpoints)
     workers = workers_for(jobs, len(configs))
     ctx = multiprocessing.get_context()
     if ctx.get_start_method() != "fork" and any(AS_IMPORTED.get(c.strategy) is not STRATEGIES[c.strategy]
@@ -118,7 +120,7 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
         for i, cfg in enumerate(configs):
             if should_stop():
                 break
-            outcomes.finished(i, checked_train(cfg, should_stop=should_stop))
+            outcomes.finished(i, checked_train(cfg, should_stop=should_stop, checkpoint=checkpoints(cfg)))
         return outcomes.histories()
     stop = ctx.Event()  # set once: every running worker stops at its last finished episode
     queue, running = list(enumerate(configs)), {}  # running: i -> (process, the end its history arrives on)
@@ -130,7 +132,7 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
             while queue and len(running) < workers:
                 i, cfg = queue.pop(0)
                 receive, send = ctx.Pipe(duplex=False)
-                process = ctx.Process(target=_run_in_worker, args=(cfg, send, stop), daemon=True)
+                process = ctx.Process(target=_run_in_worker, args=(cfg, send, stop, checkpoints(cfg)), daemon=True)
                 process.start()
                 send.close()  # the worker holds the only write end: its death is an EOF here
                 running[i] = (process, receive)
@@ -222,14 +224,14 @@ class Polled:
         return self.value
 
 
-def train_submitted(cfg, digest, stop):
+def train_submitted(cfg, digest, stop, checkpoint=None):
     """What an executor's worker runs for one config: ("ok", history), ("failed", why) or ("not started", None)."""
     if stop is not None and stop.is_set():
         return "not started", None  # queued when the sweep was stopped
     if digest != code_digest():
         return "failed", f"maxher.py, nets.py or envs.py on the worker's machine ({platform.node()}) differ from these"
     try:
-        return "ok", checked_train(cfg, should_stop=Polled(stop) if stop is not None else never)
+        return "ok", checked_train(cfg, should_stop=Polled(stop) if stop is not None else never, checkpoint=checkpoint)
     except Exception as err:  # noqa: BLE001  (a broken env, say: the run fails, the sweep goes on)
         return "failed", f"{type(err).__name__}: {err}"
 
@@ -239,7 +241,7 @@ STOP_LIMIT = 120.0  # ... and one with live workers (they bring their runs back 
 WORKERLESS = 30.0  # seconds a cluster may have no worker at all before its unfinished runs are given up
 
 
-def _run_on(executor, configs, should_stop, stop, outcomes):
+def _run_on(executor, configs, should_stop, stop, outcomes, checkpoints=lambda cfg: None):
     """run_many's work with an executor: submit every run, hand each over as it arrives, and on a stop set
     ``stop`` (or, without one, stop waiting and cancel what has not started).  A run whose task is cancelled (a
     lost scheduler), or still out after a stop (STOP_GRACE seconds if the cluster has no live worker,
@@ -249,7 +251,7 @@ def _run_on(executor, configs, should_stop, stop, outcomes):
     import time
 
     digest = code_digest()
-    futures = {executor.submit(train_submitted, cfg, digest, stop): i for i, cfg in enumerate(configs)}
+    futures = {executor.submit(train_submitted, cfg, digest, stop, checkpoints(cfg)): i for i, cfg in enumerate(configs)}
     pending, stopping, deadline, alone_since, asked, workers = set(futures), False, None, None, 0.0, -1
     try:
         while pending:
@@ -350,6 +352,18 @@ def save_run(hist, folder):
     hist["agent"].actor.save(os.path.join(folder, "actor.npz"))
     hist["agent"].critic.save(os.path.join(folder, "critic.npz"))
     atomic_write_text(os.path.join(folder, "summary.json"), json_text(summarize(hist)))
+    if not hist["interrupted"] and os.path.exists(os.path.join(folder, CHECKPOINT)):  # whole: not needed any more
+        os.remove(os.path.join(folder, CHECKPOINT))
+
+
+CHECKPOINT = "checkpoint.pkl"  # a run folder's episode-level checkpoint (maxher.Checkpoint), while it is unfinished
+
+
+def checkpoint_in(folder, every):
+    """The maxher.Checkpoint of the run in ``folder`` (keyed to the code), or None if ``every`` is 0."""
+    from maxher import Checkpoint
+
+    return Checkpoint(os.path.join(folder, CHECKPOINT), every, key=code_digest()) if every else None
 
 
 RUN_FILES = ("config.json", "metrics.csv", "history.npz", "actor.npz", "critic.npz", "summary.json")

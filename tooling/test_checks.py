@@ -326,3 +326,23 @@ def test_an_env_fault_is_named_as_the_envs_in_one_line_in_a_run_as_in_a_sweep(fa
     assert proc.returncode == 1 and "Traceback" not in proc.stderr and "diverged" not in proc.stderr, proc.stderr
     failed = [line for line in proc.stderr.splitlines() if " failed: ValueError: " in line]
     assert len(failed) == int(seeds) and all(fragment in line for line in failed), proc.stderr
+
+
+def test_a_stopped_fetch_push_run_resumes_from_its_checkpoint_bit_for_bit(tmp_path):
+    """Catches state a MuJoCo env keeps that a checkpoint misses (its Generator, which draws the block and the goal;
+    anything the simulator carries from one episode to the next): FetchPush stopped after episode 5, a checkpoint
+    every 3, trained again from it, against the run never stopped."""
+    pytest.importorskip("gymnasium_robotics", reason="Gymnasium-Robotics is an optional extra "
+                        "(pip install -r requirements-test.txt)")
+    import maxher
+
+    cfg = maxher.Config(env="FetchPush-v4", strategy="future", episodes=10, seed=7, eval_every=2, n_eval=2)
+    whole = checked_train(cfg)
+    checkpoint, done, seen = maxher.Checkpoint(tmp_path / "c.pkl", every=3), [], []
+    checked_train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 5, checkpoint=checkpoint)
+    again = checked_train(cfg, callback=lambda m, row: seen.append(m), checkpoint=checkpoint)
+    assert seen[0] == 4
+    for key in maxher.METRICS:
+        if key != "wall_time":
+            assert np.array_equal(whole[key], again[key], equal_nan=True), key
+    assert np.array_equal(whole["agent"].actor.params.flat, again["agent"].actor.params.flat)

@@ -488,6 +488,33 @@ def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_b
     assert (run / "curves.png").is_file()
 
 
+def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(tmp_path):
+    """Catches --resume training a stopped run from scratch although it has a checkpoint, a resumed run whose numbers
+    differ from a run never stopped, and a checkpoint left behind once the run is whole."""
+    flags = ["--dim", "1", "--strategy", "max", "--episodes", "60", "--checkpoint-every", "5", "--no-plot"]
+    proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path / "cut")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 600
+    while not list((tmp_path / "cut").glob("*/max/seed0/checkpoint.pkl")):
+        assert proc.poll() is None and time.time() < deadline, "the run ended before its first checkpoint"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGTERM)
+    proc.communicate(timeout=600)
+    assert proc.returncode == 128 + signal.SIGTERM
+    (run,) = (tmp_path / "cut").iterdir()
+    assert (run / "max" / "seed0" / "checkpoint.pkl").is_file()
+    resumed = run_cli("--resume", run)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "going on from its checkpoint" in resumed.stderr
+    assert not (run / "max" / "seed0" / "checkpoint.pkl").exists()
+    whole = run_cli(*flags, "--out", tmp_path / "whole")
+    (reference,) = (tmp_path / "whole").iterdir()
+    a, b = metrics(run), metrics(reference)
+    assert sorted(a) == sorted(b) == ["max/seed0"]
+    for key in a["max/seed0"]:
+        assert np.array_equal(a["max/seed0"][key], b["max/seed0"][key], equal_nan=True), key
+
+
 def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
     """Catches --resume retraining runs that were already complete."""
     assert maxher.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
