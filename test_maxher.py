@@ -1348,7 +1348,7 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
 ALGORITHM_1 = [  # (the paper's line, a fragment of the train() line that implements it)
     ("Randomly initialize critic Q and actor mu; Q' <- Q, mu' <- mu", "agent = Agent("),
     ("Initialize replay buffer R", "buffer = ReplayBuffer("),
-    ("for episode = 1, M do", "for m in range(1, cfg.episodes + 1)"),
+    ("for episode = 1, M do", "for m in range(first, cfg.episodes + 1)"),
     ("  Initialize E = []; reset env, get s_t and goal g", "E = EpisodeRecorder(env.reset("),
     ("  for t = 1, T do", "while not E.over"),
     ("    Select a_t by exploration factor and actor", "a = explore.action(agent, o, g)"),
