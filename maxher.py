@@ -1062,7 +1062,7 @@ class Recorder:
         return row
 
     def state(self):
-        """What a checkpoint keeps of the recorder (its envs and clock aside): the rows, snapshots and marks."""
+        """What a checkpoint keeps of the recorder (not its envs): the rows, snapshots and marks, and the seconds so far."""
         return {"rows": self.rows, "snapshots": self.snapshots, "diverged": self.diverged, "above": self.above,
                 "elapsed": time.perf_counter() - self.start}
 

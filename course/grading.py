@@ -105,8 +105,7 @@ def rebuild(submission, teacher):
     stub = classroom.student_version(teacher)
     notes = []
     order = [g for g in (nbgrader_meta(c).get("grade_id") for c in submission.cells) if g in known]
-    if [g for g in order if g in set(order)] != [g for g in (nbgrader_meta(c).get("grade_id") for c in teacher.cells)
-                                                 if g in set(order)]:
+    if order != [g for g in (nbgrader_meta(c).get("grade_id") for c in teacher.cells) if g in set(order)]:
         notes.append("flagged: cells were moved; graded in the teacher's order")
     nb = nbformat.v4.new_notebook(metadata=copy.deepcopy(teacher.metadata))
     nb.cells = list(map(copy.deepcopy, extras.get("", [])))
@@ -127,9 +126,9 @@ def rebuild(submission, teacher):
             cell = copy.deepcopy(mine)
             if cell.cell_type == "code":
                 cell.outputs, cell.execution_count = [], None
-        if grade_id in theirs and nbgrader_meta(theirs[grade_id]) != nbgrader_meta(blank):
-            edited = sorted(k for k in set(nbgrader_meta(blank)) | set(nbgrader_meta(theirs[grade_id]))
-                            if nbgrader_meta(blank).get(k) != nbgrader_meta(theirs[grade_id]).get(k))
+        given, released = nbgrader_meta(theirs[grade_id]) if grade_id in theirs else {}, nbgrader_meta(blank)
+        if grade_id in theirs and given != released:
+            edited = sorted(k for k in set(released) | set(given) if released.get(k) != given.get(k))
             notes.append(f"flagged: the nbgrader metadata of {grade_id} was edited ({', '.join(map(str, edited))}); "
                          "the teacher's was used")
         nb.cells.append(cell)
@@ -506,15 +505,15 @@ def make_box(base):
 # folders to a log the grader reads.  Every such attempt fails, as the file system is read-only; the log is where
 # the grader sees them.  What it cannot see: a notebook that finds the log and deletes it, or writes without
 # Python's audited calls (a C extension of its own).
-WATCH_WRITES = """
+WATCH_WRITES = f"PRIVATE = {PRIVATE!r}\n" + """
 import os, sys
 def _watch(log=os.environ.pop("MAXHER_GRADING_LOG", None)):
     if not log:
         return
     fd, seen = os.open(log, os.O_WRONLY | os.O_APPEND), set()
     free = tuple(os.path.realpath(p) + os.sep for p in (os.getcwd(), os.path.dirname(log)))
-    scratch = tuple(p + os.sep for p in ("/tmp", "/dev/shm"))  # the sandbox's own: a write there fails only where
-                                                                # its folder is missing (another student's, say)
+    scratch = tuple(p + os.sep for p in PRIVATE)  # the sandbox's own: a write there fails only where its folder is
+                                                   # missing (another student's, say)
     changes = ("os.remove", "os.rename", "os.mkdir", "os.rmdir", "shutil.rmtree", "os.chmod", "os.symlink",
                "os.link", "os.truncate", "shutil.copyfile")
     def hook(event, args):
@@ -537,7 +536,7 @@ def _watch(log=os.environ.pop("MAXHER_GRADING_LOG", None)):
             os.write(fd, (line + "\\n").encode())
     sys.addaudithook(hook)
 _watch()
-del _watch
+del _watch, PRIVATE
 """
 
 

@@ -564,13 +564,9 @@ def test_the_sandbox_has_no_network(tmp_path):
     """Catches a sandbox with the network: from inside, only the loopback interface exists, and a listener on
     127.0.0.1 outside it cannot be reached.  Nothing is sent to any other address."""
     import socket
-    import threading
 
-    listener = socket.create_server(("127.0.0.1", 0))
-    listener.settimeout(20)
-    port, accepted = listener.getsockname()[1], []
-    waiter = threading.Thread(target=lambda: accepted.append(contextlib_accept(listener)))
-    waiter.start()
+    listener = socket.create_server(("127.0.0.1", 0))  # a connection that arrived waits in its backlog
+    port = listener.getsockname()[1]
     code = ("import socket\nprint(socket.if_nameindex())\ntry:\n"
             f"    socket.create_connection(('127.0.0.1', {port}), timeout=5)\n    print('reached')\n"
             "except OSError as err:\n    print('unreachable:', err)")
@@ -579,17 +575,10 @@ def test_the_sandbox_has_no_network(tmp_path):
     assert grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30) == ({}, None)
     text = nb.cells[0].outputs[0]["text"]
     assert text.startswith("[(1, 'lo')]\nunreachable:"), text
+    listener.setblocking(False)
+    with pytest.raises(BlockingIOError):  # nothing reached it, however long the notebook took to run
+        listener.accept()
     listener.close()
-    waiter.join()
-    assert accepted == [None]
-
-
-def contextlib_accept(listener):
-    """The connection a listener accepts before its time-out, or None."""
-    try:
-        return listener.accept()
-    except OSError:
-        return None
 
 
 @CLASS

@@ -9,6 +9,7 @@
 
 import contextlib
 import dataclasses
+import functools
 import json
 import multiprocessing
 import multiprocessing.connection
@@ -191,15 +192,25 @@ def code_digest(folder=None):
     It is the code as Python parses it, without comments and docstrings (ast.unparse of the tree with every
     docstring removed): an edit to the prose, or to the layout of a line, keeps the runs; any change a run could
     see, down to one constant, does not.  ``folder``: where the three files are (default: this repository).
+    The files are read at every call; they are parsed again only when their text changed (parsing takes ~0.2 s).
     """
+    here = folder or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sources = []
+    for name in ("maxher.py", "nets.py", "envs.py"):
+        with open(os.path.join(here, name), encoding="utf-8") as f:
+            sources.append(f.read())
+    return _code_digest(tuple(sources))
+
+
+@functools.lru_cache(maxsize=4)
+def _code_digest(sources):
+    """code_digest of the three files' texts."""
     import ast
     import hashlib
 
-    here = folder or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     digest = hashlib.sha256()
-    for name in ("maxher.py", "nets.py", "envs.py"):
-        with open(os.path.join(here, name), encoding="utf-8") as f:
-            tree = ast.parse(f.read())
+    for source in sources:
+        tree = ast.parse(source)
         for node in ast.walk(tree):
             body = getattr(node, "body", None)
             if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
