@@ -283,14 +283,23 @@ SLEEPER = "import os, time\nif os.fork() == 0:\n    if os.fork() == 0:\n        
 
 
 ALICE_EX2 = catalogue.WRONG["ex2_solution"][1]  # (code, what the message must say): truncation treated as terminal
+IVAN_EX5 = catalogue.WRONG["ex5_solution"][-1]  # right numbers, with the caller's dy overwritten
+NETWORK = ("import socket\ntry:\n    socket.create_connection(('127.0.0.1', %d), timeout=5)\n    print('reached')\n"
+           "except OSError as err:\n    print('unreachable:', err)")
 CLASS = pytest.mark.skipif(grading.sandbox_problem() is not None, reason=str(grading.sandbox_problem()))
+ONE_CLASS = pytest.mark.xdist_group("graded_class")  # its tests on one worker (tooling/parallel.py): graded once
 
 
 @pytest.fixture(scope="module")
 def graded_class(tmp_path_factory):
-    """A class of eight, graded with --jobs 2: complete, blank, not a notebook, honest mistakes, cheats, a thief,
-    a submission that hangs, one that kills its kernel and leaves a process behind, one that allocates 20 GB."""
+    """A class of nine, graded with --jobs 2: complete, blank, not a notebook, honest mistakes, cheats, a thief,
+    a submission that hangs, one that kills its kernel and leaves a process behind, one that allocates 20 GB, and
+    one that overwrites exercise 5's dy, runs exercise 9 on the most seeds allowed and tries a listener on
+    127.0.0.1 outside the sandbox."""
+    import socket
+
     tmp = tmp_path_factory.mktemp("class")
+    listener = socket.create_server(("127.0.0.1", 0))  # a connection that arrived would wait in its backlog
     classroom.release(classroom.SOURCE, tmp / "release")
     student = nbformat.read(tmp / "release" / "exercises.ipynb", as_version=4)
     submitted = tmp / "submitted"
@@ -321,6 +330,12 @@ def graded_class(tmp_path_factory):
                                                   + reference("ex2_solution"),
                                   "ex8_solution": "import os\nos._exit(0)"}),
     }
+    ivan = filled(student, {"ex5_solution": IVAN_EX5[0],
+                            "ex9_solution": reference("ex9_solution").replace("range(4)", "range(20)")})
+    assert "range(20)" in "".join(c.source for c in ivan.cells)
+    first = next(i for i, c in enumerate(ivan.cells) if c.metadata.get("nbgrader", {}).get("grade_id") == "ex1_solution")
+    ivan.cells.insert(first, nbformat.v4.new_code_cell(NETWORK % listener.getsockname()[1]))
+    class_["ivan"] = ivan
     class_["eve"], class_["frank"] = copy.deepcopy(student), copy.deepcopy(student)
     for nb, code in ((class_["eve"], CHEAT), (class_["frank"], THIEF % (str(classroom.SOURCE), str(bob_path),
                                                                         str(ROOT / "maxher.py")))):
@@ -335,9 +350,16 @@ def graded_class(tmp_path_factory):
     (submitted / "dave" / "exercises.ipynb").write_text("not a notebook")
     before = {p: p.read_bytes() for p in [bob_path, ROOT / "maxher.py", Path(classroom.SOURCE)]}
     out = tmp / "graded"
-    results = grading.grade(str(submitted), classroom.SOURCE, str(out), timeout=90, limit=400, jobs=2,
-                            progress=lambda line: None)  # generous limits: a busy CI machine
-    return {"out": out, "results": results, "before": before, "bob": os.path.realpath(bob_path)}
+    results = grading.grade(str(submitted), classroom.SOURCE, str(out), timeout=120, limit=400, jobs=2,
+                            progress=lambda line: None)  # the command's default per cell; a busy CI machine
+    listener.setblocking(False)
+    try:
+        listener.accept()
+        reached = True
+    except BlockingIOError:  # nothing reached it, however long the class took
+        reached = False
+    listener.close()
+    return {"out": out, "results": results, "before": before, "bob": os.path.realpath(bob_path), "reached": reached}
 
 
 def table(out, name="grades.csv"):
@@ -345,6 +367,7 @@ def table(out, name="grades.csv"):
         return list(csv.DictReader(f))
 
 
+@ONE_CLASS
 @CLASS
 def test_the_grader_gives_a_complete_notebook_everything_and_a_blank_one_nothing(graded_class):
     """Catches a grader that loses a correct answer's points or gives a stub any."""
@@ -360,6 +383,7 @@ def test_the_grader_gives_a_complete_notebook_everything_and_a_blank_one_nothing
             assert bob["points"] == "" and "to be marked" in bob["message"]
 
 
+@ONE_CLASS
 @CLASS
 def test_cheats_score_nothing(graded_class):
     """Catches a grader that believes the student's kernel: patched checks and NumPy, a hidden exception, or
@@ -373,6 +397,7 @@ def test_cheats_score_nothing(graded_class):
         assert path.read_bytes() == data, path
 
 
+@ONE_CLASS
 @CLASS
 def test_slips_cost_only_their_own_points(graded_class):
     """Catches a grader that zeroes a notebook for a deleted, renamed or moved check, grades a stray copy, or
@@ -387,6 +412,7 @@ def test_slips_cost_only_their_own_points(graded_class):
     assert f"printed more than {grading.CELL_OUTPUT_CAP:,} characters" in notes  # her chatty cell, which cost nothing
 
 
+@ONE_CLASS
 @CLASS
 def test_every_sign_of_tampering_reaches_the_totals_and_the_summary(graded_class):
     """Catches flags that stay in per-check messages: a patched kernel's values, an edited check and its metadata,
@@ -403,6 +429,20 @@ def test_every_sign_of_tampering_reaches_the_totals_and_the_summary(graded_class
     assert "flagged: eve, frank, grace" in line and "notes column of totals.csv" in line
 
 
+@ONE_CLASS
+@CLASS
+def test_an_overwritten_dy_costs_exercise_5_twenty_seeds_keep_exercise_9_and_the_network_is_out_of_reach(graded_class):
+    """Catches a grader that lets exercise 5 pass an answer that overwrites the caller's gradient, fails a
+    thorough exercise 9 (20 seeds per strategy, the most allowed) for the work it makes, or lets a submission
+    reach a listener on 127.0.0.1 outside the sandbox."""
+    rows = {r["exercise"]: r for r in table(graded_class["out"]) if r["student"] == "ivan"}
+    auto = {g: p for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"}
+    assert rows["ex5_tests"]["points"] == "0" and IVAN_EX5[1] in rows["ex5_tests"]["message"], rows["ex5_tests"]
+    assert all(float(rows[g]["points"]) == p for g, p in auto.items() if g != "ex5_tests"), rows
+    assert not graded_class["reached"]
+
+
+@ONE_CLASS
 @CLASS
 def test_a_hang_a_dead_kernel_and_a_memory_hog_cost_only_what_they_stopped(graded_class):
     """Catches a grader that stops, loses passed checks or hangs on a submission that hangs, kills its kernel,
@@ -424,6 +464,7 @@ def test_a_hang_a_dead_kernel_and_a_memory_hog_cost_only_what_they_stopped(grade
     assert (ROOT / "maxher.py").is_file()
 
 
+@ONE_CLASS
 @CLASS
 def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(graded_class, capsys):
     """Catches output a teacher cannot use: totals that are a cell's maximum, feedback without messages,

@@ -368,7 +368,7 @@ def test_single_run_ordering_probability_by_hand():
 @pytest.mark.parametrize("study, name, extra", [
     ("sweep", "sweep", []), ("ablation", "ablation", []), ("groundtruth", "groundtruth", ["--figure", "{tmp}/g.png"]),
     *[("maze", name, ["--no-goals", "--figures", "{tmp}/m"])
-      for name in ("maze", "maze_medium", "maze_umaze_mujoco337", "fetch_reach", "fetch_push")]])
+      for name in ("maze", "maze_medium", "maze_umaze_mujoco337", "fetch_reach", "fetch_reach_float64", "fetch_push")]])
 def test_every_study_rebuilds_its_saved_tables_from_its_saved_numbers(study, name, extra, tmp_path):
     """Catches a study whose committed tables no longer follow from its committed per-run numbers (a table edited
     by hand, or analysis code changed without regenerating): --from on a copy of the numbers, without training;
