@@ -31,9 +31,8 @@ import numpy as np
 import maxher
 from maxher import COLOURS, Config, save_figure
 from nets import atomic_write
-from studies.sweep import (analyse, markdown, open_study, progress_path, run_numbers, study_configs, study_parser,
-                           train_groups,
-                           write_results)
+from studies.sweep import (analyse, bootstrap_ci, load_saved, markdown, open_study, progress_path, run_numbers, study_configs,
+                           study_parser, train_groups, write_results)
 from tooling.checks import checked_train, make_env
 from tooling.plots import draw_walls
 
@@ -94,6 +93,31 @@ def steps_lines(runs):
         never = sum(r["steps_to_95"] is None for r in rs)
         lines.append(f"| {s} | {cell([r['steps_to_90'] for r in rs])} | {cell([r['steps_to_95'] for r in rs])} | "
                      f"{never}/{len(rs)} |")
+    return lines
+
+
+def any_step_curve(run):
+    """A run's evaluation success with the goal reached at any step: eval_success_any, or eval_success in runs saved
+    before the last-step measure was recorded (which measured any step)."""
+    return run.get("eval_success_any", run["eval_success"])
+
+
+def against_lines(runs, other, label, rng):
+    """AUC under the any-step measure (the one both studies recorded) of each strategy, here and in ``other`` (a saved
+    study of the same env), over the seeds both ran: the mean of the per-seed differences (here - other) and its
+    bootstrap 95% CI, resampling the seeds (the runs are paired by seed)."""
+    theirs = {(r["strategy"], r["seed"]): r for r in other}
+    lines = [f"AUC with success at any step, here against {label}, paired by seed:", "",
+             f"| strategy | seeds | AUC here, mean | AUC {label}, mean | difference, mean [95% CI] |", "|---|---|---|---|---|"]
+    for s in dict.fromkeys(r["strategy"] for r in runs):
+        pairs = [(np.mean(any_step_curve(r)), np.mean(any_step_curve(theirs[s, r["seed"]])))
+                 for r in runs if r["strategy"] == s and (s, r["seed"]) in theirs]
+        if not pairs:
+            continue
+        here, there = np.array(pairs).T
+        lo, hi = bootstrap_ci(here - there, np.mean, rng)
+        lines.append(f"| {s} | {len(pairs)} | {here.mean():.3f} | {there.mean():.3f} | "
+                     f"{np.mean(here - there):+.3f} [{lo:+.3f}, {hi:+.3f}] |")
     return lines
 
 
@@ -201,14 +225,16 @@ def main(argv=None):
     p.add_argument("--record-goals", action="store_true", help="with --from: record the goal figure's run anyway")
     p.add_argument("--add", nargs="+", default=[], metavar="STRATEGY", choices=list(maxher.STRATEGIES),
                    help="with --from: train these strategies too, on the saved seeds and episodes, and merge them")
+    p.add_argument("--against", metavar="OTHER", help="with --from: compare each strategy's AUC (success at any step) "
+                   "with a saved OTHER.json of the same env, paired by seed; kept in OUT.json, so later --from repeat it")
     args = p.parse_args(argv)
     import matplotlib
 
     matplotlib.use("Agg")
     if "future" not in args.strategies:
         p.error("--strategies must include future, the baseline")
-    if args.add and not args.source:
-        p.error("--add needs --from")
+    if (args.add or args.against) and not args.source:
+        p.error(("--add" if args.add else "--against") + " needs --from")
     out = os.path.splitext(args.source)[0] if args.source else args.out
     saved = open_study(p, args)
     if args.source:
@@ -233,11 +259,23 @@ def main(argv=None):
         "\n".join(cost_lines(runs)) + "\n"
     if all("steps_to_95" in r for r in runs):  # studies saved before these were recorded lack them
         text += "\n" + "\n".join(steps_lines(runs)) + "\n"
+    against = args.against or (saved.get("against") if args.source else None)
+    if against:
+        try:
+            other = load_saved(against)
+        except (OSError, ValueError) as err:
+            p.error(f"--against {against}: {getattr(err, 'strerror', None) or err}")
+        if other["env"] != env_id:
+            p.error(f"--against {against}: its env is {other['env']}, this study's {env_id}")
+        text += "\n" + "\n".join(against_lines(runs, other["runs"], os.path.splitext(os.path.basename(against))[0],
+                                              np.random.default_rng(0))) + "\n"
     figures = args.figures or os.path.join("docs", os.path.basename(out))
     os.makedirs(os.path.dirname(figures) or ".", exist_ok=True)
     saved = {"env": env_id, "seeds": seeds, "runs": runs, "table": table}
     if seed0 != FIRST_SEED:
         saved["seed0"] = seed0
+    if against:
+        saved["against"] = against
     trained = not args.source or bool(new)
     write_results(out, saved, text, trained)  # before the goal figure's run: nothing trained is lost if it is stopped
     save_figure(plot_maze_curves(runs, env_id), figures + "_curves.png")

@@ -139,6 +139,36 @@ def test_maze_goal_recorder_only_reads_and_the_study_tables_recompute(tmp_path):
 
 
 
+def test_against_compares_any_step_auc_paired_by_seed_and_keeps_the_comparison(tmp_path, capsys):
+    """Catches a precision comparison that reads the last-step measure of one study and the any-step one of the
+    other, pairs runs of different seeds, or is lost when the tables are rebuilt with --from."""
+    from studies import maze
+
+    def run(strategy, seed, any_step, last=None):
+        r = {"strategy": strategy, "seed": seed, "episodes": 4, "episodes_to_90": 5, "reached_90": False,
+             "final_success": 0.0, "auc": 0.0, "diverged": None, "wall_time": 1.0, "eval_success": [any_step] * 4}
+        if last is not None:  # a run that recorded both: eval_success is the last step's, the any-step one beside it
+            r.update(eval_success=[last] * 4, eval_success_any=[any_step] * 4)
+        return r
+
+    old = [run(s, 3000 + k, 0.5 + 0.1 * k) for s in ("future", "max") for k in range(3)]
+    new = [run(s, 3000 + k, 0.5 + 0.1 * k + (0.05 if s == "max" else 0.0), last=0.0) for s in ("future", "max")
+           for k in (2, 1, 0)]  # other order, same seeds
+    (tmp_path / "old.json").write_text(json.dumps({"env": "stand-in", "seeds": 3, "runs": old, "table": {}}))
+    (tmp_path / "new.json").write_text(json.dumps({"env": "stand-in", "seeds": 3, "runs": new, "table": {}}))
+    maze.main(["--from", str(tmp_path / "new.json"), "--against", str(tmp_path / "old.json"), "--no-goals",
+               "--figures", str(tmp_path / "fig")])
+    text = (tmp_path / "new.md").read_text()
+    assert "| future | 3 | 0.600 | 0.600 | +0.000 [+0.000, +0.000] |" in text, text
+    assert "| max | 3 | 0.650 | 0.600 | +0.050 [+0.050, +0.050] |" in text, text
+    maze.main(["--from", str(tmp_path / "new.json"), "--no-goals", "--figures", str(tmp_path / "fig")])
+    assert (tmp_path / "new.md").read_text() == text  # kept in new.json: the rebuild repeats it
+    (tmp_path / "other.json").write_text(json.dumps({"env": "elsewhere", "seeds": 3, "runs": old, "table": {}}))
+    with pytest.raises(SystemExit) as info:
+        maze.main(["--from", str(tmp_path / "new.json"), "--against", str(tmp_path / "other.json"), "--no-goals"])
+    assert info.value.code == 2 and "its env is elsewhere" in capsys.readouterr().err
+
+
 def test_maze_add_trains_only_the_missing_strategy_on_the_saved_seeds_and_merges_it(tmp_path, monkeypatch):
     """Catches --add retraining what is saved, using other seeds or episodes, or leaving max-soft's control
     comparison out of the merged table."""
