@@ -1145,6 +1145,28 @@ def trailing_mean(x, window=10):
     return out
 
 
+def bootstrap_ci(x, stat, rng, n_boot=10_000, level=0.95):
+    """Percentile bootstrap confidence interval of stat(x) over runs: stat of n_boot resamples of x (with
+    replacement), and the (1 - level) / 2 and (1 + level) / 2 percentiles of those: (low, high)."""
+    return _percentiles(_bootstrap(x, stat, rng, n_boot), level)
+
+
+def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95):
+    """Percentile bootstrap CI of stat(x) - stat(y), each group resampled on its own (x first, then y)."""
+    return _percentiles(_bootstrap(x, stat, rng, n_boot) - _bootstrap(y, stat, rng, n_boot), level)
+
+
+def _bootstrap(x, stat, rng, n_boot):
+    """stat of n_boot resamples (with replacement) of x: (n_boot,)."""
+    x = np.asarray(x, dtype=np.float64)
+    return stat(x[rng.integers(0, len(x), size=(n_boot, len(x)))], axis=1)
+
+
+def _percentiles(values, level):
+    tail = 100 * (1 - level) / 2
+    return tuple(float(v) for v in np.percentile(values, [tail, 100 - tail]))
+
+
 def relabel_stats(ep, goals, done):
     """What the relabelling added: (fraction of successful transitions, mean time of the
     goal in the episode as j / T for goal = ag[j] (NaN if from elsewhere), mean
@@ -1178,10 +1200,14 @@ def q_landscape(critic, env, n=41):
 # ----------------------------------------------------------------------------
 # The command line: python maxher.py --dim 1 --strategy max
 # ----------------------------------------------------------------------------
-# One colour per strategy in every figure of the project (notebook, READMEs, studies); others take the cycle.
-COLOURS = {"none": "tab:gray", "final": "tab:blue", "future": "tab:orange", "episode": "tab:green",
-           "random": "tab:brown", "max": "tab:red", "max-soft": "tab:purple", "max-future": "tab:pink",
-           "future+max": "tab:olive"}
+# One colour per strategy in every figure of the project (notebook, READMEs, studies), from Okabe and Ito's palette
+# for colour-blind readers: max, future and episode are blue, orange and reddish purple.  Others take the cycle.
+COLOURS = {"none": "#999999", "final": "#009E73", "future": "#E69F00", "episode": "#CC79A7", "random": "#D55E00",
+           "max": "#0072B2", "max-soft": "#000000", "max-future": "#56B4E9", "future+max": "#F0E442"}
+# And one dash pattern: where two strategies' curves lie on each other (at success 1.0), the dashed one, drawn on top,
+# lets the solid one show through its gaps.
+DASHES = {"none": (0, (1, 1.5)), "final": (0, (6, 2)), "future": (0, (3, 1.5)), "episode": (0, (6, 1.5, 1, 1.5)),
+          "random": (0, (1, 1)), "max": "-", "max-soft": "-", "max-future": (0, (4, 1, 1, 1)), "future+max": (0, (2, 3))}
 PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "success rate", 1, 1),
           ("eval_return", "average return, 10 evaluation episodes", "return", 2, 1),
           ("train_success_last10", "success rate, last 10 training episodes", "success rate", 3, 2),
@@ -1291,7 +1317,7 @@ def plot_curves(groups, title="", dim=None):
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     for ax, (key, label, ylabel, figure, paper_dim) in zip(axes.ravel(), PANELS):
         tag = f" (the paper's Fig. {figure})" if dim == paper_dim else " (not in the paper for this task)"
-        for strategy, hists in groups.items():
+        for order, (strategy, hists) in enumerate(groups.items()):
             n = max(len(h[key]) for h in hists)
             if n == 0:
                 continue
@@ -1303,24 +1329,26 @@ def plot_curves(groups, title="", dim=None):
                 mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
                 lo, hi = np.nanmin(ys), np.nanmax(ys)  # keep the band within the values the seeds took
             notes = run_notes(hists)
-            line, = ax.plot(np.arange(1, n + 1), mean, color=COLOURS.get(strategy), lw=1.6,
+            line, = ax.plot(np.arange(1, n + 1), mean, color=COLOURS.get(strategy), ls=DASHES.get(strategy, "-"),
+                            lw=1.8, zorder=3 + len(groups) - order,  # the first on top: dashed over solid
                             label=f"{strategy} ({len(hists)} seeds{', ' + notes if notes else ''})")
             ax.fill_between(np.arange(1, n + 1), np.clip(mean - std, lo, hi), np.clip(mean + std, lo, hi),
                             color=line.get_color(), alpha=0.1, lw=0)  # light: overlapping bands stay apart
             for h in hists:
                 if h["diverged"] and len(h[key]):
                     ax.plot(len(h[key]), h[key][-1], "x", color=line.get_color(), ms=8)
-        ax.set_title(label + (tag if dim else ""), fontsize=9)
+        ax.set_title(label + (tag if dim else ""), fontsize=10)
         ax.set(ylabel=ylabel)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("training episode")
-    if axes[0, 0].lines:
-        axes[0, 0].legend(fontsize=8)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    if handles:  # one legend for the four panels, below them: off the data
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(handles), 4), fontsize=10, frameon=False)
     marked = any(h["diverged"] for hists in groups.values() for h in hists)
     fig.suptitle(title + "  (line: mean over seeds; band: +-1 std" + ("; x: a run that diverged)" if marked else ")"),
-                 fontsize=10)
-    fig.tight_layout()
+                 fontsize=11)
+    fig.tight_layout(rect=(0, 0.045 * -(-len(handles) // 4), 1, 1))  # room for the legend's rows
     return fig
 
 
@@ -1328,8 +1356,40 @@ def save_figure(fig, path):
     """Write a matplotlib figure as PNG, atomically."""
     import matplotlib.pyplot as plt
 
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
     plt.close(fig)
+
+
+RELABEL_PANELS = (("relabel_time", "when in its episode the goal was reached (j / T)"),
+                  ("relabel_distance", "distance of the goal to the true goal"),
+                  ("relabel_success", "relabelled transitions that succeed"))
+
+
+def plot_relabelling(groups_by_dim, strategies):
+    """What each strategy relabels with, {dim: {strategy: [history, ...]}}: a row per task, a column per statistic
+    of RELABEL_PANELS, each the mean over seeds, smoothed over 10 episodes (trailing_mean)."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(groups_by_dim), len(RELABEL_PANELS), figsize=(13, 3.4 * len(groups_by_dim)),
+                             squeeze=False)
+    for row, (dim, groups) in zip(axes, groups_by_dim.items()):
+        for ax, (key, label) in zip(row, RELABEL_PANELS):
+            for s in strategies:
+                with warnings.catch_warnings():  # an episode with no relabelled goal is NaN in every seed
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mean = np.nanmean([h[key] for h in groups[s]], axis=0)
+                ax.plot(np.arange(1, len(mean) + 1), trailing_mean(mean), color=COLOURS.get(s), ls=DASHES.get(s, "-"),
+                        lw=1.8, label=s)
+            ax.set_title(f"{dim}D: {label}", fontsize=10)
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("training episode")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(handles), fontsize=10, frameon=False)
+    fig.suptitle(f"line: mean over {len(next(iter(groups_by_dim.values()))[strategies[0]])} seeds, "
+                 "smoothed over 10 episodes", fontsize=11)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    return fig
 
 
 def median_run(hists):

@@ -13,6 +13,7 @@ import contextlib
 import dataclasses
 import inspect
 import json
+import math
 import os
 import re
 import subprocess
@@ -1618,3 +1619,16 @@ def test_the_standalone_command_line_reports_a_run_that_could_not_complete_and_e
     code = maxher.standalone_main(["--episodes", "3", "--jobs", "1", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 1 and "failed: max seed 0: non-finite loss at episode 1" in err
+
+
+def test_bootstrap_intervals():
+    """Catches bootstrap intervals (exercise 9's and the studies') that do not approach the normal-theory interval,
+    or a difference that resamples the groups together."""
+    rng = np.random.default_rng(0)
+    assert maxher.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
+    x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
+    lo, hi = maxher.bootstrap_ci(x, np.mean, rng)
+    half = 1.96 * x.std() / math.sqrt(len(x))  # the normal-theory interval it should approach
+    assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
+    lo, hi = maxher.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
+    assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)

@@ -227,15 +227,11 @@ def first_difference(config, free):
 
 
 def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95):
-    """Percentile bootstrap confidence interval of stat(x) - stat(y), each group resampled on its own (exercise 9):
-    (low, high).  The same resampling as studies/sweep.py's, so its numbers match the study's."""
-    import numpy as np
+    """maxher.bootstrap_diff_ci, exercise 9's interval (experiments.ipynb, section 5, shows it): the core is imported
+    at the first call, as this module imports nothing of the project when it loads."""
+    from maxher import bootstrap_diff_ci as interval
 
-    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    diff = stat(x[rng.integers(0, len(x), size=(n_boot, len(x)))], axis=1) \
-        - stat(y[rng.integers(0, len(y), size=(n_boot, len(y)))], axis=1)  # resamples of x first, then of y
-    tail = 100 * (1 - level) / 2
-    return tuple(float(v) for v in np.percentile(diff, [tail, 100 - tail]))
+    return interval(x, y, stat, rng, n_boot, level)
 
 
 def constant_critic_agent(c, gamma=0.5):

@@ -29,7 +29,7 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import COLOURS, Config, save_figure
+from maxher import COLOURS, DASHES, Config, save_figure
 from nets import atomic_write
 from studies.sweep import (analyse, bootstrap_ci, load_saved, markdown, open_study, progress_path, run_numbers, study_configs,
                            study_parser, train_groups, write_results)
@@ -125,20 +125,20 @@ def plot_maze_curves(runs, title):
     """Evaluation success against training episode: mean over seeds, band = +-1 std."""
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(8.5, 4.2))
     for s in dict.fromkeys(r["strategy"] for r in runs):
         ys = np.array([r["eval_success"] for r in runs if r["strategy"] == s])
         x = np.arange(1, ys.shape[1] + 1)
         mean, std = ys.mean(axis=0), ys.std(axis=0)
-        line, = ax.plot(x, mean, color=COLOURS.get(s), label=f"{s} ({len(ys)} seeds)")
+        line, = ax.plot(x, mean, color=COLOURS.get(s), ls=DASHES.get(s, "-"), lw=1.8, label=f"{s} ({len(ys)} seeds)")
         ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=line.get_color(),
                         alpha=0.15, lw=0)
     ax.set(xlabel="training episode", ylabel="success rate",
            title=f"{title}: noise-free evaluation success (the latest evaluation at each episode)\n"
                  "(line: mean over seeds; band: +-1 std)")
-    ax.title.set_fontsize(9)
+    ax.title.set_fontsize(10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=9, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)  # beside the axes, off the data
     fig.tight_layout()
     return fig
 

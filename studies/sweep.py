@@ -36,7 +36,8 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import STRATEGIES, Checkpoint, Config, Parser, count_type
+from maxher import STRATEGIES, Checkpoint, Config, Parser, bootstrap_ci, bootstrap_diff_ci, count_type  # noqa: F401
+# (bootstrap_ci and bootstrap_diff_ci: the core's, which the other studies import from here too)
 from nets import atomic_write_text
 from tooling import finite_or_none
 from tooling.runs import code_digest, run_many, stop_on_signals
@@ -48,28 +49,6 @@ CHECKPOINT_EVERY = 50  # episodes between an unfinished run's checkpoints (OUT.p
 # ----------------------------------------------------------------------------
 # Statistics
 # ----------------------------------------------------------------------------
-def _bootstrap(x, stat, rng, n_boot):
-    """stat of n_boot resamples (with replacement) of x: (n_boot,)."""
-    x = np.asarray(x, dtype=np.float64)
-    return stat(x[rng.integers(0, len(x), size=(n_boot, len(x)))], axis=1)
-
-
-def _percentiles(values, level):
-    tail = 100 * (1 - level) / 2
-    return tuple(float(v) for v in np.percentile(values, [tail, 100 - tail]))
-
-
-def bootstrap_ci(x, stat, rng, n_boot=10_000, level=0.95):
-    """Percentile bootstrap confidence interval of stat(x): (low, high)."""
-    return _percentiles(_bootstrap(x, stat, rng, n_boot), level)
-
-
-def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95):
-    """Percentile bootstrap CI of stat(x) - stat(y), resampling each group on its own."""
-    bx = _bootstrap(x, stat, rng, n_boot)
-    return _percentiles(bx - _bootstrap(y, stat, rng, n_boot), level)
-
-
 def average_ranks(x):
     """Ranks 1..n of x, ties sharing the mean of their ranks."""
     x = np.asarray(x, dtype=np.float64)

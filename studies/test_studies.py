@@ -237,18 +237,6 @@ def test_mann_whitney_with_ties_by_hand():
     assert sweep.average_ranks([3, 1, 3, 2]).tolist() == [3.5, 1.0, 3.5, 2.0]
 
 
-def test_bootstrap_intervals():
-    """Catches bootstrap intervals that do not approach the normal-theory interval."""
-    rng = np.random.default_rng(0)
-    assert sweep.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
-    x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
-    lo, hi = sweep.bootstrap_ci(x, np.mean, rng)
-    half = 1.96 * x.std() / math.sqrt(len(x))  # the normal-theory interval it should approach
-    assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
-    lo, hi = sweep.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
-    assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)
-
-
 def test_sweep_command_writes_tables_and_recomputes_them(tmp_path, capsys):
     """Catches a sweep whose tables cannot be regenerated from the saved numbers."""
     out = tmp_path / "s"

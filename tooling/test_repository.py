@@ -213,21 +213,50 @@ def test_default_runs_are_bit_for_bit_the_saved_ones():
     assert reference_runs.differences(saved["runs"], reference_runs.current()) == []
 
 
-def quoted_numbers(text):
-    """The decimal numbers (0.85, 36.5, −0.036) and percentages (72%) a text quotes, as (value, decimals, percent)."""
+NUMBER = re.compile(r"(?<![\w.^,])[−-]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?:e[−-]?\d+)?%?(?![\w,]\d)")
+
+
+def quoted_numbers(text, integers=False):
+    """The numbers a text quotes, as (value, decimals, percent): decimals (0.85, −0.036), percentages (72%),
+    thousands (16,384; 1,446), scientific (1.9e-06), and with ``integers`` plain integers too (35).  Without it,
+    a plain integer is left out (section, equation and figure numbers, counts of seeds)."""
     found = []
-    for m in re.finditer(r"(?<![\w.^])[−-]?\d+\.\d+%?|(?<![\w.^])\d+%", text):
+    for m in NUMBER.finditer(text):
         s = m.group(0).replace("−", "-")
         pct = s.endswith("%")
         s = s.rstrip("%")
-        found.append((float(s), len(s.split(".")[1]) if "." in s else 0, pct))
+        plain = re.fullmatch(r"-?\d+", s) is not None
+        if plain and not (integers or pct):
+            continue
+        mantissa = s.split("e")[0]
+        found.append((float(s.replace(",", "")), len(mantissa.split(".")[1]) if "." in mantissa else 0, pct))
     return found
 
 
+def test_quoted_numbers_reads_every_format_the_text_uses():
+    """Catches a reader of quoted numbers that misses a format, as "16,000" once escaped it."""
+    text = "about 16,000 pairs, 0.85 and −0.036, 72% of 1.9e-06, in §3 with 5 seeds; Eq. (8), 1,446 s"
+    assert quoted_numbers(text) == [(16000.0, 0, False), (0.85, 2, False), (-0.036, 3, False), (72.0, 0, True),
+                                    (1.9e-06, 1, False), (1446.0, 0, False)]
+    assert (5.0, 0, False) in quoted_numbers(text, integers=True) and (3.0, 0, False) not in quoted_numbers(text)
+
+
+def core_constants():
+    """The numbers of the core a section may quote without printing them: every Config default, the two tasks'
+    geometry and Max HER's batch sizes."""
+    from envs import PointGoalEnv
+
+    envs = [PointGoalEnv(dim=d) for d in (1, 2)]
+    geometry = " ".join(f"{e.observation_space['observation']} {e.action_space} {e.reward_range}" for e in envs)
+    return (repr(Config()) + " " + " ".join(repr(Config(dim=d).resolved()) for d in (1, 2)) + " " + geometry
+            + f" {maxher.MAX_HER_WHOLE:,} {maxher.MAX_HER_ROWS:,}")
+
+
 def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_cites():
-    """Catches a sentence of the notebooks' experiments (sections 5-9 and the summary) quoting a number that
-    neither the outputs of its own section nor the READMEs or saved results it cites hold (a number left
-    behind when the runs moved)."""
+    """Catches a sentence of the notebooks quoting a number (decimal, percentage, with thousands separators or in
+    scientific notation) that neither the outputs of its own section nor the sections, READMEs or saved results
+    it cites hold: a number left behind when the runs moved, or one typed in.  Every numbered section is read
+    (the appendix checks equations, not results); the constants of the core count as printed."""
     import nbformat
 
     sections = {}
@@ -243,26 +272,26 @@ def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_c
 
     by_number = {title.split(".")[0][3:]: cells for title, cells in sections.items() if title}
     readmes = (HERE / "README.md").read_text() + (HERE / "studies" / "README.md").read_text()
-    constants = repr(Config()) + f" {json.loads((HERE / 'studies' / 'results' / 'sweep.json').read_text())['hard_tolerance']}"
+    constants = core_constants() + f" {json.loads((HERE / 'studies' / 'results' / 'sweep.json').read_text())['hard_tolerance']}"
     results = {p.stem: p.read_text() for p in (HERE / "studies" / "results").glob("*.md")}
-    checked = 0
+    checked, missing = set(), []
     for title, cells in sections.items():
-        if not title or not re.match(r"## ([5-9]|11)\.", title):
+        if not title or not re.match(r"## \d+", title):
             continue
-        outputs = outputs_of(cells)
+        outputs = outputs_of(cells) + " ".join(c.source for c in cells if c.cell_type == "code")  # and the code shown
         for c in cells:
             if c.cell_type != "markdown":
                 continue
             cited = " ".join(outputs_of(by_number.get(n, [])) for n in re.findall(r"§(\d+)", c.source))
             named = " ".join(text for stem, text in results.items() if f"results/{stem}." in c.source)
             evidence = outputs + cited + named + constants + (readmes if "README" in c.source else "")
-            values = quoted_numbers(evidence)
+            values = quoted_numbers(evidence, integers=True)
             for value, decimals, pct in quoted_numbers(c.source):
-                checked += 1
-                assert any(round(v * (100 if p < pct else 1), decimals) == round(value, decimals)
-                           for v, d, p in values), \
-                    f"{value:g}{'%' if pct else ''} in {title!r} ('{c.source[:50]}...') is printed nowhere it cites"
-    assert checked > 50  # the sections still quote their numbers
+                checked.add(title)
+                if not any(round(v * (100 if p < pct else 1), decimals) == round(value, decimals) for v, d, p in values):
+                    missing.append(f"{value:g}{'%' if pct else ''} in {title!r} ('{c.source[:40]}...')")
+    assert not missing, "printed nowhere they cite: " + "; ".join(missing)
+    assert len(checked) >= 8  # the sections still quote their numbers
 
 
 def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
@@ -282,3 +311,27 @@ def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
         assert text != source, what
         (tmp_path / "maxher.py").write_text(text)
         assert (runs.code_digest(str(tmp_path)) == before) == (what != "a constant"), what
+
+
+def test_the_suite_runs_on_a_worker_per_usable_cpu_only_where_xdist_is_installed(monkeypatch):
+    """Catches a pytest.ini that needs pytest-xdist (the README's `pip install -r requirements.txt && python -m pytest
+    -q` would stop at its options), or a plugin that overrides the user's -n or starts workers on one CPU."""
+    from tooling import parallel
+
+    class Early:  # what pytest hands the hook: a config whose plugin manager knows whether xdist is loaded
+        def __init__(self, xdist):
+            self.pluginmanager = type("PM", (), {"hasplugin": lambda _, name: xdist and name == "xdist"})()
+
+    monkeypatch.delenv("PYTEST_XDIST_WORKER", raising=False)
+    monkeypatch.setattr(parallel, "workers", lambda: 2)
+    for xdist, given, expected in ((True, ["-q"], ["-n", "2", "--dist", "loadgroup", "-q"]), (False, ["-q"], ["-q"]),
+                                   (True, ["-n", "0", "-q"], ["-n", "0", "-q"]), (True, ["-n3"], ["-n3"])):
+        args = list(given)
+        parallel.pytest_load_initial_conftests(Early(xdist), None, args)
+        assert args == expected, (xdist, given)
+    monkeypatch.setattr(parallel, "workers", lambda: 1)
+    args = ["-q"]
+    parallel.pytest_load_initial_conftests(Early(True), None, args)
+    assert args == ["-q"]
+    monkeypatch.undo()
+    assert 1 <= parallel.workers() <= parallel.MAX_WORKERS
