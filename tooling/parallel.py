@@ -24,3 +24,25 @@ def pytest_load_initial_conftests(early_config, parser, args):
     if early_config.pluginmanager.hasplugin("xdist") and not asked and "PYTEST_XDIST_WORKER" not in os.environ \
             and workers() > 1:
         args[:] = ["-n", str(workers()), "--dist", "loadgroup", *args]  # a marked group stays on one worker
+
+
+# The longest tests, longest first (seconds on 2 idle cores): started first, they end before the short ones run out,
+# instead of one of them starting last on a worker while the other sits idle.  A graded-class test is one of the
+# group whose module fixture grades the class (course/test_classroom.py, about 220 s).
+LONGEST_FIRST = ("test_notebook_executes_cleanly",  # the walk-through, about 160 s
+                 "test_the_nbgrader_route", "test_the_beyond_the_paper_notebook", "test_ctrl_c_keeps_what_ran",
+                 "test_interrupted_sweep_saves_what_ran", "test_a_stopped_fetch_push_run_resumes",
+                 "test_ctrl_c_stops_a_study", "test_a_notebook_past_its_limit", "ex9_solution",
+                 "test_the_hand_out_is_the_core", "test_the_six_files_alone_pass")
+
+
+def rank(item):
+    """Where ``item`` runs in the order: the graded class first, then LONGEST_FIRST's, then the rest as collected."""
+    if "graded_class" in getattr(item, "fixturenames", ()):
+        return 0
+    return next((1 + i for i, name in enumerate(LONGEST_FIRST) if name in item.nodeid), 1 + len(LONGEST_FIRST))
+
+
+def pytest_collection_modifyitems(session, config, items):
+    if config.pluginmanager.hasplugin("xdist"):
+        items.sort(key=rank)  # stable: each kind keeps its collection order

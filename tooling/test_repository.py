@@ -335,3 +335,9 @@ def test_the_suite_runs_on_a_worker_per_usable_cpu_only_where_xdist_is_installed
     assert args == ["-q"]
     monkeypatch.undo()
     assert 1 <= parallel.workers() <= parallel.MAX_WORKERS
+    item = lambda nodeid, fixtures=(): type("Item", (), {"nodeid": nodeid, "fixturenames": fixtures})()  # noqa: E731
+    items = [item("a.py::test_quick"), item("b.py::test_the_nbgrader_route_x"), item("c.py::test_x", ("graded_class",)),
+             item("t.py::test_notebook_executes_cleanly_y"), item("d.py::test_other")]
+    order = sorted(items, key=parallel.rank)
+    assert [i.nodeid for i in order] == ["c.py::test_x", "t.py::test_notebook_executes_cleanly_y",
+                                         "b.py::test_the_nbgrader_route_x", "a.py::test_quick", "d.py::test_other"]
