@@ -1326,17 +1326,19 @@ def test_notebook_executes_cleanly_and_its_saved_outputs_are_current():
 
 
 def test_committed_notebook_carries_its_outputs_and_is_small():
-    """Catches a notebook committed without its outputs, or one too large to review, or a code cell outside the
-    appendix that is a wall of plumbing (more than 25 lines)."""
+    """Catches a notebook committed without its outputs, or one too large to review, or a code cell of the paper's
+    sections that is a wall of plumbing (more than 15 lines: each shows the idea it demonstrates)."""
     import nbformat
 
     path = HERE / "experiments.ipynb"
     nb = nbformat.read(path, as_version=4)
     code_cells = [c for c in nb.cells if c.cell_type == "code"]
     assert all(c.get("execution_count") for c in code_cells), "run the notebook before committing it"
+    first = next(i for i, c in enumerate(nb.cells) if c.source.startswith("## 1."))
     appendix = next(i for i, c in enumerate(nb.cells) if c.source.startswith("## Appendix"))
-    walls = [i for i, c in enumerate(nb.cells[:appendix]) if c.cell_type == "code" and len(c.source.splitlines()) > 25]
-    assert not walls, f"cells {walls} are longer than 25 lines: move the plumbing into the project's code"
+    walls = [i for i, c in enumerate(nb.cells[first:appendix], first)
+             if c.cell_type == "code" and len(c.source.splitlines()) > 15]
+    assert not walls, f"cells {walls} of the paper's sections are longer than 15 lines: move the plumbing into the code"
     figures = sum(bool({"image/png", "image/jpeg"} & set(o.get("data", {}))) for c in code_cells
                   for o in c.get("outputs", []))
     assert figures >= 6  # delta landscape, Fig. 1-4 for 1D and 2D, Fig. 5, Fig. 6, goal statistics
