@@ -121,8 +121,9 @@ def against_lines(runs, other, label, rng):
     return lines
 
 
-def plot_maze_curves(runs, title):
-    """Evaluation success against training episode: mean over seeds, band = +-1 std."""
+def plot_maze_curves(runs, title, last_step=False):
+    """Evaluation success against training episode: mean over seeds, band = +-1 std.  ``last_step``: the runs'
+    eval_success is is_success at the last step (Fetch's measure, measure_line), which the title says."""
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8.5, 4.2))
@@ -133,8 +134,9 @@ def plot_maze_curves(runs, title):
         line, = ax.plot(x, mean, color=COLOURS.get(s), ls=DASHES.get(s, "-"), lw=1.8, label=f"{s} ({len(ys)} seeds)")
         ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=line.get_color(),
                         alpha=0.15, lw=0)
+    measure = "is_success at the last step" if last_step else "the goal reached"
     ax.set(xlabel="training episode", ylabel="success rate",
-           title=f"{title}: noise-free evaluation success (the latest evaluation at each episode)\n"
+           title=f"{title}: noise-free evaluation success ({measure}; the latest evaluation at each episode)\n"
                  "(line: mean over seeds; band: +-1 std)")
     ax.title.set_fontsize(10)
     ax.grid(alpha=0.3)
@@ -278,7 +280,8 @@ def main(argv=None):
         saved["against"] = against
     trained = not args.source or bool(new)
     write_results(out, saved, text, trained)  # before the goal figure's run: nothing trained is lost if it is stopped
-    save_figure(plot_maze_curves(runs, env_id), figures + "_curves.png")
+    save_figure(plot_maze_curves(runs, env_id, last_step="last step" in measure_line(env_id, runs)),
+                figures + "_curves.png")
     goals = out + "_goals.npz"  # Max HER's goals in the first seed's run
     if (not args.source or args.record_goals) and "max" in args.strategies and not args.no_goals:
         records, _ = record_max_her_goals(dataclasses.replace(base, strategy="max", seed=seed0))
