@@ -21,9 +21,9 @@ def workers():
 
 def pytest_load_initial_conftests(early_config, parser, args):
     asked = any(a == "-n" or a.startswith(("-n", "--numprocesses", "--dist")) for a in args)
-    if early_config.pluginmanager.hasplugin("xdist") and not asked and "PYTEST_XDIST_WORKER" not in os.environ \
-            and workers() > 1:
-        args[:] = ["-n", str(workers()), "--dist", "loadgroup", *args]  # a marked group stays on one worker
+    n = workers()
+    if early_config.pluginmanager.hasplugin("xdist") and not asked and "PYTEST_XDIST_WORKER" not in os.environ and n > 1:
+        args[:] = ["-n", str(n), "--dist", "loadgroup", *args]  # a marked group stays on one worker
 
 
 # The longest tests, longest first (seconds on 2 idle cores): started first, they end before the short ones run out,
