@@ -297,7 +297,20 @@ def ring_slots(ptr, m, size):
     return (ptr + np.arange(m)) % size
 
 
-class ReplayBuffer:
+class Ring:
+    """A preallocated ring of ``size`` rows, ``n`` of them filled; pickled (a checkpoint) as the filled rows alone."""
+
+    def __getstate__(self):
+        return {k: v[:self.n] if isinstance(v, np.ndarray) else v for k, v in vars(self).items()}
+
+    def __setstate__(self, state):
+        for k, v in state.items():  # rows 0..n-1 are the filled ones: a ring fills from slot 0 before it wraps
+            if isinstance(v, np.ndarray):
+                state[k] = np.concatenate([v, np.zeros((state["size"] - len(v), *v.shape[1:]), dtype=v.dtype)])
+        vars(self).update(state)
+
+
+class ReplayBuffer(Ring):
     """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten.
 
     With ``future_goals`` it also keeps, for Config.replay_k, each transition's achieved goal
@@ -340,7 +353,7 @@ class ReplayBuffer:
         return batch if future is None else relabel_minibatch_future(self, i, batch, rng, future)
 
 
-class GoalArchive:
+class GoalArchive(Ring):
     """Ring of the goals achieved in training so far (what the "random" strategy draws from)."""
 
     def __init__(self, goal_dim, size):
@@ -860,26 +873,40 @@ class Checkpoint:
         """After episode ``episode``: write the checkpoint if it is due."""
         if episode % self.every:
             return
-        blob = {"episode": episode, "key": self.key, "config": dataclasses.asdict(state.cfg), "agent": state.agent,
-                "buffer": state.buffer, "archive": state.archive, "eps": state.explore.eps,
+        head = {"episode": episode, "key": self.key, "config": dataclasses.asdict(state.cfg)}
+        blob = {"agent": state.agent, "buffer": state.buffer, "archive": state.archive, "eps": state.explore.eps,
                 "rng": [g.bit_generator.state for g in state.rng], "env_rng": state.env.np_random.bit_generator.state,
                 "log": state.log.state()}
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        atomic_write(self.path, lambda f: pickle.dump(blob, f, protocol=pickle.HIGHEST_PROTOCOL))
+        atomic_write(self.path, lambda f: [pickle.dump(x, f, protocol=pickle.HIGHEST_PROTOCOL) for x in (head, blob)])
 
-    def restore(self, state):
-        """Put the saved state into ``state`` (in place); returns the last episode saved, 0 if there is no file."""
+    def read(self, whole=False):
+        """The file's head, {"episode", "key", "config"} (read alone: cheap), or (head, state) if ``whole``; None if
+        there is no file."""
         try:
             with open(self.path, "rb") as f:
-                blob = pickle.load(f)
+                head = pickle.load(f)
+                require((isinstance(head, dict) and {"episode", "key", "config"} <= head.keys(), "no checkpoint head"))
+                return (head, pickle.load(f)) if whole else head
         except FileNotFoundError:
-            return 0
+            return None
         except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError) as err:
             raise ValueError(f"{self.path} is not a readable checkpoint ({type(err).__name__}: {err})") from None
-        require((isinstance(blob, dict) and blob.get("config") == dataclasses.asdict(state.cfg),
-                 f"{self.path} is the checkpoint of another run (its config differs)"))
-        if blob.get("key") != self.key:  # made by other code: the run starts afresh (the next save replaces it)
+
+    def current(self, cfg):
+        """The episode the checkpoint of ``cfg`` would go on after (0: none, or made by other code)."""
+        head = self.read()
+        if head is None:
             return 0
+        require((head["config"] == dataclasses.asdict(cfg.resolved()), f"{self.path} is the checkpoint of another run (its "
+                 "config differs)"))
+        return head["episode"] if head["key"] == self.key else 0  # other code: the run starts afresh
+
+    def restore(self, state):
+        """Put the saved state into ``state`` (in place); returns the last episode saved, 0 if there is none."""
+        if not self.current(state.cfg):
+            return 0
+        head, blob = self.read(whole=True)
         for name in ("agent", "buffer", "archive"):  # in place: the schedule and the strategies hold these objects
             vars(getattr(state, name)).update(vars(blob[name]))
         state.explore.eps = blob["eps"]
@@ -887,7 +914,7 @@ class Checkpoint:
             g.bit_generator.state = saved
         state.env.np_random.bit_generator.state = blob["env_rng"]
         state.log.load_state(blob["log"])
-        return blob["episode"]
+        return head["episode"]
 
 
 class NoCheckpoint:
@@ -1342,13 +1369,18 @@ def plot_curves(groups, title="", dim=None):
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("training episode")
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    if handles:  # one legend for the four panels, below them: off the data
-        fig.legend(handles, labels, loc="lower center", ncol=min(len(handles), 4), fontsize=10, frameon=False)
     marked = any(h["diverged"] for hists in groups.values() for h in hists)
     fig.suptitle(title + "  (line: mean over seeds; band: +-1 std" + ("; x: a run that diverged)" if marked else ")"),
                  fontsize=11)
-    fig.tight_layout(rect=(0, 0.045 * -(-len(handles) // 4), 1, 1))  # room for the legend's rows
+    return legend_below(fig, axes[0, 0])
+
+
+def legend_below(fig, ax, per_row=4):
+    """One legend for every panel of ``fig``, from ``ax``'s lines, below the panels (off the data); then the layout."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(handles), per_row), fontsize=10, frameon=False)
+    fig.tight_layout(rect=(0, 0.045 * -(-len(handles) // per_row), 1, 1))  # room for the legend's rows
     return fig
 
 
@@ -1384,11 +1416,31 @@ def plot_relabelling(groups_by_dim, strategies):
             ax.grid(alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("training episode")
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=len(handles), fontsize=10, frameon=False)
     fig.suptitle(f"line: mean over {len(next(iter(groups_by_dim.values()))[strategies[0]])} seeds, "
                  "smoothed over 10 episodes", fontsize=11)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    return legend_below(fig, axes[0, 0], per_row=len(strategies))
+
+
+def plot_candidates(ep, delta, half_width=1.5):
+    """Max HER's delta(g^) for every candidate g^ = ag[j] of a 2D episode (max_her_scores): over j, and at the
+    states themselves in the square [-half_width, half_width]^2 (the 2D task's); a star marks arg max delta."""
+    import matplotlib.pyplot as plt
+
+    j = int(np.argmax(delta)) + 1
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    ax1.plot(np.arange(1, ep.T + 1), delta, ".-", color=COLOURS["max"])
+    ax1.plot(j, delta[j - 1], "k*", ms=14)
+    ax1.set(xlabel=r"candidate $\hat g$ = ag[j], j", ylabel=r"$\delta(\hat g)$",
+            title="Max HER's score over the candidates (star: its pick)")
+    dots = ax2.scatter(*ep.ag[1:].T, c=delta, cmap="viridis", s=18)
+    ax2.plot(*ep.ag[0], "ko", label="start")
+    ax2.plot(*ep.goal, "kx", ms=10, label="true goal")
+    ax2.plot(*ep.ag[j], "k*", ms=14, label="chosen goal")
+    ax2.set(xlim=(-half_width, half_width), ylim=(-half_width, half_width), aspect="equal",
+            title=r"the episode, coloured by $\delta(\hat g)$")
+    fig.colorbar(dots, ax=ax2, label=r"$\delta(\hat g)$, summed squared Bellman error")
+    ax2.legend(loc="upper left", bbox_to_anchor=(1.35, 1.0))  # beside the axes, off the data
+    fig.tight_layout()
     return fig
 
 

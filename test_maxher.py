@@ -15,6 +15,7 @@ import inspect
 import json
 import math
 import os
+import pickle
 import re
 import subprocess
 import sys
@@ -833,6 +834,32 @@ def test_a_checkpoint_of_other_code_another_run_or_no_checkpoint_at_all(tmp_path
         train(cfg, checkpoint=maxher.Checkpoint(tmp_path / "bad.pkl"))
     with pytest.raises(ValueError, match="every must be a positive integer"):
         maxher.Checkpoint(tmp_path / "c.pkl", every=0)
+
+
+def test_a_checkpoint_head_is_read_alone_and_a_ring_is_kept_as_its_filled_rows(tmp_path):
+    """Catches a checkpoint that must be read whole to say whether it is current, and a replay buffer pickled with
+    its empty preallocated rows (534 MB for FetchPush's 10^6), or brought back other than it was."""
+    cfg = Config(dim=1, strategy="future", episodes=4, seed=0)
+    checkpoint = maxher.Checkpoint(tmp_path / "c.pkl", every=2, key="code A")
+    assert checkpoint.read() is None and checkpoint.current(cfg) == 0
+    train(cfg, checkpoint=checkpoint)
+    assert checkpoint.read()["episode"] == 4 and checkpoint.current(cfg) == 4
+    assert maxher.Checkpoint(tmp_path / "c.pkl", key="code B").current(cfg) == 0  # other code
+    with pytest.raises(ValueError, match="the checkpoint of another run"):
+        checkpoint.current(dataclasses.replace(cfg, seed=1))
+    for n in (3, 10, 25):  # part filled, exactly full, wrapped round
+        ring = maxher.ReplayBuffer(2, 1, 1, size=10, future_goals=True)
+        for i in range(n):
+            ring.add(maxher.Batch.one(np.full(2, i + 1.0), np.ones(1), -1.0, np.zeros(2), np.ones(1), i % 2))
+        blob = pickle.dumps(ring)
+        back = pickle.loads(blob)
+        assert vars(back).keys() == vars(ring).keys()
+        for name, value in vars(ring).items():
+            assert np.array_equal(getattr(back, name), value) and np.asarray(getattr(back, name)).dtype == \
+                np.asarray(value).dtype, name
+    big = maxher.ReplayBuffer(10, 4, 3, size=100_000)
+    big.add(maxher.Batch.one(np.ones(10), np.ones(4), -1.0, np.ones(10), np.ones(3), False))
+    assert len(pickle.dumps(big)) < 10_000 < big.o.nbytes  # one row kept, not 100,000
 
 
 def test_same_seed_same_numbers_bit_for_bit():

@@ -364,7 +364,13 @@ def train_locked(args, folder, configs, dims, remote=None):
             if why not in ("not run", "it was interrupted"):
                 print(f"maxher.py: {run_name(cfg)} in {where}: {why}; training it again", file=sys.stderr)
             elif args.checkpoint_every and os.path.exists(os.path.join(where, CHECKPOINT)):
-                print(f"maxher.py: {run_name(cfg)}: going on from its checkpoint ({os.path.join(where, CHECKPOINT)})",
+                try:
+                    after = checkpoint_in(where, args.checkpoint_every).current(cfg)
+                except ValueError as err:
+                    raise UsageError(str(err)) from None
+                print(f"maxher.py: {run_name(cfg)}: " + (f"going on from its checkpoint, after episode {after:,} "
+                      if after else "its checkpoint was made by other code (maxher.py, nets.py or envs.py has "
+                      "changed since): training it from the start ") + f"({os.path.join(where, CHECKPOINT)})",
                       file=sys.stderr)
             probe_writable(where)
             todo.append(cfg)
