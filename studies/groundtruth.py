@@ -30,11 +30,10 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import STRATEGIES, Config
+from maxher import COLOURS, STRATEGIES, Config, legend_below
 from nets import atomic_write
 from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, open_study, progress_path, study_configs, study_parser,
                            train_groups, write_results)
-from maxher import COLOURS
 from tooling.runs import run_many
 
 MEASURES = (("critic_rms_grid", "RMS of Q - Q* over a fixed (s, a, g) grid"),
@@ -139,16 +138,34 @@ def figure(runs_by_task, rng, path=None):
                 ax.fill_between(episodes, band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2, lw=0)
             ax.set(title=f"{task}: {label}", xlabel="training episode",
                    ylabel="steps" if key == "optimality_gap" else "RMS error")
-            ax.title.set_fontsize(9)
+            ax.title.set_fontsize(10)
             ax.grid(alpha=0.3)
-        row[0].legend(fontsize=7)
     fig.suptitle("Critics against Q*, policies against the optimum (line: mean over seeds; band: bootstrap 95% CI)",
-                 fontsize=10)
-    fig.tight_layout()
+                 fontsize=11)
+    legend_below(fig, axes[0, 0], per_row=6)  # one legend for every panel, off the data
     if path is None:
         return fig
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
     plt.close(fig)
+
+
+def summary(table, strategies=("none", "final", "future", "episode", "max")):
+    """The notebook's reading of a saved table, as text: per task, each strategy's RMS(Q - Q*) on the grid (mean over
+    training, 95% CI) and its difference from max's; then, in 2D, the policies' steps beyond the fewest at the end."""
+    lines = []
+    for task in ("1D", "2D"):
+        lines.append(f"{task}: RMS(Q - Q*) on the grid, mean over training [95% CI], minus max's")
+        for s in strategies:
+            row = table[task]["critic_rms_grid"][s]
+            (mean, (lo, hi)), diff = row["area"], row.get("area_minus_max")
+            extra = f"   {diff[0]:+.1f} [{diff[1][0]:+.1f}, {diff[1][1]:+.1f}]" if diff else ""
+            lines.append(f"   {s:8s} {mean:6.1f} [{lo:.1f}, {hi:.1f}]{extra}")
+    last = AT["2D"][-1]
+    lines.append(f"2D: steps beyond the fewest at episode {last} (evaluation episodes that reach the goal), mean [95% CI]")
+    for s in strategies[1:]:
+        mean, (lo, hi) = table["2D"]["optimality_gap"][s][f"at_{last}"]
+        lines.append(f"   {s:8s} {mean:.2f} [{lo:.2f}, {hi:.2f}]")
+    return "\n".join(lines)
 
 
 AT = {"1D": [10, 30, 100], "2D": [50, 100, 300]}

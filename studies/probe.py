@@ -1,6 +1,7 @@
 """What studies/beyond_the_paper.ipynb calls to watch Max HER at work (section 8 of the study).
 
     probe_max_her(dim, seeds, ...)    which goals Max HER picks, and how stale its scores get
+    figure(probe)                     the probe's records drawn: a row per task
 
 None of it is the algorithm: it registers a strategy that does what max does and records as it goes.
 """
@@ -9,7 +10,8 @@ import dataclasses
 
 import numpy as np
 
-from maxher import STRATEGIES, Config, max_her_scores, train
+from maxher import COLOURS, STRATEGIES, Config, max_her_scores, train
+
 
 def probe_max_her(dim, seeds, episodes):
     """Train Max HER on each seed and record, for every episode, which goal it picked and how stale its scores
@@ -47,3 +49,32 @@ def probe_max_her(dim, seeds, episodes):
         finally:
             del STRATEGIES["max-probe"]
     return records
+
+
+def figure(probe):
+    """{dim: probe_max_her's records} drawn, a row per task: when the picked goal was reached in its episode (episodes
+    that reached their goal, and those that missed it), the mean Spearman rho over the seeds by episode, and where the
+    picks lie (distance from the start against distance to the true goal, a dot per episode)."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(probe), 3, figsize=(13, 3.3 * len(probe)), squeeze=False)
+    for row, (d, recs) in zip(axes, probe.items()):
+        for reached, style in ((True, dict(alpha=0.6, label="goal reached")),
+                               (False, dict(histtype="step", lw=1.8, color=COLOURS["future"], label="goal missed"))):
+            row[0].hist([r["time"] for r in recs if r["reached"] == reached], bins=20, range=(0, 1),
+                        **{"color": COLOURS["max"], **style})
+        seeds = len({r["seed"] for r in recs})
+        rho = np.reshape([r.get("rho", np.nan) for r in recs], (seeds, -1))[:, 1:]  # episode 1 has no predecessor
+        row[1].plot(np.arange(2, rho.shape[1] + 2), rho.mean(axis=0), color=COLOURS["max"])
+        row[2].scatter([r["from start"] for r in recs], [r["to goal"] for r in recs], s=5, color=COLOURS["max"],
+                       alpha=0.4)
+        row[0].set(ylabel="episodes", title=f"{d}D: when Max HER's goal was reached")
+        row[0].legend(fontsize=10)
+        row[1].set(ylabel=f"Spearman rho (mean of {seeds} seeds)",
+                   title=f"{d}D: stability of the delta ranking, one episode later")
+        row[2].set(ylabel="distance to the true goal", title=f"{d}D: where the picks lie (a dot per episode)")
+    axes[-1, 0].set_xlabel("time of the chosen goal in its episode (j / T)")
+    axes[-1, 1].set_xlabel("training episode")
+    axes[-1, 2].set_xlabel("distance of the pick from the start")
+    fig.tight_layout()
+    return fig

@@ -292,6 +292,28 @@ def markdown(table, seeds):
     return "\n".join(lines)
 
 
+def auc_figure(table):
+    """analyse()'s table drawn: a panel per task, each strategy's mean AUC with its bootstrap 95% CI, and a dotted
+    line at future's."""
+    import matplotlib.pyplot as plt
+
+    from maxher import COLOURS
+
+    fig, axes = plt.subplots(1, len(table), figsize=(4 * len(table), 3.4), sharey=True, squeeze=False)
+    for ax, (task, rows) in zip(axes[0], table.items()):
+        for x, (name, r) in enumerate(rows.items()):
+            low, high = r["auc_ci"]
+            ax.errorbar(x, r["auc"], yerr=[[r["auc"] - low], [high - r["auc"]]], fmt="o", capsize=4,
+                        color=COLOURS.get(name))
+        ax.axhline(rows["future"]["auc"], color="gray", ls=":", lw=1)
+        ax.set_xticks(range(len(rows)), list(rows), rotation=30, fontsize=10)
+        ax.set_title(f"{task}: area under the success curve\n(mean, bootstrap 95% CI; dotted: future)", fontsize=10)
+        ax.set_xlabel("strategy")
+    axes[0, 0].set_ylabel("AUC (mean evaluation success)")
+    fig.tight_layout()
+    return fig
+
+
 # ----------------------------------------------------------------------------
 # A study's command line: the CLI's standard (one line and exit 2 for bad input, before any training)
 # ----------------------------------------------------------------------------
