@@ -438,3 +438,38 @@ def test_the_beyond_the_paper_notebook_executes_and_its_saved_outputs_are_curren
     for i, (old, new) in enumerate(zip(saved.cells, nb.cells)):
         if new.cell_type == "code":
             assert printed(new) == printed(old), f"cell {i} prints something else now: re-run the notebook"
+
+
+def test_fetch_push_reads_evaluations_and_smooths_them_as_its_docstring_says():
+    """Catches the Push table counting the repeated rows between evaluations as evaluations, "final" or "steps to X%"
+    over another window than the last 5 evaluations, and a stopped run reported as finished: a history made by hand,
+    evaluated every 2nd episode, stopped after 12 of a budget of 14; then the same with a budget of 12, whose last
+    episode is evaluated too."""
+    from studies import fetch_push
+
+    evals = {1: 0.0, 3: 0.2, 5: 0.6, 7: 0.8, 9: 0.9, 11: 1.0, 12: 1.0}
+    success, latest = [], None
+    for m in range(1, 13):
+        latest = evals.get(m, latest)
+        success.append(latest)
+    hist = {"config": {"strategy": "future", "seed": 4001, "eval_every": 2, "episodes": 14, "updates": 5,
+                       "batch_size": 1024, "tau": 0.00625},
+            "episode": np.arange(1, 13), "train_length": np.full(12, 50.0), "eval_success": np.array(success),
+            "wall_time": np.linspace(1, 120, 12)}
+    steps, got = fetch_push.evaluations(hist)
+    assert steps.tolist() == [50, 150, 250, 350, 450, 550] and got.tolist() == [0.0, 0.2, 0.6, 0.8, 0.9, 1.0]
+    row = fetch_push.run_row(hist)
+    # windows of 5: (0 + .2 + .6 + .8 + .9) / 5 = 0.5 at the 5th evaluation (450 steps); then 0.7 at the 6th
+    assert row["steps_to_50"] == 450 and row["steps_to_90"] is None
+    assert math.isclose(row["final"], 0.7) and math.isclose(row["auc"], 3.5 / 6)
+    assert row["role"] == "held out" and not row["finished"] and row["steps"] == 600 and row["wall_time"] == 120
+    hist["config"]["episodes"] = 12  # the same run, its budget reached: the last episode is evaluated too
+    steps, got = fetch_push.evaluations(hist)
+    assert steps.tolist()[-1] == 600 and fetch_push.run_row(hist)["finished"]
+
+
+def test_fetch_push_refuses_a_folder_that_is_no_run_folder_in_one_line(tmp_path):
+    """Catches a traceback for a mistyped folder."""
+    out = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(tmp_path), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, cwd=HERE, timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not a run folder" in out.stderr

@@ -1,0 +1,136 @@
+"""FetchPush, read from the run folders of python maxher.py: the table and curves of studies/README.md, "FetchPush".
+
+    python -m studies.fetch_push /work/runs/push_tune4/*/ /work/runs/push_heldout/*/ \
+        --out studies/results/fetch_push_runs --figure docs/fetch_push_curves.png
+
+Each folder is one that ``python maxher.py --env FetchPush-v4 ...`` made, finished or stopped (a stopped run is read
+up to its last saved episode, and marked so; ``python maxher.py --resume FOLDER`` goes on with it).  Per run: the
+recipe (updates per episode, batch size, tau), its role (seeds 4000-4002 are held out: no tuning run has seen them),
+steps to 50% and to 90% success, final success, AUC and wall time.
+
+Success is the field's: info["is_success"] at the last step of each of the 10 noise-free evaluation episodes, every
+50th training episode (``--eval-every 50``: 10 x 50 steps per 50 x 50 of training, 20% of the training steps, and
+far less of the time, since evaluation takes no optimisation step).  One evaluation of 10 episodes moves in steps of
+0.1, so the table smooths over 5: "final" is the mean of the last 5 evaluations (the issue's measure), and "steps to
+X%" the training steps at the first evaluation where the mean of the last 5 reaches X.  AUC is the mean of all the
+evaluations.  Wall time is training time, summed over a stopped run's parts (maxher.Recorder.load_state).
+"""
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from maxher import COLOURS, DASHES, save_figure
+from nets import atomic_write_text
+from tooling import json_text
+from tooling.runs import load_saved
+
+HELD_OUT = (4000, 4001, 4002)  # the report's seeds; tuning ran on seed 0
+WINDOW = 5  # evaluations averaged for "final" and "steps to X%"
+
+
+def evaluations(hist):
+    """(training steps at each evaluation, its success): the history repeats an evaluation until the next one."""
+    cfg = hist["config"]
+    episodes = len(hist["episode"])
+    due = [m for m in range(1, episodes + 1) if (m - 1) % cfg["eval_every"] == 0 or m == cfg["episodes"]]
+    steps = np.cumsum(hist["train_length"])
+    return steps[np.array(due) - 1], hist["eval_success"][np.array(due) - 1]
+
+
+def steps_to(steps, success, level):
+    """Training steps at the first evaluation where the mean of the last WINDOW evaluations reaches ``level``."""
+    for i in range(WINDOW - 1, len(success)):
+        if success[i - WINDOW + 1:i + 1].mean() >= level:
+            return float(steps[i])
+    return None
+
+
+def run_row(hist):
+    """One run's numbers for the table and the JSON."""
+    cfg = hist["config"]
+    steps, success = evaluations(hist)
+    return {"strategy": cfg["strategy"], "seed": cfg["seed"], "role": "held out" if cfg["seed"] in HELD_OUT else "tuning",
+            "recipe": {k: cfg[k] for k in ("updates", "batch_size", "tau")}, "finished": len(hist["episode"]) == cfg["episodes"],
+            "episodes": len(hist["episode"]), "budget_steps": cfg["episodes"] * 50, "steps": float(np.sum(hist["train_length"])),
+            "steps_to_50": steps_to(steps, success, 0.5), "steps_to_90": steps_to(steps, success, 0.9),
+            "final": float(success[-WINDOW:].mean()), "auc": float(success.mean()),
+            "wall_time": float(hist["wall_time"][-1]), "eval_steps": steps.tolist(), "eval_success": success.tolist()}
+
+
+def recipe_name(recipe):
+    return f"updates {recipe['updates']}, batch {recipe['batch_size']:,}, tau {recipe['tau']:g}"
+
+
+def markdown(rows):
+    shown = lambda v: "not yet" if v is None else f"{v:,.0f}"  # noqa: E731
+    lines = ["| run | recipe | steps so far | steps to 50% | steps to 90% | final (last 5) | AUC | wall time |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        status = "" if r["finished"] else f" (stopped; of {r['budget_steps']:,})"
+        lines.append(f"| {r['strategy']} seed {r['seed']} ({r['role']}) | {recipe_name(r['recipe'])} | {r['steps']:,.0f}"
+                     f"{status} | {shown(r['steps_to_50'])} | {shown(r['steps_to_90'])} | {r['final']:.2f} | "
+                     f"{r['auc']:.3f} | {r['wall_time'] / 60:.0f} min |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(rows):
+    """Evaluation success against training steps, smoothed over WINDOW evaluations: a panel for the tuning runs, one
+    for the held-out ones."""
+    import matplotlib.pyplot as plt
+
+    roles = [role for role in ("tuning", "held out") if any(r["role"] == role for r in rows)]
+    fig, axes = plt.subplots(1, len(roles), figsize=(6.5 * len(roles), 4.2), squeeze=False, sharey=True)
+    for ax, role in zip(axes[0], roles):
+        for r in (r for r in rows if r["role"] == role):
+            s = np.array(r["eval_success"])
+            smooth = np.convolve(s, np.ones(WINDOW) / WINDOW, mode="valid")
+            label = f"{r['strategy']} seed {r['seed']}" + (f": {recipe_name(r['recipe'])}" if role == "tuning" else "")
+            ax.plot(np.array(r["eval_steps"])[WINDOW - 1:], smooth, lw=1.6, label=label,
+                    **({} if role == "tuning" else {"color": COLOURS.get(r["strategy"]), "ls": DASHES.get(r["strategy"])}))
+        ax.axhline(0.9, color="gray", ls=":", lw=1)
+        ax.set(title=f"FetchPush-v4, {role} runs: success at the last step (mean of the last {WINDOW} evaluations)",
+               xlabel="training environment steps", ylim=(-0.02, 1.02))
+        ax.title.set_fontsize(10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=9, loc="upper left")
+    axes[0, 0].set_ylabel("success rate, 10 noise-free episodes")
+    fig.tight_layout()
+    return fig
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m studies.fetch_push", description=__doc__.split("\n\n")[0])
+    p.add_argument("folders", nargs="+", help="run folders of python maxher.py --env FetchPush-v4")
+    p.add_argument("--out", default="studies/results/fetch_push_runs", help="writes OUT.json and OUT.md")
+    p.add_argument("--figure", default="docs/fetch_push_curves.png")
+    args = p.parse_args(argv)
+    rows = []
+    for folder in args.folders:
+        try:
+            with open(os.path.join(folder, "plan.json")) as f:
+                plan = json.load(f)
+        except (OSError, ValueError) as err:
+            p.exit(2, f"{p.prog}: error: {folder} is not a run folder of maxher.py ({err})\n")
+        for cfg in plan["configs"]:
+            hist = load_saved(os.path.join(folder, cfg["strategy"], f"seed{cfg['seed']}"))
+            if hist is not None and len(hist["episode"]):
+                rows.append(run_row(hist))
+    rows.sort(key=lambda r: (r["role"] != "tuning", r["strategy"], r["seed"]))
+    table = markdown(rows)
+    atomic_write_text(args.out + ".json", json_text(rows))
+    atomic_write_text(args.out + ".md", table)
+    if args.figure:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        save_figure(figure(rows), args.figure)
+    print(table, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
