@@ -44,5 +44,5 @@ def rank(item):
 
 
 def pytest_collection_modifyitems(session, config, items):
-    if config.pluginmanager.hasplugin("xdist"):
+    if "PYTEST_XDIST_WORKER" in os.environ:  # only on xdist's workers, whose collection order the scheduler follows
         items.sort(key=rank)  # stable: each kind keeps its collection order

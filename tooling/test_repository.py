@@ -341,3 +341,12 @@ def test_the_suite_runs_on_a_worker_per_usable_cpu_only_where_xdist_is_installed
     order = sorted(items, key=parallel.rank)
     assert [i.nodeid for i in order] == ["c.py::test_x", "t.py::test_notebook_executes_cleanly_y",
                                          "b.py::test_the_nbgrader_route_x", "a.py::test_quick", "d.py::test_other"]
+    for worker, expected in ((None, items), ("gw0", order)):  # one process (-n 0) keeps the collection order
+        if worker:
+            monkeypatch.setenv("PYTEST_XDIST_WORKER", worker)
+        else:
+            monkeypatch.delenv("PYTEST_XDIST_WORKER", raising=False)
+        got = list(items)
+        parallel.pytest_collection_modifyitems(None, None, got)
+        assert got == expected, worker
+    monkeypatch.undo()
