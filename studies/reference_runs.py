@@ -10,8 +10,8 @@ Q snapshots and of the final actor's parameters, so a change of one bit in any o
 ground-truth columns are not included: they are opt-in (``Config.ground_truth``).
 
 Floating-point results depend on the NumPy and BLAS build and on the processor (a BLAS kernel may
-sum in another order), so the file records where its digests were made; ``--write`` on another
-machine records that machine's.
+sum in another order), so the file keeps one entry per platform, each saying where and from which code its
+digests were made; ``--write`` replaces this machine's entry, or adds one.
 """
 
 import argparse
@@ -57,9 +57,12 @@ def platform_id():
     except (AttributeError, KeyError, TypeError):  # an older NumPy's show_config
         blas = ""
     with open("/proc/cpuinfo") if os.path.exists("/proc/cpuinfo") else open(os.devnull) as f:
-        cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
-    return {"numpy": np.__version__, "blas": blas, "processor": cpu or platform.processor(),
-            "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE")}
+        info = dict(line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines() if ":" in line)
+    info = {k.strip(): v.strip() for k, v in info.items()}
+    # the family and model too: OpenBLAS picks its kernels by them, and "AMD EPYC" names several generations
+    return {"numpy": np.__version__, "blas": blas, "processor": info.get("model name") or platform.processor(),
+            "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"), "cpu family": info.get("cpu family"),
+            "model": info.get("model")}
 
 
 def current():
@@ -71,23 +74,36 @@ def differences(saved, now):
     return [f"{run}: {key} differs" for run in saved for key in saved[run] if saved[run][key] != now[run].get(key)]
 
 
+def saved_here():
+    """The saved entry made on this platform, or None; and every saved entry."""
+    with open(PATH) as f:
+        entries = json.load(f)["platforms"]
+    now = platform_id()  # an entry saved before the family and model were recorded matches on what it has
+    return next((e for e in entries if all(now.get(k) == v for k, v in e["platform"].items())), None), entries
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--write", action="store_true", help="save the digests instead of comparing with them")
     args = p.parse_args(argv)
     now = current()
+    here, entries = saved_here()
     if args.write:
-        nets.atomic_write_text(PATH, tooling.json_text({"platform": platform_id(), "runs": now}, indent=1))
+        commit = os.popen("git rev-parse --short HEAD 2>/dev/null").read().strip() or "unknown"
+        entry = {"platform": platform_id(), "made with": f"commit {commit}", "runs": now}
+        entries = [e for e in entries if e is not here] + [entry]  # this platform's entry replaced, or added
+        nets.atomic_write_text(PATH, tooling.json_text({"platforms": entries}, indent=1))
         print(f"written: {PATH}")
         return 0
-    with open(PATH) as f:
-        saved = json.load(f)
-    diff = differences(saved["runs"], now)
+    if here is None:
+        print(f"no digests were made on this platform ({platform_id()}); saved: "
+              + "; ".join(e["platform"]["processor"] for e in entries))
+        return 1
+    diff = differences(here["runs"], now)
     for line in diff:
         print(line)
     print(f"{len(RUNS)} default runs: " + ("bit for bit the saved numbers" if not diff else f"{len(diff)} differences")
-          + ("" if saved["platform"] == platform_id() else " (the digests were made on another platform: "
-             f"{saved['platform']})"))
+          + f" ({here['made with']})")
     return 1 if diff else 0
 
 

@@ -203,14 +203,15 @@ def test_the_top_level_holds_the_six_files_of_the_design():
 
 def test_default_runs_are_bit_for_bit_the_saved_ones():
     """Catches a change that moves the numbers of a default run, by one bit anywhere: four default runs (1D and 2D,
-    max and future) against the digests saved before the layout redesign (python -m studies.reference_runs)."""
+    max and future) against the digests saved before the layout redesign (python -m studies.reference_runs), on
+    each platform that has an entry (an Intel Xeon's and an AMD EPYC's, from the same commit)."""
     from studies import reference_runs
 
-    saved = json.loads(Path(reference_runs.PATH).read_text())
-    if saved["platform"] != reference_runs.platform_id():
-        pytest.skip(f"the digests were made with another NumPy, BLAS or processor: {saved['platform']}; "
-                    "python -m studies.reference_runs --write records this machine's")
-    assert reference_runs.differences(saved["runs"], reference_runs.current()) == []
+    here, entries = reference_runs.saved_here()
+    if here is None:
+        pytest.skip(f"no digests were made with this NumPy, BLAS and processor ({reference_runs.platform_id()}); "
+                    f"saved: {[e['platform'] for e in entries]}; python -m studies.reference_runs --write adds this one")
+    assert reference_runs.differences(here["runs"], reference_runs.current()) == []
 
 
 NUMBER = re.compile(r"(?<![\w.^,])[−-]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?:e[−-]?\d+)?%?(?![\w,]\d)")
