@@ -115,6 +115,9 @@ def main(argv=None):
                 plan = json.load(f)
         except (OSError, ValueError) as err:
             p.exit(2, f"{p.prog}: error: {folder} is not a run folder of maxher.py ({err})\n")
+        if not str(plan.get("env", "")).startswith("Fetch"):
+            p.exit(2, f"{p.prog}: error: {folder} holds runs of {plan.get('env')!r}, not of a Fetch env (50 steps an "
+                   "episode)\n")
         for cfg in plan["configs"]:
             hist = load_saved(os.path.join(folder, cfg["strategy"], f"seed{cfg['seed']}"))
             if hist is not None and len(hist["episode"]):

@@ -469,7 +469,11 @@ def test_fetch_push_reads_evaluations_and_smooths_them_as_its_docstring_says():
 
 
 def test_fetch_push_refuses_a_folder_that_is_no_run_folder_in_one_line(tmp_path):
-    """Catches a traceback for a mistyped folder."""
+    """Catches a traceback for a mistyped folder, and a table of a task whose episodes are not Fetch's 50 steps."""
     out = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(tmp_path), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, cwd=HERE, timeout=120)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not a run folder" in out.stderr
+    (tmp_path / "plan.json").write_text(json.dumps({"env": "point", "dim": 1, "configs": []}))
+    out = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(tmp_path), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, cwd=HERE, timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not of a Fetch env" in out.stderr
