@@ -66,11 +66,11 @@ def recipe_name(recipe):
 
 
 def markdown(rows):
-    shown = lambda v: "not yet" if v is None else f"{v:,.0f}"  # noqa: E731
     lines = ["| run | recipe | steps so far | steps to 50% | steps to 90% | final (last 5) | AUC | wall time |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         status = "" if r["finished"] else f" (stopped; of {r['budget_steps']:,})"
+        shown = lambda v: ("never" if r["finished"] else "not yet") if v is None else f"{v:,.0f}"  # noqa: E731
         lines.append(f"| {r['strategy']} seed {r['seed']} ({r['role']}) | {recipe_name(r['recipe'])} | {r['steps']:,.0f}"
                      f"{status} | {shown(r['steps_to_50'])} | {shown(r['steps_to_90'])} | {r['final']:.2f} | "
                      f"{r['auc']:.3f} | {r['wall_time'] / 60:.0f} min |")
@@ -78,26 +78,27 @@ def markdown(rows):
 
 
 def figure(rows):
-    """Evaluation success against training steps, smoothed over WINDOW evaluations: a panel for the tuning runs, one
-    for the held-out ones."""
+    """Evaluation success against training steps, smoothed over WINDOW evaluations: a panel for the tuning runs (a
+    colour per recipe), then one per strategy of the held-out runs (its colour, a line style per seed)."""
     import matplotlib.pyplot as plt
 
-    roles = [role for role in ("tuning", "held out") if any(r["role"] == role for r in rows)]
-    fig, axes = plt.subplots(1, len(roles), figsize=(6.5 * len(roles), 4.2), squeeze=False, sharey=True)
-    for ax, role in zip(axes[0], roles):
-        for r in (r for r in rows if r["role"] == role):
-            s = np.array(r["eval_success"])
-            smooth = np.convolve(s, np.ones(WINDOW) / WINDOW, mode="valid")
-            label = f"{r['strategy']} seed {r['seed']}" + (f": {recipe_name(r['recipe'])}" if role == "tuning" else "")
-            ax.plot(np.array(r["eval_steps"])[WINDOW - 1:], smooth, lw=1.6, label=label,
-                    **({} if role == "tuning" else {"color": COLOURS.get(r["strategy"]), "ls": DASHES.get(r["strategy"])}))
+    panels = [("tuning", None)] if any(r["role"] == "tuning" for r in rows) else []
+    panels += [("held out", s) for s in dict.fromkeys(r["strategy"] for r in rows if r["role"] == "held out")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.2), squeeze=False, sharey=True)
+    for ax, (role, strategy) in zip(axes[0], panels):
+        runs = [r for r in rows if r["role"] == role and strategy in (None, r["strategy"])]
+        for i, r in enumerate(runs):
+            smooth = np.convolve(r["eval_success"], np.ones(WINDOW) / WINDOW, mode="valid")
+            style = ({"label": f"seed {r['seed']}: {recipe_name(r['recipe'])}"} if role == "tuning" else
+                     {"label": f"seed {r['seed']}", "color": COLOURS.get(strategy), "ls": ("-", "--", ":")[i % 3]})
+            ax.plot(np.array(r["eval_steps"])[WINDOW - 1:], smooth, lw=1.6, **style)
         ax.axhline(0.9, color="gray", ls=":", lw=1)
-        ax.set(title=f"FetchPush-v4, {role} runs: success at the last step (mean of the last {WINDOW} evaluations)",
-               xlabel="training environment steps", ylim=(-0.02, 1.02))
+        ax.set(title=f"{role} runs" + (f": {strategy}" if strategy else "") + f"\n(success at the last step, mean of "
+               f"the last {WINDOW} evaluations)", xlabel="training environment steps", ylim=(-0.02, 1.02))
         ax.title.set_fontsize(10)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=9, loc="upper left")
-    axes[0, 0].set_ylabel("success rate, 10 noise-free episodes")
+    axes[0, 0].set_ylabel("FetchPush-v4: success rate, 10 noise-free episodes")
     fig.tight_layout()
     return fig
 
