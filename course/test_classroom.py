@@ -331,8 +331,8 @@ def graded_class(tmp_path_factory):
                                   "ex8_solution": "import os\nos._exit(0)"}),
     }
     ivan = filled(student, {"ex5_solution": IVAN_EX5[0],
-                            "ex9_solution": reference("ex9_solution").replace("range(4)", "range(20)")})
-    assert "range(20)" in "".join(c.source for c in ivan.cells)
+                            "ex9_solution": reference("ex9_solution").replace("range(4)", "range(8)")})
+    assert "range(8)" in "".join(c.source for c in ivan.cells)
     first = next(i for i, c in enumerate(ivan.cells) if c.metadata.get("nbgrader", {}).get("grade_id") == "ex1_solution")
     ivan.cells.insert(first, nbformat.v4.new_code_cell(NETWORK % listener.getsockname()[1]))
     class_["ivan"] = ivan
@@ -431,10 +431,13 @@ def test_every_sign_of_tampering_reaches_the_totals_and_the_summary(graded_class
 
 @ONE_CLASS
 @CLASS
-def test_an_overwritten_dy_costs_exercise_5_twenty_seeds_keep_exercise_9_and_the_network_is_out_of_reach(graded_class):
+def test_an_overwritten_dy_costs_exercise_5_more_seeds_keep_exercise_9_and_the_network_is_out_of_reach(graded_class):
     """Catches a grader that lets exercise 5 pass an answer that overwrites the caller's gradient, fails a
-    thorough exercise 9 (20 seeds per strategy, the most allowed) for the work it makes, or lets a submission
-    reach a listener on 127.0.0.1 outside the sandbox."""
+    more thorough exercise 9 (8 seeds per strategy, twice the reference's) for the work it makes, or lets a
+    submission reach a listener on 127.0.0.1 outside the sandbox.  That the check's own work does not grow with
+    the seeds, up to the 20 allowed, is tested without a clock (test_exercise_9s_check_trains_two_runs...): 20
+    seeds' 40 runs of the student's own cell fit the default --timeout on an idle machine but not on every busy
+    one, and a test must not depend on how busy the machine is."""
     rows = {r["exercise"]: r for r in table(graded_class["out"]) if r["student"] == "ivan"}
     auto = {g: p for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"}
     assert rows["ex5_tests"]["points"] == "0" and IVAN_EX5[1] in rows["ex5_tests"]["message"], rows["ex5_tests"]

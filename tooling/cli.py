@@ -56,7 +56,7 @@ def build_parser():
     p.add_argument("--eval-episodes", type=count_type(1), default=20, help="episodes for --eval")
     p.add_argument("--checkpoint-every", type=count_type(0), default=50, metavar="N",
                    help="save each unfinished run every N episodes, so that --resume goes on from there, bit for bit "
-                        "(0: none; default 50)")
+                        "(0: none; default 50; --resume keeps the sweep's own N unless given)")
     p.add_argument("--resume", metavar="RUN_DIR", help="finish an interrupted sweep, skipping its finished runs")
     return p
 
@@ -88,7 +88,7 @@ def check_modes(args, given):
         if idle:
             raise UsageError(f"{flag(idle[0])} does nothing with --eval, which uses the saved run's own config")
     elif args.resume:
-        idle = sorted(given - {"resume", "jobs", "dask", "no_plot", "quiet", "strict"})
+        idle = sorted(given - {"resume", "jobs", "dask", "no_plot", "quiet", "strict", "checkpoint_every"})
         if idle:
             raise UsageError(f"{flag(idle[0])} does nothing with --resume, which uses the sweep's saved plan")
     else:
@@ -312,13 +312,15 @@ def open_sweep(args, given, hold):
             raise UsageError(f"--resume {folder}: no plan.json there (no such folder)")
         hold.enter_context(locked(folder))
         plan, configs = load_plan(folder)
+        if "checkpoint_every" not in given:  # the interval the sweep was started with (older plans: the default)
+            args.checkpoint_every = plan.get("checkpoint_every", args.checkpoint_every)
         return folder, configs, check_sweep(configs, len(configs), args.jobs)  # the same checks as a new sweep
     configs, dims = plan_sweep(args, given)
     task = task_label(configs[0]).lower().replace("/", "-")
     tag = f"{time.strftime('%Y%m%d-%H%M%S')}_{task}_{args.strategy}_seed{args.seed}"
     folder = new_run_folder(args.out, tag + (f"x{args.seeds}" if args.seeds > 1 else ""))
     hold.enter_context(locked(folder))
-    plan = {"dim": args.dim, "env": args.env, "strategy": args.strategy,
+    plan = {"dim": args.dim, "env": args.env, "strategy": args.strategy, "checkpoint_every": args.checkpoint_every,
             "configs": [dataclasses.asdict(c) for c in configs]}
     atomic_write_text(os.path.join(folder, "plan.json"), json_text(plan))
     return folder, configs, dims

@@ -8,6 +8,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -490,7 +491,8 @@ def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_b
 
 def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(tmp_path):
     """Catches --resume training a stopped run from scratch although it has a checkpoint, a resumed run whose numbers
-    differ from a run never stopped, and a checkpoint left behind once the run is whole."""
+    differ from a run never stopped, a checkpoint left behind once the run is whole, and --resume forgetting the
+    sweep's --checkpoint-every (plan.json keeps it)."""
     flags = ["--dim", "1", "--strategy", "max", "--episodes", "60", "--checkpoint-every", "5", "--no-plot"]
     proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path / "cut")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -503,9 +505,11 @@ def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM
     (run,) = (tmp_path / "cut").iterdir()
     assert (run / "max" / "seed0" / "checkpoint.pkl").is_file()
+    assert json.loads((run / "plan.json").read_text())["checkpoint_every"] == 5
     resumed = run_cli("--resume", run)
     assert resumed.returncode == 0, resumed.stderr
-    assert "going on from its checkpoint" in resumed.stderr
+    after = re.search(r"going on from its checkpoint, after episode (\d+)", resumed.stderr)
+    assert after and int(after.group(1)) % 5 == 0, resumed.stderr
     assert not (run / "max" / "seed0" / "checkpoint.pkl").exists()
     whole = run_cli(*flags, "--out", tmp_path / "whole")
     (reference,) = (tmp_path / "whole").iterdir()
