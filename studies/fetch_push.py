@@ -41,12 +41,16 @@ def evaluations(hist):
     return steps[np.array(due) - 1], hist["eval_success"][np.array(due) - 1]
 
 
+def smoothed(success):
+    """The mean of the last WINDOW evaluations at each evaluation from the WINDOW-th on: what "final" and "steps to
+    X%" read, and what the figure draws."""
+    return np.array([success[i - WINDOW + 1:i + 1].mean() for i in range(WINDOW - 1, len(success))])
+
+
 def steps_to(steps, success, level):
     """Training steps at the first evaluation where the mean of the last WINDOW evaluations reaches ``level``."""
-    for i in range(WINDOW - 1, len(success)):
-        if success[i - WINDOW + 1:i + 1].mean() >= level:
-            return float(steps[i])
-    return None
+    hits = np.flatnonzero(smoothed(success) >= level)
+    return float(steps[WINDOW - 1 + hits[0]]) if len(hits) else None
 
 
 def run_row(hist):
@@ -88,7 +92,7 @@ def figure(rows):
     for ax, (role, strategy) in zip(axes[0], panels):
         runs = [r for r in rows if r["role"] == role and strategy in (None, r["strategy"])]
         for i, r in enumerate(runs):
-            smooth = np.convolve(r["eval_success"], np.ones(WINDOW) / WINDOW, mode="valid")
+            smooth = smoothed(np.array(r["eval_success"]))
             style = ({"label": f"seed {r['seed']}: {recipe_name(r['recipe'])}"} if role == "tuning" else
                      {"label": f"seed {r['seed']}", "color": COLOURS.get(strategy), "ls": ("-", "--", ":")[i % 3]})
             ax.plot(np.array(r["eval_steps"])[WINDOW - 1:], smooth, lw=1.6, **style)
