@@ -81,6 +81,37 @@ def markdown(rows):
     return "\n".join(lines) + "\n"
 
 
+def strategies(rows, baseline="future"):
+    """The held-out runs by strategy, on the seeds where every strategy's run has finished (paired): seeds, how
+    many ended at 0.9 or more (the target), mean final and AUC, and each seed's AUC minus ``baseline``'s."""
+    held = [r for r in rows if r["role"] == "held out" and r["finished"]]
+    names = list(dict.fromkeys(r["strategy"] for r in held))
+    seeds = sorted(set.intersection(*({r["seed"] for r in held if r["strategy"] == s} for s in names))) if names else []
+    by = {(r["strategy"], r["seed"]): r for r in held}
+    out = []
+    for s in names:
+        runs = [by[s, k] for k in seeds]
+        out.append({"strategy": s, "seeds": seeds, "at_target": sum(r["final"] >= 0.9 for r in runs),
+                    "final": float(np.mean([r["final"] for r in runs])) if runs else None,
+                    "auc": float(np.mean([r["auc"] for r in runs])) if runs else None,
+                    "auc_minus_baseline": [r["auc"] - by[baseline, r["seed"]]["auc"] for r in runs]
+                    if (baseline, seeds[0] if seeds else None) in by else None})
+    return out
+
+
+def strategies_markdown(summary, baseline="future"):
+    if not summary or not summary[0]["seeds"]:
+        return ""
+    seeds = ", ".join(map(str, summary[0]["seeds"]))
+    lines = [f"| strategy, seeds {seeds} (finished by all) | at 0.9 or more | mean final | mean AUC | AUC minus "
+             f"{baseline}'s, per seed |", "|---|---|---|---|---|"]
+    for r in summary:
+        diffs = "" if r["auc_minus_baseline"] is None else ", ".join(f"{d:+.3f}" for d in r["auc_minus_baseline"])
+        lines.append(f"| {r['strategy']} | {r['at_target']} of {len(r['seeds'])} | {r['final']:.2f} | {r['auc']:.3f} | "
+                     f"{diffs} |")
+    return "\n".join(lines) + "\n"
+
+
 def figure(rows):
     """Evaluation success against training steps, smoothed over WINDOW evaluations: a panel for the tuning runs (a
     colour per recipe), then one per strategy of the held-out runs (its colour, a line style per seed)."""
@@ -128,8 +159,9 @@ def main(argv=None):
             if hist is not None and len(hist["episode"]):
                 rows.append(run_row(hist))
     rows.sort(key=lambda r: (r["role"] != "tuning", r["strategy"], r["seed"]))
-    table = markdown(rows)
-    atomic_write_text(args.out + ".json", json_text(rows))
+    summary = strategies(rows)
+    table = markdown(rows) + ("\n" + strategies_markdown(summary) if len(summary) > 1 else "")
+    atomic_write_text(args.out + ".json", json_text({"runs": rows, "strategies": summary}))
     atomic_write_text(args.out + ".md", table)
     if args.figure:
         import matplotlib

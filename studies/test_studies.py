@@ -468,6 +468,29 @@ def test_fetch_push_reads_evaluations_and_smooths_them_as_its_docstring_says():
     assert steps.tolist()[-1] == 600 and fetch_push.run_row(hist)["finished"]
 
 
+def test_fetch_push_compares_strategies_on_the_seeds_all_of_them_finished():
+    """Catches a comparison of strategies over different seeds (max's unfinished third seed counted, or future's
+    seed that max never ran), a tuning run among the held-out ones, a target counted by "reached" instead of
+    "ended at", and an AUC difference taken against the wrong run: hand-made rows."""
+    from studies import fetch_push
+
+    def row(strategy, seed, final, auc, finished=True, role="held out"):
+        return {"strategy": strategy, "seed": seed, "final": final, "auc": auc, "finished": finished, "role": role}
+
+    rows = [row("future", 0, 0.95, 0.9, role="tuning"), row("future", 4000, 0.72, 0.23), row("future", 4001, 0.98, 0.38),
+            row("future", 4002, 0.91, 0.30), row("max", 4000, 0.90, 0.33), row("max", 4001, 0.5, 0.20),
+            row("max", 4002, 0.1, 0.05, finished=False)]
+    summary = {r["strategy"]: r for r in fetch_push.strategies(rows)}
+    assert summary["future"]["seeds"] == summary["max"]["seeds"] == [4000, 4001]
+    assert summary["future"]["at_target"] == 1 and summary["max"]["at_target"] == 1  # 0.90 counts, 0.72 does not
+    assert math.isclose(summary["max"]["final"], 0.70) and math.isclose(summary["future"]["auc"], 0.305)
+    assert np.allclose(summary["max"]["auc_minus_baseline"], [0.10, -0.18])
+    assert np.allclose(summary["future"]["auc_minus_baseline"], [0.0, 0.0])
+    table = fetch_push.strategies_markdown(fetch_push.strategies(rows))
+    assert "seeds 4000, 4001" in table and "| max | 1 of 2 | 0.70 | 0.265 | +0.100, -0.180 |" in table
+    assert fetch_push.strategies_markdown(fetch_push.strategies([row("future", 0, 0.9, 0.3, role="tuning")])) == ""
+
+
 def test_fetch_push_refuses_a_folder_that_is_no_run_folder_in_one_line(tmp_path):
     """Catches a traceback for a mistyped folder, and a table of a task whose episodes are not Fetch's 50 steps."""
     out = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(tmp_path), "--out", str(tmp_path / "x")],
