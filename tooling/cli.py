@@ -11,6 +11,7 @@ Every mistake is one line, ``maxher.py: error: ...``, and exit status 2 (docs/re
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import signal
@@ -377,18 +378,11 @@ def train_locked(args, folder, configs, dims, remote=None):
             probe_writable(where)
             todo.append(cfg)
     show = not args.quiet
-    in_place = sys.stderr.isatty()  # a terminal: one line updated in place; a log: every 10%
+    in_place = sys.stderr.isatty() and len(todo) == 1  # one run on a terminal: its line updated in place; else lines
     start, end = ("\r", "") if in_place else ("", "\n")
     write_error, failed = [], []
     checkpoints = lambda cfg: checkpoint_in(run_folder(folder, cfg.strategy, cfg.seed), args.checkpoint_every)  # noqa: E731
-
-    def progress(episode, row):
-        total = todo[0].resolved().episodes
-        if show and (in_place or episode % max(1, total // 10) == 0):
-            print(f"{start}{task_label(todo[0])} {todo[0].strategy} seed {todo[0].seed}:"
-                  f" episode {episode}/{total}  eval success {row['eval_success']:.2f}"
-                  f"  return {row['train_return']:7.1f}  eps {row['epsilon']:.3f}",
-                  end=end, file=sys.stderr, flush=True)
+    progress = Progress(in_place) if show else None
 
     def run_done(n, hist):
         try:
@@ -413,18 +407,36 @@ def train_locked(args, folder, configs, dims, remote=None):
                          stop=stop_runs, checkpoints=checkpoints)
         elif len(todo) == 1:
             try:
-                run_done(1, checked_train(todo[0], callback=progress, should_stop=should_stop,
+                run_done(1, checked_train(todo[0], callback=progress and functools.partial(progress, todo[0]),
+                                          should_stop=should_stop,
                                           checkpoint=checkpoints(todo[0])))
             except Exception as err:  # a broken env, say: the run fails, the command reports it, as a sweep's worker
                 run_failed(todo[0], f"{type(err).__name__}: {err}")
         elif todo:
             run_many(todo, workers_for(args.jobs, len(todo)), on_done=run_done, should_stop=should_stop,
-                     on_fail=run_failed, checkpoints=checkpoints)
+                     on_fail=run_failed, checkpoints=checkpoints, progress=progress)
         if show and in_place:
             print(file=sys.stderr)
         if write_error:
             raise write_error[0]
         return report(folder, configs, failed, stop, args.no_plot, args.strict)
+
+
+class Progress:
+    """A run's progress on stderr after its episodes: one line updated in place (``in_place``: a terminal, one run),
+    else a line every 10% of its episodes, from whichever process trains it (run_many's workers too)."""
+
+    def __init__(self, in_place):
+        self.in_place = in_place
+
+    def __call__(self, cfg, episode, row):
+        total = cfg.resolved().episodes
+        if self.in_place or episode % max(1, total // 10) == 0:
+            start, end = ("\r", "") if self.in_place else ("", "\n")
+            print(f"{start}{task_label(cfg)} {cfg.strategy} seed {cfg.seed}:"
+                  f" episode {episode}/{total}  eval success {row['eval_success']:.2f}"
+                  f"  return {row['train_return']:7.1f}  eps {row['epsilon']:.3f}",
+                  end=end, file=sys.stderr, flush=True)
 
 
 def report(folder, configs, failed, stop, no_plot, strict=False):

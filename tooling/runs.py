@@ -65,7 +65,7 @@ class RunFailed(RuntimeError):
     """A run ended without a history: its worker died (killed, out of memory) or its training raised."""
 
 
-def _run_in_worker(cfg, conn, stop, checkpoint=None):
+def _run_in_worker(cfg, conn, stop, checkpoint=None, progress=None):
     """A worker process's whole life: train ``cfg``, send ("ok", history) or ("failed", why), exit.
 
     The parent's ``stop`` event, SIGINT and SIGTERM (from the terminal, or anyone) stop the run at
@@ -77,7 +77,8 @@ def _run_in_worker(cfg, conn, stop, checkpoint=None):
     for s in STOP_SIGNALS:
         signal.signal(s, flag.set)
     try:
-        result = ("ok", checked_train(cfg, should_stop=lambda: flag.is_set() or stop.is_set(), checkpoint=checkpoint))
+        result = ("ok", checked_train(cfg, callback=progress and functools.partial(progress, cfg),
+                                      should_stop=lambda: flag.is_set() or stop.is_set(), checkpoint=checkpoint))
     except Exception as err:  # a broken env, say: one line back to the parent, not a worker's traceback
         result = ("failed", f"{type(err).__name__}: {err}")
     conn.send(result)
@@ -92,7 +93,7 @@ def death(exitcode):
 
 
 def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, executor=None, stop=None,
-             checkpoints=lambda cfg: None):
+             checkpoints=lambda cfg: None, progress=None):
     """Train every config, in up to ``jobs`` worker processes (one process per run); histories in input order.
 
     Never more workers than runs or usable CPUs.  Each run seeds its own generators
@@ -108,6 +109,8 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
     ``jobs`` is unused, and the same holds, with ``stop`` (an object with ``set()``
     and ``is_set()`` that the executor's workers can see) telling running runs to stop.
     ``checkpoints(cfg)``: the run's maxher.Checkpoint, or None: a run stopped and trained again goes on from it.
+    ``progress(cfg, episode, row)``, if given, is called after every episode in the process that trains the run (a
+    worker's output is this one's stderr; an executor's workers are not called).
     """
     outcomes = Outcomes(configs, on_done, on_fail)
     if executor is not None:
@@ -121,7 +124,8 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
         for i, cfg in enumerate(configs):
             if should_stop():
                 break
-            outcomes.finished(i, checked_train(cfg, should_stop=should_stop, checkpoint=checkpoints(cfg)))
+            outcomes.finished(i, checked_train(cfg, callback=progress and functools.partial(progress, cfg),
+                                               should_stop=should_stop, checkpoint=checkpoints(cfg)))
         return outcomes.histories()
     stop = ctx.Event()  # set once: every running worker stops at its last finished episode
     queue, running = list(enumerate(configs)), {}  # running: i -> (process, the end its history arrives on)
@@ -133,7 +137,8 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
             while queue and len(running) < workers:
                 i, cfg = queue.pop(0)
                 receive, send = ctx.Pipe(duplex=False)
-                process = ctx.Process(target=_run_in_worker, args=(cfg, send, stop, checkpoints(cfg)), daemon=True)
+                process = ctx.Process(target=_run_in_worker, args=(cfg, send, stop, checkpoints(cfg), progress),
+                                      daemon=True)
                 process.start()
                 send.close()  # the worker holds the only write end: its death is an EOF here
                 running[i] = (process, receive)

@@ -905,3 +905,19 @@ def test_palette_png_is_the_same_picture_in_a_fraction_of_the_bytes():
     assert a.mode == "P" and a.size == b.size and len(small) < 0.7 * len(full.getvalue())
     diff = np.abs(np.asarray(a.convert("RGB"), dtype=float) - np.asarray(b, dtype=float))
     assert diff.mean() < 2.0  # the same picture, to within the palette's rounding
+
+
+@pytest.mark.parametrize("jobs", [1, 2], ids=["in this process", "in two workers"])
+def test_a_sweep_logs_each_runs_progress_every_tenth_of_its_episodes(jobs, tmp_path):
+    """Catches a sweep of several runs that logs nothing but "runs saved" until a run ends (hours for FetchPush),
+    in this process or from run_many's workers, and --quiet that does not silence it: two 1D seeds of 10 episodes,
+    stderr to a pipe (a log, not a terminal): a line after each episode of each run, ten a run."""
+    proc = run_cli("--dim", 1, "--strategy", "future", "--seeds", 2, "--episodes", 10, "--jobs", jobs, "--no-plot",
+                   "--out", tmp_path / "a")
+    assert proc.returncode == 0, proc.stderr
+    for seed in (0, 1):
+        got = re.findall(rf"1D future seed {seed}: episode (\d+)/10  eval success", proc.stderr)
+        assert got == [str(m) for m in range(1, 11)], proc.stderr
+    quiet = run_cli("--dim", 1, "--strategy", "future", "--seeds", 2, "--episodes", 10, "--jobs", jobs, "--no-plot",
+                    "--quiet", "--out", tmp_path / "b")
+    assert quiet.returncode == 0 and "episode" not in quiet.stderr, quiet.stderr
