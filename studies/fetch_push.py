@@ -95,7 +95,7 @@ def strategies(rows, baseline="future"):
                     "final": float(np.mean([r["final"] for r in runs])) if runs else None,
                     "auc": float(np.mean([r["auc"] for r in runs])) if runs else None,
                     "auc_minus_baseline": [r["auc"] - by[baseline, r["seed"]]["auc"] for r in runs]
-                    if (baseline, seeds[0] if seeds else None) in by else None})
+                    if baseline in names and seeds else None})
     return out
 
 

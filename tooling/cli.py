@@ -379,7 +379,6 @@ def train_locked(args, folder, configs, dims, remote=None):
             todo.append(cfg)
     show = not args.quiet
     in_place = sys.stderr.isatty() and len(todo) == 1  # one run on a terminal: its line updated in place; else lines
-    start, end = ("\r", "") if in_place else ("", "\n")
     write_error, failed = [], []
     checkpoints = lambda cfg: checkpoint_in(run_folder(folder, cfg.strategy, cfg.seed), args.checkpoint_every)  # noqa: E731
     progress = Progress(in_place) if show else None
@@ -389,9 +388,8 @@ def train_locked(args, folder, configs, dims, remote=None):
             save_run(hist, run_folder(folder, hist["config"]["strategy"], hist["config"]["seed"]))
         except OSError as err:
             write_error.append(err)
-        if show and len(todo) > 1:
-            print(f"{start}runs saved: {len(configs) - len(todo) + n}/{len(configs)}", end=end, file=sys.stderr,
-                  flush=True)
+        if show and len(todo) > 1:  # several runs: lines, never in place (their progress lines come between)
+            print(f"runs saved: {len(configs) - len(todo) + n}/{len(configs)}", file=sys.stderr, flush=True)
 
     def run_failed(cfg, why):
         failed.append(f"maxher.py: {run_name(cfg)} failed: {why}; nothing of it was saved")
