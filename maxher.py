@@ -36,7 +36,6 @@ import dataclasses
 import functools
 import math
 import multiprocessing
-import pickle
 import signal
 import sys
 import time
@@ -51,9 +50,7 @@ from envs import PointGoalEnv, is_finite_number, is_integer, landscape_points, r
 from nets import MLP, Adam, InputNorm, RunningNorm, atomic_write, atomic_write_text, soft_update
 
 
-# ----------------------------------------------------------------------------
-# Config
-# ----------------------------------------------------------------------------
+# ---- Config ------------------------------------------------------------------
 def _field(default, help):
     return field(default=default, metadata={"help": help})
 
@@ -76,58 +73,39 @@ class Config:
     hidden: int = _field(None, "hidden units per layer of actor and critic (Sec. IV-A for the paper's tasks)")
     depth: int = _field(None, "hidden layers of actor and critic (Sec. IV-A: one)")
     dt: float = _field(0.1, "time step of s' = s + a dt (paper silent)")
-    max_steps: int = _field(None, "steps before an episode is truncated (paper silent; a Gymnasium env: its own limit)")
+    max_steps: int = _field(None, "steps before an episode is truncated (paper silent; a Gymnasium env: its own)")
     tolerance: float = _field(0.05, "goal reached within this distance (Sec. V)")
     gamma: float = _field(0.98, "discount factor (paper silent)")
     tau: float = _field(0.05, "soft-update rate of Eq. (7), tau << 1 (paper silent)")
     lr_actor: float = _field(1e-3, "Adam learning rate of the actor (paper silent)")
-    lr_critic: float = _field(None, "Adam learning rate of the critic; large for the paper's tasks because Q spans "
-                              "[-50, 100] (paper silent)")
+    lr_critic: float = _field(None, "Adam learning rate of the critic; large for the paper's Q in [-50, 100] (silent)")
     batch_size: int = _field(None, "minibatch size N of Alg. 1 (paper silent)")
-    buffer_size: int = _field(200_000, "replay buffer capacity, a ring: once full, the oldest transition is overwritten "
-                              "(the paper's tasks never fill it; a maze run with future writes 450k) (paper silent)")
-    k: int = _field(4, "relabelled goals per transition of the strategies that use k (max-future: candidates "
-                    "per transition) (HER paper's 4)")
+    buffer_size: int = _field(200_000, "replay capacity, a ring that overwrites its oldest transition (paper silent)")
+    k: int = _field(4, "relabelled goals per transition (max-future: candidates per transition) (HER paper's 4)")
     eps_start: float = _field(None, "initial exploration factor epsilon (Sec. IV-B)")
     eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
     eps_min: float = _field(None, "floor of epsilon (Sec. IV-B for the paper's tasks)")
-    eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (see README errata)")
-    clip_target: bool = _field(True, "clip the Bellman target to the attainable range of Q, [r_min / (1 - gamma), "
-                               "r_max] for the paper's tasks (target_bounds)")
-    terminal_in_target: bool = _field(True, "no bootstrap past a reached goal, y = r + gamma (1 - done) Q' (False: "
-                                      "Alg. 1 as printed, erratum 5)")
-    max_her_critic: str = _field("target", "critic inside Max HER's target: 'target' (theta^Q') or 'online' "
-                                 "(theta^Q, as printed, erratum 3)")
-    printed_target_update: bool = _field(False, "theta^Q' <- tau theta^Q + (1 - tau) theta^Q as printed (erratum 1): "
-                                         "the target critic is the online one")
-    n_eval: int = _field(10, "noise-free evaluation episodes after every eval_every-th training episode (Sec. VI-A)")
-    eval_every: int = _field(None, "training episodes between evaluations, which the episodes between repeat "
-                             "(Sec. VI-A: every episode)")
-    snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also after the first and last; 0: none")
+    eps_schedule: str = _field("step", "decay epsilon every 'step' or every 'episode' (README, erratum 4)")
+    clip_target: bool = _field(True, "clip the Bellman target to Q's attainable range (target_bounds)")
+    terminal_in_target: bool = _field(True, "no bootstrap past a reached goal (False: as printed, erratum 5)")
+    max_her_critic: str = _field("target", "critic in Max HER's target: 'target' or 'online' (as printed, erratum 3)")
+    printed_target_update: bool = _field(False, "Eq. (7)'s target update as printed, Q' <- Q (erratum 1)")
+    n_eval: int = _field(10, "noise-free evaluation episodes at each evaluation (Sec. VI-A)")
+    eval_every: int = _field(None, "training episodes between evaluations (Sec. VI-A: every episode)")
+    snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also the first, last; 0: none")
     # -- Beyond the paper: other tasks, max-soft, OpenAI baselines' recipe (docs/reference.md), the ground truth --
-    env: str = _field("point", "'point': the paper's task of --dim; or a Gymnasium goal env such as "
-                      "PointMaze_UMaze-v3 (needs requirements-extra.txt; studies/README.md, 'On a real benchmark')")
+    env: str = _field("point", "'point': the paper's task of --dim, or a Gymnasium goal env id (requirements-extra)")
     continuing: bool = _field(True, "maze envs: Gymnasium-Robotics' continuing_task, no termination on success")
     alpha: float = _field(1.0, "max-soft: P(goal) proportional to delta(goal)^alpha (0: episode; large: max)")
-    action_l2: float = _field(None, "actor penalty action_l2 * mean(a^2), as OpenAI baselines' HER (not in the paper)")
-    action_noise: float = _field(None, "std of Gaussian noise added to the actor's action, as a share of the action "
-                                 "range's half-width, before the clip (OpenAI baselines' HER: noise_eps 0.2; not in "
-                                 "the paper)")
-    normalise: bool = _field(None, "feed actor and critic the observation and goal as running z-scores clipped to "
-                             "+-norm_clip, as OpenAI baselines' HER (not in the paper)")
+    action_l2: float = _field(None, "actor penalty action_l2 * mean(a^2) (OpenAI baselines' HER: 1)")
+    action_noise: float = _field(None, "Gaussian action noise, std in half-widths of the action range (baselines: 0.2)")
+    normalise: bool = _field(None, "actor and critic see s and g as running z-scores within +-norm_clip (baselines)")
     norm_clip: float = _field(5.0, "clip of the normalised observation and goal (OpenAI baselines' HER: 5)")
-    updates: int = _field(None, "optimisation steps after each episode instead of one per environment step (0: Alg. 1; "
-                          "OpenAI baselines' HER: 40 per cycle of 2 episodes, so 20 per episode)")
-    target_update: str = _field(None, "Eq. (7) after every optimisation 'step' (Alg. 1), or once per 'episode', "
-                                "after its updates (OpenAI baselines' HER: once per cycle of 2 episodes)")
-    replay_k: int = _field(None, "future only: store no relabelled copies, but give each sampled transition, with "
-                           "probability 1 - 1/(1 + replay_k), a goal achieved later in its episode, drawn at minibatch "
-                           "time (OpenAI baselines' HER: 4); needs updates > 0; 0: future as the paper (k stored goals)")
-    dtype: str = _field(None, "the networks' numbers, 'float64' or 'float32': parameters, activations, gradients and "
-                        "Adam's moments (replay, the input statistics and the targets' rewards stay float64)")
-    ground_truth: bool = _field(False, "at each snapshot, also measure the critic against the optimal Q* and the "
-                                "policy's steps beyond the fewest (the paper's tasks; needs the repository's "
-                                "tooling/record.py: studies/groundtruth.py)")
+    updates: int = _field(None, "optimisation steps after each episode, instead of one per env step (0: Alg. 1)")
+    target_update: str = _field(None, "Eq. (7) after every optimisation 'step' (Alg. 1), or once per 'episode'")
+    replay_k: int = _field(None, "future only: goals drawn at minibatch time with P 1 - 1/(1 + replay_k); 0: stored")
+    dtype: str = _field(None, "the networks' numbers (parameters, activations, gradients, Adam): float64 or float32")
+    ground_truth: bool = _field(False, "measure the critic against the optimal Q* at each snapshot (needs tooling/)")
 
     def __post_init__(self):
         check_config(self)  # plain ifs on every field; ValueError naming the field
@@ -227,10 +205,8 @@ def check_config(cfg):
         PointGoalEnv(cfg.dim, dt=cfg.dt, tolerance=cfg.tolerance)  # checks dt and tolerance
 
 
-# ----------------------------------------------------------------------------
-# Networks: actor mu(s, g | theta^mu) and critic Q(s, a, g | theta^Q)
+# ---- Networks: actor mu(s, g | theta^mu) and critic Q(s, a, g | theta^Q) -----
 # UVFA (Sec. II-C): one actor and one critic serve every goal, because the goal is part of their input.
-# ----------------------------------------------------------------------------
 class Agent:
     """Actor, critic, their target copies (Alg. 1, lines 1-2) and their optimisers."""
 
@@ -273,9 +249,7 @@ def policy(actor, o, g):
     return actor.forward(np.concatenate([o, g], axis=1))  # Eq. (2)'s arg max_a Q(s, a, g), learnt as mu(s, g)
 
 
-# ----------------------------------------------------------------------------
-# Replay buffer R
-# ----------------------------------------------------------------------------
+# ---- Replay buffer R ---------------------------------------------------------
 class Batch(NamedTuple):
     """M transitions (s_t, a_t, r_t, s_{t+1}, g, done), each field with a leading axis of M."""
 
@@ -311,10 +285,8 @@ class Ring:
 
 
 class ReplayBuffer(Ring):
-    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten.
-
-    With ``future_goals`` it also keeps, for Config.replay_k, each transition's achieved goal
-    ag_{t+1} and how many transitions of its episode follow it (end_episode, sample).
+    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten.  ``future_goals``
+    (Config.replay_k) also keeps each transition's ag_{t+1} and how many transitions of its episode follow it.
     """
 
     def __init__(self, obs_dim, act_dim, goal_dim, size, future_goals=False):
@@ -343,10 +315,7 @@ class ReplayBuffer(Ring):
         self.ag2[i], self.left[i] = ep.ag[1:], np.arange(ep.T)[::-1]
 
     def sample(self, batch_size, rng, future=None):
-        """A uniform minibatch of N transitions (with replacement), as a Batch.
-
-        ``future``, a MinibatchFuture: each is relabelled at minibatch time (relabel_minibatch_future).
-        """
+        """A uniform minibatch of N transitions (with replacement); ``future`` (a MinibatchFuture) relabels it."""
         i = rng.integers(0, self.n, size=batch_size)  # sample a random minibatch of N transitions from R
         # x.take(i, axis=0) is x[i], the rows i
         batch = Batch(*(x.take(i, axis=0) for x in (self.o, self.a, self.r, self.o2, self.g, self.done)))
@@ -369,16 +338,10 @@ class GoalArchive(Ring):
         return self.goals[:self.n]
 
 
-# ----------------------------------------------------------------------------
-# DDPG losses and the optimisation step, Eq. (4)-(7)
-# ----------------------------------------------------------------------------
+# ---- DDPG losses and the optimisation step, Eq. (4)-(7) ----------------------
 def target_bounds(cfg, reward_range, continuing=False):
-    """The attainable range of Q, used to clip the Bellman target (README, choices).
-
-    With rewards in [r_min, r_max] and r_max paid only on the terminal step (as in
-    the paper's tasks: +100 ends the episode), any return lies in
-    [r_min / (1 - gamma), r_max].  A continuing task (PointMaze) can pay r_max on
-    every step, so its returns reach r_max / (1 - gamma).
+    """The attainable range of Q, which clips the Bellman target (README, choices): [r_min / (1 - gamma), r_max] when
+    r_max is paid only on the terminal step (the paper's +100), up to r_max / (1 - gamma) for a continuing task.
     """
     if not cfg.clip_target or reward_range is None:
         return -np.inf, np.inf
@@ -388,12 +351,8 @@ def target_bounds(cfg, reward_range, continuing=False):
 
 
 def bellman_target(agent, r, o2, g, done, gamma, bounds, critic="target"):
-    """y for a batch of transitions, computed with the target networks (Alg. 1).
-
-    A transition that reached its goal (done = 1) is terminal and does not
-    bootstrap (README, erratum 5).  A time-limit cut-off is not terminal: its
-    done flag is 0.  ``critic="online"`` puts the online critic theta^Q in place
-    of Q' (the paper's printed Max HER target, erratum 3).
+    """y for a batch, with the target networks (Alg. 1).  A transition that reached its goal (done = 1) does not
+    bootstrap (erratum 5); a time-limit cut-off is not terminal.  ``critic="online"``: theta^Q in Q's place (erratum 3).
     """
     a2, _ = policy(agent.actor_targ, o2, g)  # mu'(s', g)      (B, act_dim)
     q_next = agent.critic_targ if critic == "target" else agent.critic
@@ -414,10 +373,8 @@ def compute_loss_q(agent, batch, gamma, bounds, out=None):
 def compute_loss_pi(agent, o, g, action_l2=0.0, out=None):
     """Eq. (6): ascend J = 1/N sum Q(s, mu(s, g), g).  Returns -J and d(-J)/dtheta^mu (into ``out`` if given).
 
-    The chain rule: dJ/dtheta^mu = dQ/da (from the critic's *input* gradient)
-    times da/dtheta^mu (the actor's backward pass).  The critic is only read.
-    ``action_l2`` > 0 adds OpenAI baselines' penalty action_l2 * mean(a^2) to -J (not in
-    the paper; studies/README.md, "Beyond the paper"): it keeps the tanh output away from +-1.
+    dJ/dtheta^mu is dQ/da, the critic's *input* gradient, times da/dtheta^mu, the actor's backward pass.
+    ``action_l2`` adds OpenAI baselines' penalty action_l2 * mean(a^2) to -J (not in the paper).
     """
     a, actor_cache = policy(agent.actor, o, g)  # a = mu(s, g)     (N, act_dim)
     q, critic_cache = q_value(agent.critic, o, a, g)
@@ -437,9 +394,8 @@ class Diverged(RuntimeError):
 
 
 def optimise(agent, batch, cfg, bounds):
-    """Alg. 1, "Perform one step of optimization" on a sampled minibatch: critic, actor, targets.
-
-    Returns (critic loss, actor loss); raises Diverged if either is not finite.
+    """Alg. 1, "Perform one step of optimization" on a minibatch: critic, actor, targets.  Returns (critic loss, actor
+    loss); Diverged if either is not finite.
     """
     with np.errstate(over="ignore", invalid="ignore"):  # a non-finite loss is reported below
         # The gradients go into the agent's two reused buffers (out=): the same numbers as fresh
@@ -470,9 +426,7 @@ def never():
     return False
 
 
-# ----------------------------------------------------------------------------
-# Episodes and hindsight relabelling
-# ----------------------------------------------------------------------------
+# ---- Episodes and hindsight relabelling --------------------------------------
 @dataclass
 class Episode:
     """One episode E of T transitions: states obs[0..T], achieved goals ag[0..T]."""
@@ -509,11 +463,9 @@ class MinibatchFuture(NamedTuple):
 
 
 def relabel_minibatch_future(buffer, i, batch, rng, future):
-    """``future`` at minibatch time (OpenAI baselines' replay_k), not stored as relabel_future's k copies are:
-    stored transitions i, as ``batch``, each given with probability future.p a goal ag[j], j uniform in
-    {t+1, ..., T} of its own episode, with r^ and done^ recomputed.
-
-    The transitions after slot i in the ring are the rest of its episode (stored in order, overwritten oldest first).
+    """``future`` at minibatch time (OpenAI baselines' replay_k), not stored: each sampled transition i is given, with
+    probability future.p, the goal ag[j] for j uniform in {t+1, ..., T} of its own episode, r^ and done^ recomputed.
+    The ring's slots after i hold the rest of its episode (stored in order, overwritten oldest first).
     """
     her = rng.random(len(i)) < future.p  # which transitions are replayed with a new goal
     j = (i + rng.integers(0, buffer.left[i] + 1)) % buffer.size  # transition t' in {t..T-1}: its ag_{t'+1}
@@ -573,10 +525,8 @@ def relabel_random(ep, ctx):
 
 
 def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds, terminal=True, critic="target"):
-    """delta_t^2 of Eq. (8) for transitions ``t`` of ``ep``, each with its own goal: (M,).
-
-    r^ and done^ are recomputed for each goal, and y uses the target networks (Eq. 5).
-    ``terminal=False`` and ``critic="online"`` give the paper's printed target (errata 5 and 3).
+    """delta_t^2 of Eq. (8) for transitions ``t`` of ``ep``, each with its own goal: (M,).  r^ and done^ are recomputed
+    for each goal; ``terminal=False`` and ``critic="online"`` give the printed target (errata 5 and 3).
     """
     batch = relabelled_transitions(ep, t, goals, env)
     done = batch.done if terminal else np.zeros_like(batch.done)
@@ -597,17 +547,14 @@ def max_her_rows(T):
 def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target", rows=None, poll=never):
     """Max HER (Alg. 1, bottom; Eq. 9-10).  Returns (g_new, delta for every candidate).
 
-    Candidates g^_i = ag[i], i = 1..T: every state the episode reached.  For each,
-    every transition t gets r^_t and done^_t recomputed, and
+    The candidates are every state the episode reached, g^ = ag[i], i = 1..T; for each, every transition's r^_t and
+    done^_t are recomputed and
 
         delta(g^) = sum_t ( Q(s_t, a_t, g^) - (r^_t + gamma Q'(s_{t+1}, mu'(s_{t+1}, g^), g^)) )^2
 
-    with the *target* networks inside the target, as in the training target of
-    Alg. 1 (the paper writes theta^Q in Q' here; README, erratum 3).  The T x T
-    (candidate, transition) pairs go through the networks in batches of about
-    ``rows`` pairs (default max_her_rows(T)): one batch for the paper's T = 100;
-    PointMaze's T = 300 (90,000 pairs) in fifteen of 6,000, which bounds the memory,
-    keeps the temporaries in cache and gives the same deltas to rounding.
+    with the *target* networks in the target, as in Alg. 1's training target (the paper prints theta^Q: erratum 3).
+    The T x T pairs go through the networks in batches of about ``rows`` pairs (max_her_rows): one for T = 100,
+    fifteen for PointMaze's T = 300, the same deltas to rounding with bounded memory.
     """
     T = ep.T
     cand = ep.ag[1:]  # (T, goal_dim) candidate goals: for g^ in E, every state the episode reached
@@ -631,14 +578,11 @@ def relabel_max(ep, ctx):
 
 # -- Beyond the paper: variants of Bellman-error goal selection (studies/README.md, "Beyond the paper") --
 def relabel_max_soft(ep, ctx):
-    """Max-soft: k goals per transition, each ag[j] drawn with probability proportional to delta(ag[j])^alpha.
+    """Max-soft: k goals per transition, each ag[j] with probability proportional to delta(ag[j])^alpha.
 
-    Prioritized Experience Replay's idea (sample by TD error to a power alpha)
-    applied to goals instead of transitions: alpha = 0 is `episode`, and as
-    alpha -> infinity every draw lands on Max HER's goal.  No importance weights:
-    the critic is conditioned on the goal, so which goals it is trained on
-    changes where it is accurate but not the Bellman target of any (s, a, g) -- because the
-    tasks here are deterministic (studies/README.md, "Beyond the paper").
+    Prioritized replay's idea applied to goals: alpha = 0 is `episode`, alpha -> infinity is Max HER.  No
+    importance weights: the critic is conditioned on the goal, and in these deterministic tasks the choice of goals
+    changes where it is accurate, not any (s, a, g)'s target (studies/README.md, "Beyond the paper").
     """
     _, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic, poll=ctx.poll)
     top = delta.max()
@@ -649,12 +593,8 @@ def relabel_max_soft(ep, ctx):
 
 
 def relabel_max_future(ep, ctx):
-    """Max-future: per transition, k future candidates as `future` draws them, keeping the one
-    with the largest squared Bellman error *for that transition*.
-
-    Scores (transition, goal) pairs rather than whole episodes, close to Hindsight
-    Goal Ranking (Luu & Yoo, 2019), which ranks relabelled goals by TD error.
-    Unweighted, for the reason given in relabel_max_soft.
+    """Max-future: per transition, k future candidates drawn as `future` draws them, keeping the one of largest
+    squared Bellman error for that transition (close to Hindsight Goal Ranking, Luu & Yoo 2019).  Unweighted.
     """
     t = np.repeat(np.arange(ep.T), ctx.k)
     j = ctx.rng.integers(t + 1, ep.T + 1)  # as in relabel_future: never looks backwards
@@ -664,11 +604,8 @@ def relabel_max_future(ep, ctx):
 
 
 def relabel_future_max(ep, ctx):
-    """Future + max: future's k goals per transition, plus the episode once more with Max HER's goal.
-
-    Keeps future's coverage of reachable goals and adds the goal the critic is
-    most wrong about, a mixture in the spirit of curriculum-guided HER (Fang et
-    al., 2019), which trades goal proximity against diversity.
+    """Future + max: future's k goals per transition, plus the episode once more with Max HER's goal (coverage plus
+    the goal the critic is most wrong about, as curriculum-guided HER trades proximity against diversity).
     """
     t1, g1 = relabel_future(ep, ctx)
     t2, g2 = relabel_max(ep, ctx)
@@ -708,16 +645,11 @@ STRATEGIES = {  # the paper's six, then the variants of "Beyond the paper"
 }
 
 
-# ----------------------------------------------------------------------------
-# Exploration, Sec. IV-B
-# ----------------------------------------------------------------------------
+# ---- Exploration, Sec. IV-B --------------------------------------------------
 class EpsilonGreedy:
-    """With probability eps a uniform random action, else mu(s, g) (Sec. IV-B), plus Gaussian noise if
-    ``cfg.action_noise`` (OpenAI baselines' HER: its random_eps is eps held at 0.3, its noise_eps 0.2).
-
-    eps <- max(eps_min, eps_decay * eps) after every step or every episode,
-    as ``cfg.eps_schedule`` says (README, erratum 4).  Random actions are drawn
-    from the run's own Generator, not from the env's action space.
+    """With probability eps a uniform random action, else mu(s, g) (Sec. IV-B), plus ``cfg.action_noise``'s Gaussian
+    noise (OpenAI baselines' HER).  eps <- max(eps_min, eps_decay * eps) after every step or every episode
+    (cfg.eps_schedule; erratum 4).  Random actions come from the run's own Generator.
     """
 
     def __init__(self, cfg, action_space, rng):
@@ -741,9 +673,7 @@ class EpsilonGreedy:
             self.eps = max(self.cfg.eps_min, self.eps * self.cfg.eps_decay)  # decay exploration factor
 
 
-# ----------------------------------------------------------------------------
-# Training: Algorithm 1
-# ----------------------------------------------------------------------------
+# ---- Training: Algorithm 1 ---------------------------------------------------
 class RunGenerators(NamedTuple):
     """A run's independent random streams, all from one seed: same seed, same numbers."""
 
@@ -789,12 +719,11 @@ class Interrupted(Exception):
 class Schedule:
     """When and on what the agent learns, called by train() at Algorithm 1's points.
 
-    Alg. 1 (the paper's tasks): one optimisation step after every environment step, the relabelled
-    transitions stored in R.  OpenAI baselines' recipe (Fetch; docs/reference.md), by Config: ``updates``
-    steps after each episode instead, the targets once after them (``target_update``), ``future``'s goals
-    drawn at minibatch time instead of stored (``replay_k``), the input statistics updated with what is
-    stored (``normalise``).  ``poll`` (``should_stop``) runs after every environment step and before each
-    per-episode update; train() hands it to Max HER's scoring and the evaluation episodes too.
+    Alg. 1: one optimisation step after every env step, the relabelled transitions stored in R.  OpenAI baselines'
+    recipe (docs/reference.md), by Config: ``updates`` steps after each episode instead, the targets once after them
+    (``target_update``), future's goals drawn at minibatch time (``replay_k``), input statistics (``normalise``).
+    ``poll`` raises Interrupted once ``should_stop()``: after every env step, before each update, and in Max HER's
+    scoring and the evaluation episodes.
     """
 
     def __init__(self, cfg, agent, buffer, env, rng, bounds, should_stop=never):
@@ -857,66 +786,6 @@ class RunState(NamedTuple):
     env: object  # the training env: its Generator (env.np_random) draws the next episode
 
 
-class Checkpoint:
-    """Episode-level checkpoints of one run in the file ``path``: every ``every`` episodes, the state between two
-    episodes (RunState: the networks, their optimisers and statistics, R, the archive, epsilon, every Generator,
-    the training env's Generator and the recorder's rows), written atomically with pickle.  A stopped run trained
-    again with the same checkpoint resumes after the last episode saved, with the numbers of a run never stopped.
-    ``key`` (the repository's: a digest of the code) must match the saved one, else the file is stale and the run
-    starts afresh.  A checkpoint is a pickle: load only your own."""
-
-    def __init__(self, path, every=50, key=None):
-        require((is_integer(every) and every >= 1, f"every must be a positive integer, got {every!r}"))
-        self.path, self.every, self.key = os.fspath(path), every, key
-
-    def save(self, state, episode):
-        """After episode ``episode``: write the checkpoint if it is due."""
-        if episode % self.every:
-            return
-        head = {"episode": episode, "key": self.key, "config": dataclasses.asdict(state.cfg)}
-        blob = {"agent": state.agent, "buffer": state.buffer, "archive": state.archive, "eps": state.explore.eps,
-                "rng": [g.bit_generator.state for g in state.rng], "env_rng": state.env.np_random.bit_generator.state,
-                "log": state.log.state()}
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        atomic_write(self.path, lambda f: [pickle.dump(x, f, protocol=pickle.HIGHEST_PROTOCOL) for x in (head, blob)])
-
-    def read(self, whole=False):
-        """The file's head, {"episode", "key", "config"} (read alone: cheap), or (head, state) if ``whole``; None if
-        there is no file."""
-        try:
-            with open(self.path, "rb") as f:
-                head = pickle.load(f)
-                require((isinstance(head, dict) and {"episode", "key", "config"} <= head.keys(), "no checkpoint head"))
-                return (head, pickle.load(f)) if whole else head
-        except FileNotFoundError:
-            return None
-        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError) as err:
-            raise ValueError(f"{self.path} is not a readable checkpoint ({type(err).__name__}: {err})") from None
-
-    def current(self, cfg):
-        """The episode the checkpoint of ``cfg`` would go on after (0: none, or made by other code)."""
-        head = self.read()
-        if head is None:
-            return 0
-        require((head["config"] == dataclasses.asdict(cfg.resolved()), f"{self.path} is the checkpoint of another run (its "
-                 "config differs)"))
-        return head["episode"] if head["key"] == self.key else 0  # other code: the run starts afresh
-
-    def restore(self, state):
-        """Put the saved state into ``state`` (in place); returns the last episode saved, 0 if there is none."""
-        if not self.current(state.cfg):
-            return 0
-        head, blob = self.read(whole=True)
-        for name in ("agent", "buffer", "archive"):  # in place: the schedule and the strategies hold these objects
-            vars(getattr(state, name)).update(vars(blob[name]))
-        state.explore.eps = blob["eps"]
-        for g, saved in zip(state.rng, blob["rng"]):
-            g.bit_generator.state = saved
-        state.env.np_random.bit_generator.state = blob["env_rng"]
-        state.log.load_state(blob["log"])
-        return head["episode"]
-
-
 class NoCheckpoint:
     """train()'s default: nothing saved, nothing restored."""
 
@@ -952,13 +821,9 @@ def dims_of(env):
 def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None, checkpoint=None):
     """Train one agent by Algorithm 1; returns the history (a dict of arrays, docs/reference.md).
 
-    ``env_factory()`` builds a goal environment: the paper's task for ``cfg`` by default, or any env
-    with Gymnasium's goal-env API (checked at every call by the repository's tooling.checks.checked_train).
-    ``callback(episode, row)`` is called after every episode with its metrics.  ``should_stop()`` is polled
-    at every env step, update, scoring batch and evaluation step (Schedule.poll): once true, training stops, the
-    unfinished episode is dropped and the history is marked "interrupted".  ``recorder`` is built as
-    recorder(cfg, env, eval_envs, eval_rng) (default Recorder) and called once at the end of each episode.
-    ``checkpoint`` (a Checkpoint) is saved after the episodes it is due and, if its file exists, restored first.
+    ``env_factory()``: a goal env (default: the paper's task of ``cfg``).  ``callback(episode, row)`` after every
+    episode.  ``should_stop()``: once true, the unfinished episode is dropped and the history marked "interrupted".
+    ``recorder(cfg, env, eval_envs, eval_rng)``: default Recorder.  ``checkpoint``: saved when due, restored first.
     """
     if not isinstance(cfg, Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
@@ -1010,9 +875,7 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     return log.history(agent)
 
 
-# ----------------------------------------------------------------------------
-# What train() records besides learning: metrics, the paper's evaluation, Q-landscape snapshots
-# ----------------------------------------------------------------------------
+# ---- What train() records besides learning: metrics, the paper's evaluation, Q-landscape snapshots ----
 # A critic whose mean squared Bellman error stays above (DIVERGED_SPAN x the width of Q's attainable
 # range)^2 for DIVERGED_EPISODES episodes has diverged, though its numbers are finite (the paper's
 # algorithm as printed: |Q| near 1e8).  A run that reached 0.9 evaluation success and ends below
@@ -1028,9 +891,8 @@ EVALUATED = ("eval_success", "eval_return", "eval_success_any", "eval_success_la
 
 
 class Recorder:
-    """train()'s recording hook: per-episode metrics by name (METRICS), the paper's evaluation and
-    Q-landscape snapshots.  A replacement passed as ``train(cfg, recorder=...)`` is built the same way and
-    needs the same ``record``, ``history``, ``diverged``, ``failed`` and ``interrupted``.
+    """train()'s recording hook: per-episode metrics by name (METRICS), the paper's evaluation, Q-landscape snapshots.
+    A replacement (``train(cfg, recorder=...)``) is built the same way and has the same attributes.
     """
 
     measures_q_star = False  # Config.ground_truth needs a recorder that does (tooling.record.GroundTruthRecorder)
@@ -1065,8 +927,7 @@ class Recorder:
         snapshot = every and (episode % every == 0 or episode in (1, self.cfg.episodes))
         row.update(dict.fromkeys(EVALUATED, np.nan))
         ev = None
-        due = (episode - 1) % self.cfg.eval_every == 0 or episode == self.cfg.episodes  # the first, every k-th, the last
-        if self.eval_envs and due:
+        if self.eval_envs and evaluation_due(episode, self.cfg.eval_every, self.cfg.episodes):
             ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
                           record=snapshot and self.measures_q_star, poll=self.poll)  # paths: against_q_star's
             row["eval_success_any"], row["eval_success_last"] = ev["success"].mean(), ev["final"].mean()
@@ -1136,11 +997,16 @@ class Recorder:
         return out
 
 
+def evaluation_due(episode, eval_every, episodes):
+    """Whether train() evaluates after episode ``episode`` (1-based): the first, every eval_every-th, the last."""
+    return (episode - 1) % eval_every == 0 or episode == episodes
+
+
 def collapse(eval_success, reached, task_episodes):
-    """'reached 0.9 ... ended at 0.29' if a run that reached 0.9 evaluation success ends below COLLAPSED_BELOW
-    (the mean of its last 10 episodes), else None.  Only for a run long enough to tell: at least half its task's
-    default length (``task_episodes``: 50 in 1D, 150 in 2D), by when the studies' runs have settled, and 10
-    episodes past the first 90%, so that the end it is judged by is not the episodes that reached it."""
+    """'reached 0.9 ... ended at 0.29' if a run that reached 0.9 evaluation success ends (its last 10 episodes) below
+    COLLAPSED_BELOW, else None.  Judged only for a run of at least half its task's default length and 10 episodes
+    past its first 90%, so that the end it is judged by is not the episodes that reached it.
+    """
     if reached is None or len(eval_success) < max(reached + 10, task_episodes // 2):
         return None
     final = float(np.mean(eval_success[-10:]))
@@ -1195,10 +1061,9 @@ def _percentiles(values, level):
 
 
 def relabel_stats(ep, goals, done):
-    """What the relabelling added: (fraction of successful transitions, mean time of the
-    goal in the episode as j / T for goal = ag[j] (NaN if from elsewhere), mean
-    distance of the goal to the episode's true goal, spread of the goals = RMS distance
-    from their mean).  NaNs when nothing was added."""
+    """What the relabelling added: (fraction of successful transitions, mean j / T of goals ag[j] (NaN if from
+    elsewhere), mean distance to the episode's true goal, spread: RMS distance from their mean); NaNs if nothing.
+    """
     if len(goals) == 0:
         return np.nan, np.nan, np.nan, np.nan
     match = np.all(goals[:, None, :] == ep.ag[None, 1:, :], axis=2)  # (M, T): goal == ag[j]
@@ -1224,9 +1089,7 @@ def q_landscape(critic, env, n=41):
     return q.reshape(n, n), xs, ys
 
 
-# ----------------------------------------------------------------------------
-# The command line: python maxher.py --dim 1 --strategy max
-# ----------------------------------------------------------------------------
+# ---- The command line: python maxher.py --dim 1 --strategy max ---------------
 # One colour per strategy in every figure of the project (notebook, READMEs, studies), from Okabe and Ito's palette
 # for colour-blind readers: max, future and episode are blue, orange and reddish purple.  Others take the cycle.
 COLOURS = {"none": "#999999", "final": "#009E73", "future": "#E69F00", "episode": "#CC79A7", "random": "#D55E00",
@@ -1334,10 +1197,8 @@ def summary_table(groups):
 
 
 def plot_curves(groups, title="", dim=None):
-    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band = +-1 std (clipped to the data's range).
-
-    Runs of different lengths (one that diverged or was interrupted) are padded with NaN, so the mean at
-    each episode is over the runs that got there; an x marks where a diverged run stopped.
+    """Fig. 1-4 for {strategy: [history, ...]}: mean over seeds, band +-1 std (within the data's range).  Shorter runs
+    (diverged, interrupted) are padded with NaN, so each episode's mean is over the runs that got there.
     """
     import matplotlib.pyplot as plt
 
@@ -1392,100 +1253,6 @@ def save_figure(fig, path):
     plt.close(fig)
 
 
-RELABEL_PANELS = (("relabel_time", "when in its episode the goal was reached (j / T)"),
-                  ("relabel_distance", "distance of the goal to the true goal"),
-                  ("relabel_success", "relabelled transitions that succeed"))
-
-
-def plot_relabelling(groups_by_dim, strategies):
-    """What each strategy relabels with, {dim: {strategy: [history, ...]}}: a row per task, a column per statistic
-    of RELABEL_PANELS, each the mean over seeds, smoothed over 10 episodes (trailing_mean)."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(groups_by_dim), len(RELABEL_PANELS), figsize=(13, 3.4 * len(groups_by_dim)),
-                             squeeze=False)
-    for row, (dim, groups) in zip(axes, groups_by_dim.items()):
-        for ax, (key, label) in zip(row, RELABEL_PANELS):
-            for s in strategies:
-                with warnings.catch_warnings():  # an episode with no relabelled goal is NaN in every seed
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    mean = np.nanmean([h[key] for h in groups[s]], axis=0)
-                ax.plot(np.arange(1, len(mean) + 1), trailing_mean(mean), color=COLOURS.get(s), ls=DASHES.get(s, "-"),
-                        lw=1.8, label=s)
-            ax.set_title(f"{dim}D: {label}", fontsize=10)
-            ax.grid(alpha=0.3)
-    for ax in axes[-1]:
-        ax.set_xlabel("training episode")
-    fig.suptitle(f"line: mean over {len(next(iter(groups_by_dim.values()))[strategies[0]])} seeds, "
-                 "smoothed over 10 episodes", fontsize=11)
-    return legend_below(fig, axes[0, 0], per_row=len(strategies))
-
-
-def plot_candidates(ep, delta, half_width=1.5):
-    """Max HER's delta(g^) for every candidate g^ = ag[j] of a 2D episode (max_her_scores): over j, and at the
-    states themselves in the square [-half_width, half_width]^2 (the 2D task's); a star marks arg max delta."""
-    import matplotlib.pyplot as plt
-
-    j = int(np.argmax(delta)) + 1
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    ax1.plot(np.arange(1, ep.T + 1), delta, ".-", color=COLOURS["max"])
-    ax1.plot(j, delta[j - 1], "k*", ms=14)
-    ax1.set(xlabel=r"candidate $\hat g$ = ag[j], j", ylabel=r"$\delta(\hat g)$",
-            title="Max HER's score over the candidates (star: its pick)")
-    dots = ax2.scatter(*ep.ag[1:].T, c=delta, cmap="viridis", s=18)
-    ax2.plot(*ep.ag[0], "ko", label="start")
-    ax2.plot(*ep.goal, "kx", ms=10, label="true goal")
-    ax2.plot(*ep.ag[j], "k*", ms=14, label="chosen goal")
-    ax2.set(xlim=(-half_width, half_width), ylim=(-half_width, half_width), aspect="equal",
-            title=r"the episode, coloured by $\delta(\hat g)$")
-    fig.colorbar(dots, ax=ax2, label=r"$\delta(\hat g)$, summed squared Bellman error")
-    ax2.legend(loc="upper left", bbox_to_anchor=(1.35, 1.0))  # beside the axes, off the data
-    fig.tight_layout()
-    return fig
-
-
-def median_run(hists):
-    """The run whose final evaluation success (mean of its last 10 episodes) is its group's median: a typical run."""
-    order = np.argsort([np.mean(h["eval_success"][-10:]) for h in hists], kind="stable")
-    return hists[order[len(hists) // 2]]
-
-
-def landscape_grid(groups, dim, episodes, strategies):
-    """Fig. 5 (1D) or Fig. 6 (2D) from each strategy's median run: a row per strategy, a column per episode.
-
-    2D: Q(s = [x, y], a = 0, g = 0), as the paper draws it.  1D: Q(s, a, g = 0) - Q(s, 0, 0), the effect of
-    the action alone; Q itself changes with s far more than with a (one step moves s by 0.1 on a line 10
-    long), so at its own colour scale the paper's Fig. 5 shows only vertical bands.
-    """
-    import matplotlib.pyplot as plt
-
-    rows = [median_run(groups[s]) for s in strategies]
-    fig, axes = plt.subplots(len(rows), len(episodes), figsize=(2.6 * len(episodes), 2.1 * len(rows)),
-                             sharex=True, sharey=True, squeeze=False)
-    for row, hist in zip(axes, rows):
-        snaps = hist["q_snapshots"]
-        xs, ys = snaps["axes"]
-        for ax, e in zip(row, episodes):
-            k = int(np.argmin(np.abs(snaps["episode"] - e)))
-            q = snaps["q"][k]
-            if dim == 1:  # rows are actions: subtract the row of a = 0
-                q = q - q[np.argmin(np.abs(ys))][None, :]
-            style = dict(cmap="RdBu_r", vmin=-3, vmax=3) if dim == 1 else dict(cmap="viridis", vmin=-50, vmax=100)
-            image = ax.imshow(q, origin="lower", extent=(xs[0], xs[-1], ys[0], ys[-1]), aspect="auto", **style)
-            ax.set_title(f"{hist['config']['strategy']} (seed {hist['config']['seed']}), ep. {snaps['episode'][k]}",
-                         fontsize=9)
-    for ax in axes[-1]:
-        ax.set_xlabel("s" if dim == 1 else "x")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("a" if dim == 1 else "y")
-    fig.suptitle("Fig. 5 redrawn: Q(s, a, g=0) - Q(s, 0, 0), the action's effect" if dim == 1
-                 else "Fig. 6: Q(s=[x, y], a=0, g=0)")
-    fig.tight_layout()
-    fig.colorbar(image, ax=axes, shrink=0.6, label="Q(s, a, 0) - Q(s, 0, 0)" if dim == 1
-                 else "Q (colour range -50 to 100, the attainable range)")
-    return fig
-
-
 def metrics_csv(hist, columns=("episode", *METRICS)):
     """One run's per-episode metrics as CSV text: a row per episode, a column per metric (10 significant digits)."""
     rows = [",".join(columns)] + [",".join(f"{v:.10g}" for v in row) for row in zip(*(hist[c] for c in columns))]
@@ -1529,9 +1296,10 @@ def workers_for(jobs, n_runs):
 
 
 def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
-    """Train every config, in at most ``jobs`` worker processes (never more than the runs or usable CPUs), and
-    return the histories in input order.  A run seeds itself from its config, so ``jobs`` changes no number.
-    Once ``should_stop()``, no run starts and the running ones stop at their last finished episode."""
+    """Train every config in at most ``jobs`` worker processes (never more than runs or usable CPUs); the histories
+    in input order, the same numbers for any ``jobs``.  Once ``should_stop()``, no run starts and the running ones
+    stop at their last finished episode.
+    """
     workers, histories = workers_for(jobs, len(configs)), {}
     if workers == 1:
         for i, cfg in enumerate(configs):
@@ -1568,9 +1336,10 @@ def main(argv=None):
 
 
 def standalone_main(argv=None):
-    """The command line of the six files alone: train over seeds in parallel, print the table, write each run's
-    metrics as CSV and the curves as PNG.  Exit 0 when every run completed (a collapse is a warning), 1 when one
-    could not, 128 + the signal when stopped (SIGINT, SIGTERM, SIGHUP: what finished is kept), 2 for a bad flag."""
+    """The command line of the six files alone: runs over seeds in parallel, the table, each run's CSV and the PNG.
+    Exit 0 when every run completed (a collapse is a warning), 1 when one could not, 128 + the signal when stopped
+    (what finished is kept), 2 for a bad flag.
+    """
     p = Parser(prog="maxher.py", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                description="DDPG + HER with Max HER goal selection on the paper's 1D and 2D tasks.  This is the "
                "command line of the six design files alone; flags marked 'needs the repository' and its modes "

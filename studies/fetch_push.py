@@ -23,7 +23,7 @@ import sys
 
 import numpy as np
 
-from maxher import COLOURS, DASHES, save_figure
+from maxher import COLOURS, DASHES, evaluation_due, save_figure
 from nets import atomic_write_text
 from tooling import json_text
 from tooling.runs import load_saved
@@ -36,7 +36,7 @@ def evaluations(hist):
     """(training steps at each evaluation, its success): the history repeats an evaluation until the next one."""
     cfg = hist["config"]
     episodes = len(hist["episode"])
-    due = [m for m in range(1, episodes + 1) if (m - 1) % cfg["eval_every"] == 0 or m == cfg["episodes"]]
+    due = [m for m in range(1, episodes + 1) if evaluation_due(m, cfg["eval_every"], cfg["episodes"])]
     steps = np.cumsum(hist["train_length"])
     return steps[np.array(due) - 1], hist["eval_success"][np.array(due) - 1]
 

@@ -36,7 +36,8 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import STRATEGIES, Checkpoint, Config, Parser, bootstrap_ci, bootstrap_diff_ci, count_type  # noqa: F401
+from maxher import STRATEGIES, Config, Parser, bootstrap_ci, bootstrap_diff_ci, count_type  # noqa: F401
+from tooling.checkpoint import Checkpoint
 # (bootstrap_ci and bootstrap_diff_ci: the core's, which the other studies import from here too)
 from nets import atomic_write_text
 from tooling import finite_or_none

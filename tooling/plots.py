@@ -1,4 +1,4 @@
-"""Figures beyond the core's (maxher.py: COLOURS, plot_curves, landscape_grid, save_figure).
+"""Figures beyond the core's (maxher.py: COLOURS, plot_curves, save_figure; the notebook's own).
 
     plot_trajectories(result, dim, walls)  noise-free evaluation episodes (python maxher.py --eval)
     draw_walls(ax, walls)                  a maze's walls

@@ -108,7 +108,7 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
     ``get_executor()``; tooling/cluster.py) the runs are submitted to it instead,
     ``jobs`` is unused, and the same holds, with ``stop`` (an object with ``set()``
     and ``is_set()`` that the executor's workers can see) telling running runs to stop.
-    ``checkpoints(cfg)``: the run's maxher.Checkpoint, or None: a run stopped and trained again goes on from it.
+    ``checkpoints(cfg)``: the run's tooling.checkpoint.Checkpoint, or None: a run stopped and trained again goes on from it.
     ``progress(cfg, episode, row)``, if given, is called after every episode in the process that trains the run (a
     worker's output is this one's stderr; an executor's workers are not called).
     """
@@ -372,12 +372,12 @@ def save_run(hist, folder):
         os.remove(os.path.join(folder, CHECKPOINT))
 
 
-CHECKPOINT = "checkpoint.pkl"  # a run folder's episode-level checkpoint (maxher.Checkpoint), while it is unfinished
+CHECKPOINT = "checkpoint.pkl"  # a run folder's episode-level checkpoint (tooling.checkpoint.Checkpoint), while it is unfinished
 
 
 def checkpoint_in(folder, every):
-    """The maxher.Checkpoint of the run in ``folder`` (keyed to the code), or None if ``every`` is 0."""
-    from maxher import Checkpoint
+    """The tooling.checkpoint.Checkpoint of the run in ``folder`` (keyed to the code), or None if ``every`` is 0."""
+    from tooling.checkpoint import Checkpoint
 
     return Checkpoint(os.path.join(folder, CHECKPOINT), every, key=code_digest()) if every else None
 

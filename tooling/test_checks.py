@@ -13,6 +13,7 @@ from envs import Box
 from maxher import Config
 from test_maxher import TINY, GymLikeMaze, TinyGoalEnv
 from tooling import checks, gymgoal
+from tooling.checkpoint import Checkpoint
 from tooling.checks import checked_train
 
 
@@ -338,7 +339,7 @@ def test_a_stopped_fetch_push_run_resumes_from_its_checkpoint_bit_for_bit(tmp_pa
 
     cfg = maxher.Config(env="FetchPush-v4", strategy="future", episodes=10, seed=7, eval_every=2, n_eval=2)
     whole = checked_train(cfg)
-    checkpoint, done, seen = maxher.Checkpoint(tmp_path / "c.pkl", every=3), [], []
+    checkpoint, done, seen = Checkpoint(tmp_path / "c.pkl", every=3), [], []
     checked_train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 5, checkpoint=checkpoint)
     again = checked_train(cfg, callback=lambda m, row: seen.append(m), checkpoint=checkpoint)
     assert seen[0] == 4

@@ -1,0 +1,70 @@
+"""Episode-level checkpoints of one run: train(cfg, checkpoint=Checkpoint(path, every, key)) saves the state
+between two episodes (maxher.RunState) every ``every`` episodes and, if the file exists, goes on from it."""
+
+import dataclasses
+import os
+import pickle
+
+from envs import is_integer
+from maxher import require
+from nets import atomic_write
+
+
+class Checkpoint:
+    """Episode-level checkpoints of one run in the file ``path``: every ``every`` episodes, the state between two
+    episodes (RunState: the networks, their optimisers and statistics, R, the archive, epsilon, every Generator,
+    the training env's Generator and the recorder's rows), written atomically with pickle.  A stopped run trained
+    again with the same checkpoint resumes after the last episode saved, with the numbers of a run never stopped.
+    ``key`` (the repository's: a digest of the code) must match the saved one, else the file is stale and the run
+    starts afresh.  A checkpoint is a pickle: load only your own."""
+
+    def __init__(self, path, every=50, key=None):
+        require((is_integer(every) and every >= 1, f"every must be a positive integer, got {every!r}"))
+        self.path, self.every, self.key = os.fspath(path), every, key
+
+    def save(self, state, episode):
+        """After episode ``episode``: write the checkpoint if it is due."""
+        if episode % self.every:
+            return
+        head = {"episode": episode, "key": self.key, "config": dataclasses.asdict(state.cfg)}
+        blob = {"agent": state.agent, "buffer": state.buffer, "archive": state.archive, "eps": state.explore.eps,
+                "rng": [g.bit_generator.state for g in state.rng], "env_rng": state.env.np_random.bit_generator.state,
+                "log": state.log.state()}
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        atomic_write(self.path, lambda f: [pickle.dump(x, f, protocol=pickle.HIGHEST_PROTOCOL) for x in (head, blob)])
+
+    def read(self, whole=False):
+        """The file's head, {"episode", "key", "config"} (read alone: cheap), or (head, state) if ``whole``; None if
+        there is no file."""
+        try:
+            with open(self.path, "rb") as f:
+                head = pickle.load(f)
+                require((isinstance(head, dict) and {"episode", "key", "config"} <= head.keys(), "no checkpoint head"))
+                return (head, pickle.load(f)) if whole else head
+        except FileNotFoundError:
+            return None
+        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError) as err:
+            raise ValueError(f"{self.path} is not a readable checkpoint ({type(err).__name__}: {err})") from None
+
+    def current(self, cfg):
+        """The episode the checkpoint of ``cfg`` would go on after (0: none, or made by other code)."""
+        head = self.read()
+        if head is None:
+            return 0
+        require((head["config"] == dataclasses.asdict(cfg.resolved()), f"{self.path} is the checkpoint of another run (its "
+                 "config differs)"))
+        return head["episode"] if head["key"] == self.key else 0  # other code: the run starts afresh
+
+    def restore(self, state):
+        """Put the saved state into ``state`` (in place); returns the last episode saved, 0 if there is none."""
+        if not self.current(state.cfg):
+            return 0
+        head, blob = self.read(whole=True)
+        for name in ("agent", "buffer", "archive"):  # in place: the schedule and the strategies hold these objects
+            vars(getattr(state, name)).update(vars(blob[name]))
+        state.explore.eps = blob["eps"]
+        for g, saved in zip(state.rng, blob["rng"]):
+            g.bit_generator.state = saved
+        state.env.np_random.bit_generator.state = blob["env_rng"]
+        state.log.load_state(blob["log"])
+        return head["episode"]

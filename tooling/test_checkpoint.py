@@ -1,0 +1,77 @@
+"""Tests of tooling/checkpoint.py: a run stopped and trained again from its checkpoint has the numbers of a run
+never stopped."""
+
+import dataclasses
+import pickle
+
+import numpy as np
+import pytest
+
+import maxher
+from maxher import Config, train
+from tooling.checkpoint import Checkpoint
+
+
+@pytest.mark.parametrize("cfg", [Config(dim=1, strategy="max", episodes=12, seed=3),
+                                 Config(dim=2, strategy="random", episodes=12, seed=1),
+                                 Config(dim=2, strategy="future", episodes=12, seed=2, dtype="float32")],
+                         ids=["1D max", "2D random", "2D future float32"])
+def test_a_stopped_run_resumes_from_its_checkpoint_bit_for_bit(cfg, tmp_path):
+    """Catches a checkpoint that misses any state the next episodes read (a Generator, the env's, epsilon, R, the
+    archive random draws from, Adam's moments, the recorder's rows): a run stopped after episode 7, with a
+    checkpoint every 4 episodes, trained again from it, against the run never stopped."""
+    whole = train(cfg)
+    checkpoint, done = Checkpoint(tmp_path / "c.pkl", every=4), []
+    cut = train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 7, checkpoint=checkpoint)
+    assert cut["interrupted"] and len(cut["episode"]) == 7
+    seen = []
+    again = train(cfg, callback=lambda m, row: seen.append(m), checkpoint=checkpoint)
+    assert seen[0] == 5  # it went on from the checkpoint of episode 4, not from the start
+    for key in maxher.METRICS:
+        if key != "wall_time":
+            assert np.array_equal(whole[key], again[key], equal_nan=True), key
+    for net in ("actor", "critic", "actor_targ", "critic_targ"):
+        assert np.array_equal(getattr(whole["agent"], net).params.flat, getattr(again["agent"], net).params.flat)
+    assert np.array_equal(whole["agent"].critic_opt.v, again["agent"].critic_opt.v)
+
+
+def test_a_checkpoint_of_other_code_another_run_or_no_checkpoint_at_all(tmp_path):
+    """Catches a checkpoint reused by other code (its key) or another config, and a broken file read as one."""
+    cfg = Config(dim=1, strategy="future", episodes=4, seed=0)
+    train(cfg, checkpoint=Checkpoint(tmp_path / "c.pkl", every=2, key="code A"))
+    seen = []
+    train(cfg, callback=lambda m, row: seen.append(m), checkpoint=Checkpoint(tmp_path / "c.pkl", 2, "code B"))
+    assert seen == [1, 2, 3, 4]  # stale: trained afresh
+    with pytest.raises(ValueError, match="the checkpoint of another run"):
+        train(dataclasses.replace(cfg, seed=1), checkpoint=Checkpoint(tmp_path / "c.pkl", 2, "code B"))
+    (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(ValueError, match="bad.pkl is not a readable checkpoint"):
+        train(cfg, checkpoint=Checkpoint(tmp_path / "bad.pkl"))
+    with pytest.raises(ValueError, match="every must be a positive integer"):
+        Checkpoint(tmp_path / "c.pkl", every=0)
+
+
+def test_a_checkpoint_head_is_read_alone_and_a_ring_is_kept_as_its_filled_rows(tmp_path):
+    """Catches a checkpoint that must be read whole to say whether it is current, and a replay buffer pickled with
+    its empty preallocated rows (534 MB for FetchPush's 10^6), or brought back other than it was."""
+    cfg = Config(dim=1, strategy="future", episodes=4, seed=0)
+    checkpoint = Checkpoint(tmp_path / "c.pkl", every=2, key="code A")
+    assert checkpoint.read() is None and checkpoint.current(cfg) == 0
+    train(cfg, checkpoint=checkpoint)
+    assert checkpoint.read()["episode"] == 4 and checkpoint.current(cfg) == 4
+    assert Checkpoint(tmp_path / "c.pkl", key="code B").current(cfg) == 0  # other code
+    with pytest.raises(ValueError, match="the checkpoint of another run"):
+        checkpoint.current(dataclasses.replace(cfg, seed=1))
+    for n in (3, 10, 25):  # part filled, exactly full, wrapped round
+        ring = maxher.ReplayBuffer(2, 1, 1, size=10, future_goals=True)
+        for i in range(n):
+            ring.add(maxher.Batch.one(np.full(2, i + 1.0), np.ones(1), -1.0, np.zeros(2), np.ones(1), i % 2))
+        blob = pickle.dumps(ring)
+        back = pickle.loads(blob)
+        assert vars(back).keys() == vars(ring).keys()
+        for name, value in vars(ring).items():
+            assert np.array_equal(getattr(back, name), value) and np.asarray(getattr(back, name)).dtype == \
+                np.asarray(value).dtype, name
+    big = maxher.ReplayBuffer(10, 4, 3, size=100_000)
+    big.add(maxher.Batch.one(np.ones(10), np.ones(4), -1.0, np.ones(10), np.ones(3), False))
+    assert len(pickle.dumps(big)) < 10_000 < big.o.nbytes  # one row kept, not 100,000
