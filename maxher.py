@@ -823,7 +823,8 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
 
     ``env_factory()``: a goal env (default: the paper's task of ``cfg``).  ``callback(episode, row)`` after every
     episode.  ``should_stop()``: once true, the unfinished episode is dropped and the history marked "interrupted".
-    ``recorder(cfg, env, eval_envs, eval_rng)``: default Recorder.  ``checkpoint``: saved when due, restored first.
+    ``recorder(cfg, env, eval_envs, eval_rng)``: default Recorder.  ``checkpoint`` (the repository's
+    tooling.checkpoint.Checkpoint): saved after the episodes it is due, and restored first if its file exists.
     """
     if not isinstance(cfg, Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
