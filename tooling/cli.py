@@ -11,7 +11,6 @@ Every mistake is one line, ``maxher.py: error: ...``, and exit status 2 (docs/re
 import argparse
 import contextlib
 import dataclasses
-import functools
 import json
 import os
 import signal
@@ -24,11 +23,11 @@ from maxher import (PAPER, STRATEGIES, Agent, Config, Parser, by_strategy, confi
                     plot_curves, save_figure, summary_table, workers_for)
 from nets import atomic_write_text
 from tooling import cluster, gymgoal, json_text
-from tooling.checks import (check_env, check_memory, checked_train, episode_limit, history_bytes, make_env,
+from tooling.checks import (check_env, check_memory, episode_limit, history_bytes, make_env,
                             memory_estimate, recorded_paths)
 from tooling.plots import plot_trajectories, task_label
 from tooling.runs import (CHECKPOINT, checkpoint_in, load_saved, mismatch, run_folder, run_many, save_run, stop_on_signals,
-                          summarize)
+                          summarize, train_reporting)
 
 
 class UsageError(Exception):
@@ -405,9 +404,7 @@ def train_locked(args, folder, configs, dims, remote=None):
                          stop=stop_runs, checkpoints=checkpoints)
         elif len(todo) == 1:
             try:
-                run_done(1, checked_train(todo[0], callback=progress and functools.partial(progress, todo[0]),
-                                          should_stop=should_stop,
-                                          checkpoint=checkpoints(todo[0])))
+                run_done(1, train_reporting(todo[0], should_stop, checkpoints(todo[0]), progress))
             except Exception as err:  # a broken env, say: the run fails, the command reports it, as a sweep's worker
                 run_failed(todo[0], f"{type(err).__name__}: {err}")
         elif todo:

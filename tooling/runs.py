@@ -65,6 +65,13 @@ class RunFailed(RuntimeError):
     """A run ended without a history: its worker died (killed, out of memory) or its training raised."""
 
 
+def train_reporting(cfg, should_stop, checkpoint=None, progress=None):
+    """checked_train(cfg) as a command runs it: stopped by ``should_stop``, going on from ``checkpoint``, and
+    calling ``progress(cfg, episode, row)`` after every episode if it is given."""
+    callback = None if progress is None else functools.partial(progress, cfg)
+    return checked_train(cfg, callback=callback, should_stop=should_stop, checkpoint=checkpoint)
+
+
 def _run_in_worker(cfg, conn, stop, checkpoint=None, progress=None):
     """A worker process's whole life: train ``cfg``, send ("ok", history) or ("failed", why), exit.
 
@@ -77,8 +84,7 @@ def _run_in_worker(cfg, conn, stop, checkpoint=None, progress=None):
     for s in STOP_SIGNALS:
         signal.signal(s, flag.set)
     try:
-        result = ("ok", checked_train(cfg, callback=progress and functools.partial(progress, cfg),
-                                      should_stop=lambda: flag.is_set() or stop.is_set(), checkpoint=checkpoint))
+        result = ("ok", train_reporting(cfg, lambda: flag.is_set() or stop.is_set(), checkpoint, progress))
     except Exception as err:  # a broken env, say: one line back to the parent, not a worker's traceback
         result = ("failed", f"{type(err).__name__}: {err}")
     conn.send(result)
@@ -124,8 +130,7 @@ def run_many(configs, jobs=1, on_done=None, should_stop=never, on_fail=None, exe
         for i, cfg in enumerate(configs):
             if should_stop():
                 break
-            outcomes.finished(i, checked_train(cfg, callback=progress and functools.partial(progress, cfg),
-                                               should_stop=should_stop, checkpoint=checkpoints(cfg)))
+            outcomes.finished(i, train_reporting(cfg, should_stop, checkpoints(cfg), progress))
         return outcomes.histories()
     stop = ctx.Event()  # set once: every running worker stops at its last finished episode
     queue, running = list(enumerate(configs)), {}  # running: i -> (process, the end its history arrives on)
@@ -247,7 +252,7 @@ def train_submitted(cfg, digest, stop, checkpoint=None):
     if digest != code_digest():
         return "failed", f"maxher.py, nets.py or envs.py on the worker's machine ({platform.node()}) differ from these"
     try:
-        return "ok", checked_train(cfg, should_stop=Polled(stop) if stop is not None else never, checkpoint=checkpoint)
+        return "ok", train_reporting(cfg, Polled(stop) if stop is not None else never, checkpoint)
     except Exception as err:  # noqa: BLE001  (a broken env, say: the run fails, the sweep goes on)
         return "failed", f"{type(err).__name__}: {err}"
 
