@@ -33,7 +33,6 @@ with the extras a maze Max HER run against a future run, then and now; written t
 studies/results/against.json.
 """
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -50,7 +49,7 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import Agent, Config, Episode, evaluate, max_her_scores, q_value, train
+from maxher import Agent, Config, Episode, Parser, evaluate, max_her_scores, q_value, train
 from nets import atomic_write_text
 from tooling import json_text
 from tooling.checks import checked_train, make_env
@@ -386,9 +385,9 @@ def scoring_share(cfg):
     spent = []
     original = maxher.max_her_scores
 
-    def timed(*args):
+    def timed(*args, **kwargs):
         start = time.perf_counter()
-        out = original(*args)
+        out = original(*args, **kwargs)
         spent.append(time.perf_counter() - start)
         return out
 
@@ -614,7 +613,7 @@ def peak_memory_mb(fn):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer repeats and episodes (a smoke run)")
     p.add_argument("--out", default="studies/results/benchmark.json", help="where to write the results as JSON")
     p.add_argument("--against", metavar="REV", nargs="?", const=BASELINE,
@@ -628,6 +627,10 @@ def main(argv=None):
     p.add_argument("--dask", action="store_true", help="only time a sweep on a Dask LocalCluster against the local "
                    "pool, 1 and 2 workers (needs distributed); written to studies/results/dask.json")
     args = p.parse_args(argv)
+    try:  # the results' folder, before minutes of timing
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    except OSError as err:
+        p.exit(2, f"benchmark.py: error: --out {args.out}: {err.strerror}\n")
     reps = 2 if args.quick else 5
     if args.fetch_step:
         result = fetch_step_against_torch(rounds=3 if args.quick else 9)

@@ -16,14 +16,13 @@ X%" the training steps at the first evaluation where the mean of the last 5 reac
 evaluations.  Wall time is training time, summed over a stopped run's parts (maxher.Recorder.load_state).
 """
 
-import argparse
 import json
 import os
 import sys
 
 import numpy as np
 
-from maxher import COLOURS, DASHES, evaluation_due, save_figure
+from maxher import COLOURS, DASHES, Parser, evaluation_due, save_figure
 from nets import atomic_write_text
 from tooling import json_text
 from tooling.runs import load_saved
@@ -139,7 +138,7 @@ def figure(rows):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m studies.fetch_push", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m studies.fetch_push", description=__doc__.split("\n\n")[0])
     p.add_argument("folders", nargs="+", help="run folders of python maxher.py --env FetchPush-v4")
     p.add_argument("--out", default="studies/results/fetch_push_runs", help="writes OUT.json and OUT.md")
     p.add_argument("--figure", default="docs/fetch_push_curves.png")

@@ -14,7 +14,6 @@ sum in another order), so the file keeps one entry per platform, each saying whe
 digests were made; ``--write`` replaces this machine's entry, or adds one.
 """
 
-import argparse
 import hashlib
 import json
 import os
@@ -29,7 +28,7 @@ if __name__ == "__main__":
 import numpy as np
 
 import nets
-from maxher import Config, train
+from maxher import Config, Parser, train
 
 RUNS = [(1, "max"), (1, "future"), (2, "max"), (2, "future")]
 SKIP = ("wall_time", "agent", "config", "q_snapshots")
@@ -83,7 +82,7 @@ def saved_here():
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--write", action="store_true", help="save the digests instead of comparing with them")
     args = p.parse_args(argv)
     now = current()

@@ -500,3 +500,24 @@ def test_fetch_push_refuses_a_folder_that_is_no_run_folder_in_one_line(tmp_path)
     out = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(tmp_path), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, cwd=HERE, timeout=120)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not of a Fetch env" in out.stderr
+
+
+def test_benchmark_calls_the_core_as_it_is_now():
+    """Catches studies/benchmark.py falling behind a core signature: scoring_share's wrapper of max_her_scores took
+    no keyword arguments, so once relabel_max passed poll= the whole benchmark stopped at that row with a TypeError.
+    Tiny sizes; no time is asserted, only that each piece runs and what it checks holds."""
+    from studies import benchmark
+    share = benchmark.scoring_share(Config(dim=1, strategy="max", episodes=2, n_eval=0, snapshot_every=0))
+    assert 0 < share < 1
+    (row,) = benchmark.max_her_rows((6,), 1)
+    assert row["T"] == 6 and row["agree"]  # the batched scores are the double loop's
+
+
+def test_benchmark_refuses_an_out_it_cannot_write_before_timing_anything(tmp_path):
+    """Catches a traceback after minutes of timing: --out's folder is made (or refused, one line) first."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    run = subprocess.run([sys.executable, "-m", "studies.benchmark", "--quick", "--out", str(blocker / "b.json")],
+                         cwd=HERE, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr.count("\n") == 1 and "--out" in run.stderr and "Traceback" not in run.stderr
