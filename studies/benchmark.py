@@ -630,7 +630,7 @@ def main(argv=None):
     try:  # the results' folder, before minutes of timing
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     except OSError as err:
-        p.exit(2, f"benchmark.py: error: --out {args.out}: {err.strerror}\n")
+        p.error(f"--out {args.out}: {err.strerror}")
     reps = 2 if args.quick else 5
     if args.fetch_step:
         result = fetch_step_against_torch(rounds=3 if args.quick else 9)
