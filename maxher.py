@@ -16,7 +16,7 @@ Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience Replay"
     main .............. python maxher.py --dim 1 --strategy max: runs over seeds, table, CSV, figure
 
 This file, nets.py and envs.py stand alone (NumPy, and matplotlib for figures).  The repository's tooling/
-builds on them -- run folders, --resume, --eval, Dask, Gymnasium envs, the env guard -- and main() hands the
+builds on them -- run folders, --resume, --eval, Dask, Gymnasium envs, the env guard -- and its entry point hands the
 command line to it when it is there.  Where the paper is wrong or silent, a comment says so and points to the
 README's "Errata" and "Choices the paper leaves open".
 """
@@ -1326,18 +1326,8 @@ def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
 
 
 def main(argv=None):
-    """python maxher.py ...: the repository's command line (tooling/cli.py) where it is there, else this one."""
-    try:
-        from tooling import cli  # run folders, --resume, --eval, --dask, Gymnasium envs: the repository's
-    except ModuleNotFoundError as err:
-        if err.name != "tooling":
-            raise
-        return standalone_main(argv)
-    return cli.main(argv)
-
-
-def standalone_main(argv=None):
-    """The command line of the six files alone: runs over seeds in parallel, the table, each run's CSV and the PNG.
+    """The six files' command line (python maxher.py where tooling/ is absent): runs over seeds in parallel, the
+    table, each run's CSV and the PNG.
     Exit 0 when every run completed (a collapse is a warning), 1 when one could not, 128 + the signal when stopped
     (what finished is kept), 2 for a bad flag.
     """
@@ -1398,5 +1388,11 @@ def standalone_main(argv=None):
     return 1 if failed else 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+if __name__ == "__main__":  # the entry point: the repository's command line (tooling/cli.py) where it is there
+    try:
+        from tooling import cli  # run folders, --resume, --eval, --dask, Gymnasium envs
+    except ModuleNotFoundError as err:
+        if err.name != "tooling":
+            raise
+        cli = None  # the six files alone: this file's main()
+    raise SystemExit(cli.main() if cli else main())

@@ -1544,7 +1544,7 @@ def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure
 def test_the_standalone_command_line_refuses_a_bad_flag_in_one_line_with_status_2(argv, fragment, tmp_path, capsys):
     """Catches a bad flag that trains anyway, prints a traceback, or exits with another status."""
     with pytest.raises(SystemExit) as info:
-        maxher.standalone_main([*argv, "--out", str(tmp_path / "runs")])
+        maxher.main([*argv, "--out", str(tmp_path / "runs")])
     err = capsys.readouterr().err
     assert info.value.code == 2 and fragment in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "runs").exists()  # refused before any run folder is made
@@ -1555,7 +1555,7 @@ def test_the_standalone_command_line_writes_csv_and_png_and_exits_0_even_for_a_c
     """Catches the mission's command losing its CSV or figure, a CSV that is not the history, and a completed
     run that learned poorly ("collapsed") counted as a failure (exit 1) instead of a warning."""
     monkeypatch.setattr(maxher, "collapse", lambda curve, reached, n: "it reached 0.9 but ended at 0.10 (forced)")
-    code = maxher.standalone_main(["--dim", "1", "--strategy", "final", "--episodes", "12", "--seeds", "2",
+    code = maxher.main(["--dim", "1", "--strategy", "final", "--episodes", "12", "--seeds", "2",
                                    "--jobs", "1", "--out", str(tmp_path)])
     out, err = capsys.readouterr()
     (folder,) = tmp_path.iterdir()
@@ -1580,7 +1580,7 @@ def test_the_standalone_command_line_reports_a_run_that_could_not_complete_and_e
         raise maxher.Diverged("critic nan, actor nan")
 
     monkeypatch.setattr(maxher, "optimise", explodes)
-    code = maxher.standalone_main(["--episodes", "3", "--jobs", "1", "--out", str(tmp_path)])
+    code = maxher.main(["--episodes", "3", "--jobs", "1", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 1 and "failed: max seed 0: non-finite loss at episode 1" in err
 

@@ -567,7 +567,7 @@ def test_the_assignment_folder_holds_every_module_the_exercises_import():
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
             else:
                 continue
-            if path == "maxher.py":  # its main() hands the command line to tooling/ where it is, else keeps its own
+            if path == "maxher.py":  # its entry point hands the command line to tooling/ where it is, else runs main()
                 names = [n for n in names if n.split(".")[0] != "tooling"]
             todo += [p for p in map(path_of, names) if p]
     assert {"maxher.py", "course/classroom.py"} <= needed and not any(p.startswith(("tooling/", "studies/"))

@@ -209,7 +209,7 @@ def assert_one_line_error(proc, fragment):
 def trained_run(tmp_path_factory):
     """A run folder of one tiny 1D run, made once for the tests that read one."""
     out = tmp_path_factory.mktemp("trained")
-    assert maxher.main(["--episodes", "2", "--out", str(out), "--quiet", "--no-plot"]) == 0
+    assert cli.main(["--episodes", "2", "--out", str(out), "--quiet", "--no-plot"]) == 0
     (run,) = out.iterdir()
     return run / "max" / "seed0"
 
@@ -295,7 +295,7 @@ def test_cli_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys
     for module in (runs, maxher, nets):
         monkeypatch.setattr(module, "atomic_write", full)
     with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--episodes", "1", "--out", str(tmp_path), "--quiet"])
+        cli.main(["--episodes", "1", "--out", str(tmp_path), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("maxher.py: error: cannot write ")
     assert err[0].endswith("plan.json: No space left on device (see --help)")
@@ -312,7 +312,7 @@ def test_cli_help_lists_the_registry():
 
 def test_cli_run_folder_and_eval(tmp_path, capsys):
     """Catches a run folder missing a file, half-written files, and --eval failing on a real run."""
-    assert maxher.main(["--dim", "2", "--strategy", "future", "--episodes", "3", "--out", str(tmp_path),
+    assert cli.main(["--dim", "2", "--strategy", "future", "--episodes", "3", "--out", str(tmp_path),
                         "--quiet"]) == 0
     (run,) = tmp_path.iterdir()
     leaf = run / "future" / "seed0"
@@ -326,13 +326,13 @@ def test_cli_run_folder_and_eval(tmp_path, capsys):
     assert hist["eval_success"].shape == (3,) and hist["q_snapshots"]["q"].shape == (2, 41, 41)
     assert not [p for p in tmp_path.rglob(".tmp-*")]  # no half-written files
     capsys.readouterr()
-    assert maxher.main(["--eval", str(run), "--eval-episodes", "4"]) == 0
+    assert cli.main(["--eval", str(run), "--eval-episodes", "4"]) == 0
     assert "success rate" in capsys.readouterr().out
     assert (leaf / "eval_trajectories.png").is_file()
     # a critic of the wrong shape is a clear error, exit status 2
     MLP([3, 7, 1]).save(leaf / "critic.npz")
     with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--eval", str(leaf)])
+        cli.main(["--eval", str(leaf)])
     assert "needs" in capsys.readouterr().err
 
 
@@ -353,7 +353,7 @@ def test_config_json_records_only_the_fields_that_apply_to_the_task(tmp_path):
 
 def test_cli_several_strategies_and_seeds(tmp_path, capsys):
     """Catches --strategy all / --seeds losing runs or writing them to the wrong folders."""
-    assert maxher.main(["--strategy", "all", "--seeds", "2", "--episodes", "2", "--jobs", "2",
+    assert cli.main(["--strategy", "all", "--seeds", "2", "--episodes", "2", "--jobs", "2",
                         "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
     (run,) = tmp_path.iterdir()
     assert sorted(p.name for p in run.iterdir() if p.is_dir()) == sorted(STRATEGIES)
@@ -366,7 +366,7 @@ def test_cli_several_strategies_and_seeds(tmp_path, capsys):
 
 def test_cli_divergence_writes_results_and_says_where(tmp_path, capsys):
     """Catches a diverged run that exits 0, hides where it diverged, or writes nothing."""
-    code = maxher.main(["--episodes", "3", "--lr-critic", "1e200", "--no-clip-target",
+    code = cli.main(["--episodes", "3", "--lr-critic", "1e200", "--no-clip-target",
                         "--out", str(tmp_path), "--quiet"])
     assert code == 1
     err = capsys.readouterr().err
@@ -521,10 +521,10 @@ def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(tmp_path):
 
 def test_resume_of_a_finished_sweep_trains_nothing(tmp_path, capsys):
     """Catches --resume retraining runs that were already complete."""
-    assert maxher.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    assert cli.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
     (run,) = tmp_path.iterdir()
     before = {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")}
-    assert maxher.main(["--resume", str(run), "--quiet", "--no-plot"]) == 0
+    assert cli.main(["--resume", str(run), "--quiet", "--no-plot"]) == 0
     assert {p: p.stat().st_mtime_ns for p in run.glob("*/seed*/history.npz")} == before
 
 
@@ -538,7 +538,7 @@ def test_out_that_is_not_a_folder_says_what_it_is(tmp_path, capsys, make, fragme
     out = tmp_path / "out"
     make(out)
     with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--episodes", "1", "--out", str(out), "--quiet"])
+        cli.main(["--episodes", "1", "--out", str(out), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0], err
 
@@ -553,7 +553,7 @@ def test_out_that_is_not_a_folder_says_what_it_is(tmp_path, capsys, make, fragme
 def test_eval_refuses_a_parameter_file_that_is_not_finite_or_disagrees(tmp_path, capsys, tamper, fragment):
     """Catches a tampered parameter file evaluated anyway: a NaN in the normaliser (success 0.00 and exit 0), a
     negative count the critic's file then overrode, weights set to inf."""
-    assert maxher.main(["--episodes", "2", "--normalise", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    assert cli.main(["--episodes", "2", "--normalise", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
     (leaf,) = tmp_path.glob("*/max/seed0")
     name, key, change = tamper
     with np.load(leaf / name) as data:
@@ -562,7 +562,7 @@ def test_eval_refuses_a_parameter_file_that_is_not_finite_or_disagrees(tmp_path,
     np.savez(leaf / name, **arrays)
     capsys.readouterr()
     with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--eval", str(leaf), "--no-plot"])
+        cli.main(["--eval", str(leaf), "--no-plot"])
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0], err
 
@@ -574,21 +574,21 @@ def test_eval_of_a_config_that_is_not_json_names_the_file(trained_run, tmp_path,
     run = shutil.copytree(trained_run, tmp_path / "run")
     (run / "config.json").write_text("{not json")
     with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--eval", str(run)])
+        cli.main(["--eval", str(run)])
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{run / 'config.json'} is not JSON (" in err[0], err
 
 
 def test_resume_refuses_a_plan_that_lists_a_run_twice(tmp_path, capsys):
     """Catches --resume of a plan with a duplicated entry, whose run was then averaged in twice (4 runs from 3)."""
-    assert maxher.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    assert cli.main(["--seeds", "2", "--episodes", "2", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
     (run,) = tmp_path.iterdir()
     plan = json.loads((run / "plan.json").read_text())
     plan["configs"].append(plan["configs"][0])
     (run / "plan.json").write_text(json.dumps(plan))
     capsys.readouterr()
     with pytest.raises(SystemExit, match="^2$"):
-        maxher.main(["--resume", str(run), "--quiet", "--no-plot"])
+        cli.main(["--resume", str(run), "--quiet", "--no-plot"])
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "lists max seed 0 more than once" in err[0], err
 
@@ -606,7 +606,7 @@ def test_collapse_report_reads_a_run_folder(trained_run):
 
 def test_paper_preset_runs_the_printed_algorithm(tmp_path):
     """Catches --preset paper that does not apply the printed choices, or overrides a flag given explicitly."""
-    assert maxher.main(["--preset", "paper", "--eps-schedule", "step", "--episodes", "2", "--out", str(tmp_path),
+    assert cli.main(["--preset", "paper", "--eps-schedule", "step", "--episodes", "2", "--out", str(tmp_path),
                         "--quiet", "--no-plot"]) == 0
     (run,) = tmp_path.iterdir()
     cfg = json.loads((run / "max" / "seed0" / "config.json").read_text())
@@ -625,8 +625,8 @@ def test_paper_preset_runs_the_printed_algorithm(tmp_path):
 
 def test_missing_extras_are_one_line_saying_what_to_install():
     """Catches `--env PointMaze_UMaze-v3` without Gymnasium-Robotics ending in an ImportError traceback."""
-    code = ("import sys; sys.modules['gymnasium_robotics'] = None; sys.argv[0] = 'maxher.py'; import maxher; "
-            "sys.exit(maxher.main(['--env', 'PointMaze_UMaze-v3', '--episodes', '1']))")
+    code = ("import sys; sys.modules['gymnasium_robotics'] = None; sys.argv[0] = 'maxher.py'; from tooling import cli; "
+            "sys.exit(cli.main(['--env', 'PointMaze_UMaze-v3', '--episodes', '1']))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=HERE)
     assert_one_line_error(proc, "env PointMaze_UMaze-v3 needs the optional extras: pip install -r requirements-extra.txt")
     assert (HERE / "requirements-extra.txt").read_text().count("==") == 4  # gymnasium, -robotics, mujoco, distributed pinned
@@ -823,7 +823,7 @@ def test_eval_estimates_the_episodes_it_records(trained_run):
 
 def test_summaries_are_strict_json(tmp_path):
     """Catches NaN in summary.json (--n-eval 0), which strict JSON readers reject."""
-    assert maxher.main(["--episodes", "2", "--n-eval", "0", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
+    assert cli.main(["--episodes", "2", "--n-eval", "0", "--out", str(tmp_path), "--quiet", "--no-plot"]) == 0
     for path in tmp_path.rglob("*.json"):
         json.loads(path.read_text(), parse_constant=lambda name: pytest.fail(f"{path} holds {name}"))
 
@@ -831,12 +831,12 @@ def test_summaries_are_strict_json(tmp_path):
 def test_a_collapsed_run_and_a_finitely_diverged_one_say_so(tmp_path, capsys):
     """Catches the default 1D Max HER run (seed 0: 0.9 reached, final 0.29) printing its table like any other,
     and the printed algorithm's critic (|Q| near 1e7, loss near 1e12, finite) passing as a run that learned nothing."""
-    assert maxher.main(["--dim", "1", "--strategy", "max", "--out", str(tmp_path / "a"), "--quiet", "--no-plot"]) == 0
+    assert cli.main(["--dim", "1", "--strategy", "max", "--out", str(tmp_path / "a"), "--quiet", "--no-plot"]) == 0
     err = capsys.readouterr().err  # a completed run that learned poorly is a result: a warning, and exit 0
     assert "warning: max seed 0 collapsed: it reached 0.9 evaluation success at episode" in err and "ended at 0.29" in err
     assert "Why 1D runs collapse" in err
     (folder,) = (tmp_path / "a").iterdir()
-    assert maxher.main(["--resume", str(folder), "--strict", "--quiet", "--no-plot"]) == 1  # --strict: a CI gate
+    assert cli.main(["--resume", str(folder), "--strict", "--quiet", "--no-plot"]) == 1  # --strict: a CI gate
     assert "warning: max seed 0 collapsed" in capsys.readouterr().err
     (leaf,) = (tmp_path / "a").glob("*/max/seed0")
     assert json.loads((leaf / "summary.json").read_text())["collapsed"]

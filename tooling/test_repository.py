@@ -28,20 +28,34 @@ CORE = ("envs", "nets", "maxher")
 ABOVE = ("tooling", "studies", "course")
 
 
+def is_entry_block(node):
+    """Whether ``node`` is a module's ``if __name__ == "__main__":`` block."""
+    test = node.test if isinstance(node, ast.If) else None
+    return (isinstance(test, ast.Compare) and isinstance(test.left, ast.Name) and test.left.id == "__name__"
+            and len(test.comparators) == 1 and isinstance(test.comparators[0], ast.Constant)
+            and test.comparators[0].value == "__main__")
+
+
 def imports_of(path):
-    """(module, line, inside a function) for every import statement of a Python file, at any depth."""
+    """(module, line, where) for every import statement of a Python file, at any depth; ``where`` is "entry" inside
+    the module's own ``if __name__ == "__main__":`` block, "function" inside a function, else "module"."""
     tree = ast.parse(path.read_text())
     found = []
 
-    def visit(node, in_function):
+    def visit(node, where):
         for child in ast.iter_child_nodes(node):
-            inner = in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef))
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                inner = "function"
+            elif node is tree and is_entry_block(child):
+                inner = "entry"
+            else:
+                inner = where
             if isinstance(child, ast.Import):
-                found.extend((a.name, child.lineno, in_function) for a in child.names)
+                found.extend((a.name, child.lineno, where) for a in child.names)
             elif isinstance(child, ast.ImportFrom) and child.level == 0:
-                found.append((child.module, child.lineno, in_function))
+                found.append((child.module, child.lineno, where))
             visit(child, inner)
-    visit(tree, False)
+    visit(tree, "module")
     return found
 
 
@@ -50,10 +64,10 @@ def test_the_core_is_a_leaf_and_imports_run_one_way():
     function), the support code importing the studies or the course, and any circle among them."""
     allowed_core = set(sys.stdlib_module_names) | {"numpy", "matplotlib", *CORE}
     for name in CORE:
-        for module, line, in_function in imports_of(HERE / f"{name}.py"):
+        for module, line, where in imports_of(HERE / f"{name}.py"):
             top = module.split(".")[0]
-            if name == "maxher" and top == "tooling" and module == "tooling" and in_function:
-                continue  # the one exception: main() hands the command line to tooling.cli where it is there
+            if name == "maxher" and module == "tooling" and where == "entry":
+                continue  # the one exception: python maxher.py hands the command line to tooling.cli where it is
             assert top in allowed_core, f"{name}.py:{line} imports {module}"
     order = {"envs": 0, "nets": 0, "maxher": 1, "tooling": 2, "studies": 3, "course": 3}
     graph = {}
