@@ -32,6 +32,7 @@ if __name__ == "__main__":  # before NumPy is imported: one BLAS thread per proc
                                                                     b"started\n"), os._exit(130)))
 
 import argparse
+import collections
 import dataclasses
 import functools
 import math
@@ -271,25 +272,10 @@ def ring_slots(ptr, m, size):
     return (ptr + np.arange(m)) % size
 
 
-class Ring:
-    """A preallocated ring of ``size`` rows, ``n`` of them filled; pickled (a checkpoint) as the filled rows alone."""
+class ReplayBuffer:
+    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten."""
 
-    def __getstate__(self):
-        return {k: v[:self.n] if isinstance(v, np.ndarray) else v for k, v in vars(self).items()}
-
-    def __setstate__(self, state):
-        for k, v in state.items():  # rows 0..n-1 are the filled ones: a ring fills from slot 0 before it wraps
-            if isinstance(v, np.ndarray):
-                state[k] = np.concatenate([v, np.zeros((state["size"] - len(v), *v.shape[1:]), dtype=v.dtype)])
-        vars(self).update(state)
-
-
-class ReplayBuffer(Ring):
-    """Preallocated ring of transitions (s, a, r, s', g, done); the oldest is overwritten.  ``future_goals``
-    (Config.replay_k) also keeps each transition's ag_{t+1} and how many transitions of its episode follow it.
-    """
-
-    def __init__(self, obs_dim, act_dim, goal_dim, size, future_goals=False):
+    def __init__(self, obs_dim, act_dim, goal_dim, size):
         self.size, self.ptr, self.n = size, 0, 0
         self.o = np.zeros((size, obs_dim))
         self.a = np.zeros((size, act_dim))
@@ -297,9 +283,6 @@ class ReplayBuffer(Ring):
         self.o2 = np.zeros((size, obs_dim))
         self.g = np.zeros((size, goal_dim))
         self.done = np.zeros(size)
-        if future_goals:
-            self.ag2 = np.zeros((size, goal_dim))  # ag_{t+1}: what transition t achieved
-            self.left = np.zeros(size, dtype=np.int64)  # T - 1 - t: the transitions after t in its episode
 
     def add(self, batch):
         """Store the M transitions of a Batch."""
@@ -309,20 +292,16 @@ class ReplayBuffer(Ring):
         self.ptr = (self.ptr + m) % self.size
         self.n = min(self.n + m, self.size)
 
-    def end_episode(self, ep):
-        """Mark the last ep.T transitions stored as episode ``ep``, in order (future_goals only)."""
-        i = ring_slots(self.ptr - ep.T, ep.T, self.size)
-        self.ag2[i], self.left[i] = ep.ag[1:], np.arange(ep.T)[::-1]
+    def sample(self, batch_size, rng):
+        """A uniform minibatch of N transitions (with replacement)."""
+        return self.rows(rng.integers(0, self.n, size=batch_size))  # sample a random minibatch of N transitions from R
 
-    def sample(self, batch_size, rng, future=None):
-        """A uniform minibatch of N transitions (with replacement); ``future`` (a MinibatchFuture) relabels it."""
-        i = rng.integers(0, self.n, size=batch_size)  # sample a random minibatch of N transitions from R
-        # x.take(i, axis=0) is x[i], the rows i
-        batch = Batch(*(x.take(i, axis=0) for x in (self.o, self.a, self.r, self.o2, self.g, self.done)))
-        return batch if future is None else relabel_minibatch_future(self, i, batch, rng, future)
+    def rows(self, i):
+        """The transitions in slots ``i``, as a Batch (x.take(i, axis=0) is x[i])."""
+        return Batch(*(x.take(i, axis=0) for x in (self.o, self.a, self.r, self.o2, self.g, self.done)))
 
 
-class GoalArchive(Ring):
+class GoalArchive:
     """Ring of the goals achieved in training so far (what the "random" strategy draws from)."""
 
     def __init__(self, goal_dim, size):
@@ -406,7 +385,7 @@ def optimise(agent, batch, cfg, bounds):
         agent.critic_opt.step(grads_q)  # update the critic by minimising L (Eq. 3's step, by gradient descent)
         loss_pi, grads_pi = compute_loss_pi(agent, batch.o, batch.g, cfg.action_l2, out=agent.actor_grads)  # Eq. (6)
         agent.actor_opt.step(grads_pi)  # one step of gradient ascent on J
-        if cfg.target_update == "step":  # (with target_update "episode", Schedule.after_episode does it once)
+        if cfg.target_update == "step":  # (target_update "episode": once after the episode, tooling.recipe)
             update_targets(agent, cfg)
     if not (math.isfinite(loss_q) and math.isfinite(loss_pi)):
         raise Diverged(f"critic {loss_q}, actor {loss_pi}")
@@ -452,26 +431,6 @@ def relabelled_transitions(ep, t, goals, env):
     """Transitions t of ``ep`` with new goals, as a Batch: reward *and* done recomputed for them."""
     r_hat, done_hat = hindsight_outcome(ep.ag[t + 1], goals, env)
     return Batch(ep.obs[t], ep.actions[t], r_hat, ep.obs[t + 1], goals, done_hat)
-
-
-class MinibatchFuture(NamedTuple):
-    """``future`` drawn at minibatch time (Config.replay_k): the probability of a new goal, and the env that
-    computes its reward."""
-
-    p: float  # 1 - 1 / (1 + replay_k): OpenAI baselines' future_p
-    env: object
-
-
-def relabel_minibatch_future(buffer, i, batch, rng, future):
-    """``future`` at minibatch time (OpenAI baselines' replay_k), not stored: each sampled transition i is given, with
-    probability future.p, the goal ag[j] for j uniform in {t+1, ..., T} of its own episode, r^ and done^ recomputed.
-    The ring's slots after i hold the rest of its episode (stored in order, overwritten oldest first).
-    """
-    her = rng.random(len(i)) < future.p  # which transitions are replayed with a new goal
-    j = (i + rng.integers(0, buffer.left[i] + 1)) % buffer.size  # transition t' in {t..T-1}: its ag_{t'+1}
-    g = np.where(her[:, None], buffer.ag2[j], batch.g)
-    r_hat, done_hat = hindsight_outcome(buffer.ag2[i], g, future.env)
-    return batch._replace(g=g, r=np.where(her, r_hat, batch.r), done=np.where(her, done_hat, batch.done))
 
 
 @dataclass(kw_only=True)
@@ -717,20 +676,23 @@ class Interrupted(Exception):
 
 
 class Schedule:
-    """When and on what the agent learns, called by train() at Algorithm 1's points.
-
-    Alg. 1: one optimisation step after every env step, the relabelled transitions stored in R.  OpenAI baselines'
-    recipe (docs/reference.md), by Config: ``updates`` steps after each episode instead, the targets once after them
-    (``target_update``), future's goals drawn at minibatch time (``replay_k``), input statistics (``normalise``).
+    """When and on what the agent learns, called by train() at Algorithm 1's points: one optimisation step after every
+    env step once R holds a minibatch, and the relabelled transitions stored in R.  OpenAI baselines' recipe (Config's
+    updates, replay_k, normalise, target_update) is a Schedule of the repository's: tooling.recipe.Baselines.
     ``poll`` raises Interrupted once ``should_stop()``: after every env step, before each update, and in Max HER's
     scoring and the evaluation episodes.
     """
 
     def __init__(self, cfg, agent, buffer, env, rng, bounds, should_stop=never):
-        self.cfg, self.agent, self.buffer, self.rng, self.bounds = cfg, agent, buffer, rng, bounds
+        require((self.runs(cfg), "updates, replay_k, normalise and target_update 'episode' are OpenAI baselines' "
+                 "recipe: train(cfg, schedule=tooling.recipe.Baselines), as the repository's checked_train does"))
+        self.cfg, self.agent, self.buffer, self.env, self.rng, self.bounds = cfg, agent, buffer, env, rng, bounds
         self.should_stop = should_stop
-        self.future = MinibatchFuture(1 - 1 / (1 + cfg.replay_k), env) if cfg.replay_k else None
-        self.steps_in_episode = 0  # optimisation steps since the episode began
+
+    @staticmethod
+    def runs(cfg):
+        """Whether this schedule trains ``cfg``: Alg. 1's leaves the recipe off."""
+        return not (cfg.updates or cfg.replay_k or cfg.normalise) and cfg.target_update == "step"
 
     def poll(self):
         """Interrupted once ``should_stop()`` is true."""
@@ -739,61 +701,32 @@ class Schedule:
 
     def optimise(self):
         """One optimisation step on a minibatch from R: (critic loss, actor loss)."""
-        self.steps_in_episode += 1
-        return optimise(self.agent, self.buffer.sample(self.cfg.batch_size, self.rng, self.future), self.cfg,
-                        self.bounds)
+        return optimise(self.agent, self.buffer.sample(self.cfg.batch_size, self.rng), self.cfg, self.bounds)
 
     def after_step(self):
         """Alg. 1's step of optimisation after each environment step, once R holds a minibatch: its losses."""
         self.poll()
-        return [self.optimise()] if self.buffer.n >= self.cfg.batch_size and not self.cfg.updates else []
+        return [self.optimise()] if self.buffer.n >= self.cfg.batch_size else []
 
     def store(self, episode, new):
-        """Store the relabelled transitions in R (with replay_k: mark the episode, whose goals each minibatch
-        draws), and add what is stored to the input statistics (normalise)."""
-        if self.cfg.replay_k:
-            self.buffer.end_episode(episode)
-        else:
-            self.buffer.add(new)
-        if self.cfg.normalise:  # the states and goals stored: the original transitions and the relabelled ones
-            self.agent.observe(episode.obs[:-1], np.repeat(episode.goal[None], episode.T, axis=0))
-            self.agent.observe(new.o, new.g)
+        """Store the relabelled transitions in R."""
+        self.buffer.add(new)
 
     def after_episode(self):
-        """OpenAI baselines' ``updates`` optimisation steps after the episode, then (target_update "episode")
-        Eq. (7) once if the episode had any step: the losses.  Nothing under Alg. 1."""
-        n = self.cfg.updates if self.buffer.n >= self.cfg.batch_size else 0
-        losses = []
-        for _ in range(n):
-            self.poll()
-            losses.append(self.optimise())
-        if self.cfg.target_update == "episode" and self.steps_in_episode:  # after this episode's steps, if any
-            update_targets(self.agent, self.cfg)
-        self.steps_in_episode = 0
-        return losses
+        """What comes after an episode's last step: nothing in Alg. 1 (the recipe's updates): the losses."""
+        return []
 
 
-class RunState(NamedTuple):
-    """What train() holds from one episode to the next: all a checkpoint needs to go on bit for bit."""
-
-    cfg: "Config"
-    agent: Agent
-    buffer: "ReplayBuffer"
-    archive: "GoalArchive"
-    explore: "EpsilonGreedy"
-    rng: RunGenerators
-    log: "Recorder"
-    env: object  # the training env: its Generator (env.np_random) draws the next episode
+# What train() holds from one episode to the next: all a checkpoint needs to go on bit for bit (env: the training
+# env, whose Generator env.np_random draws the next episode).
+RunState = collections.namedtuple("RunState", "cfg agent buffer archive explore rng log env schedule")
 
 
 class NoCheckpoint:
-    """train()'s default: nothing saved, nothing restored."""
+    """train()'s default: nothing saved, nothing restored (the repository's is tooling.checkpoint.Checkpoint)."""
 
-    def save(self, state, episode):
-        pass
-
-    def restore(self, state):
-        return 0
+    save = staticmethod(lambda state, episode: None)
+    restore = staticmethod(lambda state: 0)
 
 
 def relabel_context(cfg, rng, agent, env, bounds, archive, poll=never):
@@ -818,7 +751,7 @@ def dims_of(env):
     return space["observation"].shape[0], env.action_space.shape[0], space["desired_goal"].shape[0]
 
 
-def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None, checkpoint=None):
+def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None, checkpoint=None, schedule=None):
     """Train one agent by Algorithm 1; returns the history (a dict of arrays, docs/reference.md).
 
     ``env_factory()``: a goal env (default: the paper's task of ``cfg``).  ``callback(episode, row)`` after every
@@ -836,14 +769,14 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     relabel = STRATEGIES[cfg.strategy].relabel
     bounds = target_bounds(cfg, getattr(env, "reward_range", None), getattr(env, "continuing", False))
     agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
-    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size, future_goals=cfg.replay_k > 0)  # line 3: initialise replay buffer R
-    schedule = Schedule(cfg, agent, buffer, env, rng.replay, bounds, should_stop)
+    buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size)  # line 3: initialise replay buffer R
+    schedule = (schedule or Schedule)(cfg, agent, buffer, env, rng.replay, bounds, should_stop)
     explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
     archive = GoalArchive(goal_dim, cfg.buffer_size)  # every achieved goal so far, for `random`
     log = (recorder or Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
     log.poll = schedule.poll  # a stop reaches the evaluation episodes too
     env_seed = int(rng.env.integers(2 ** 63))
-    state, checkpoint = RunState(cfg, agent, buffer, archive, explore, rng, log, env), checkpoint or NoCheckpoint()
+    state, checkpoint = RunState(cfg, agent, buffer, archive, explore, rng, log, env, schedule), checkpoint or NoCheckpoint()
     first = checkpoint.restore(state) + 1  # 1, or the episode after the checkpoint's
     try:
         for m in range(first, cfg.episodes + 1):  # for episode = 1, M
@@ -949,17 +882,6 @@ class Recorder:
                 self.snapshots["axes"] = land[1:]
                 self.snapshots["truth"].append(self.against_q_star(agent, ev))
         return row
-
-    def state(self):
-        """What a checkpoint keeps of the recorder (not its envs): the rows, snapshots and marks, and the seconds so far."""
-        return {"rows": self.rows, "snapshots": self.snapshots, "diverged": self.diverged, "above": self.above,
-                "elapsed": time.perf_counter() - self.start}
-
-    def load_state(self, saved):
-        """Go on from a checkpoint's state(): wall_time counts on from the saved run's."""
-        self.rows, self.snapshots, self.diverged, self.above = (saved[k] for k in ("rows", "snapshots", "diverged",
-                                                                                     "above"))
-        self.start = time.perf_counter() - saved["elapsed"]
 
     def watch_divergence(self, episode, critic_loss):
         """Mark the run diverged once its critic loss has stayed beyond loss_limit for DIVERGED_EPISODES."""
@@ -1105,7 +1027,8 @@ PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "s
           ("train_return_last10", "average return, last 10 training episodes", "return", 4, 2))
 # (history key, title, y label, the paper's figure number, the task that figure is of): the paper
 # shows the evaluation measure only for 1D (Fig. 1-2) and the training measure only for 2D (Fig. 3-4).
-NEEDS_REPOSITORY = {"env": "any env but 'point'", "ground_truth": "on"}  # flags that need tooling/ (main)
+NEEDS_REPOSITORY = {"env": "any env but 'point'", "ground_truth": "on", "updates": "above 0", "replay_k": "above 0",
+                    "normalise": "on", "target_update": "episode"}  # flags that need tooling/ (main; the last four: Schedule)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # each stops a command, keeping what finished
 
 
@@ -1335,20 +1258,22 @@ def main(argv=None):
                description="DDPG + HER with Max HER goal selection on the paper's 1D and 2D tasks.  This is the "
                "command line of the six design files alone; flags marked 'needs the repository' and its modes "
                "(run folders, --resume, --eval, --dask) come with the repository's tooling/.")
-    config_flags(p, lambda name: f" (other than {Config.__dataclass_fields__[name].default}: needs the repository)"
-                 if name in NEEDS_REPOSITORY else "")
+    config_flags(p, lambda name: f" ({NEEDS_REPOSITORY[name]}: needs the repository)" if name in NEEDS_REPOSITORY else "")
     p.add_argument("--seeds", type=count_type(1), default=1, help="repeat over seeds seed, seed+1, ...")
     p.add_argument("--jobs", type=count_type(1), default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--out", default="runs", help="folder in which the run's folder is made")
     p.add_argument("--no-plot", action="store_true", help="write no PNG")
     args = p.parse_args(argv)
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
-    for name, which in NEEDS_REPOSITORY.items():
+    for name in ("env", "ground_truth"):
         if fields[name] != Config.__dataclass_fields__[name].default:
-            p.error(f"--{name.replace('_', '-')} {which} needs the repository's tooling/ (only the six files are here)")
+            p.error(f"--{name.replace('_', '-')} {NEEDS_REPOSITORY[name]} needs the repository's tooling/ (only the six "
+                    "files are here)")
     try:
         configs = [Config(**{**fields, "strategy": s, "seed": args.seed + i}) for s in
                    (STRATEGIES if args.strategy == "all" else [args.strategy]) for i in range(args.seeds)]
+        require(*((Schedule.runs(c.resolved()), "--updates, --replay-k above 0, --normalise and --target-update "
+                   "episode are OpenAI baselines' recipe: they need the repository's tooling/") for c in configs))
         folder = os.path.join(args.out, f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}D_{args.strategy}_seed{args.seed}"
                               + (f"x{args.seeds}" if args.seeds > 1 else ""))
         os.makedirs(folder)

@@ -4,6 +4,9 @@ between two episodes (maxher.RunState) every ``every`` episodes and, if the file
 import dataclasses
 import os
 import pickle
+import time
+
+import numpy as np
 
 from envs import is_integer
 from maxher import require
@@ -12,8 +15,8 @@ from nets import atomic_write
 
 class Checkpoint:
     """Episode-level checkpoints of one run in the file ``path``: every ``every`` episodes, the state between two
-    episodes (RunState: the networks, their optimisers and statistics, R, the archive, epsilon, every Generator,
-    the training env's Generator and the recorder's rows), written atomically with pickle.  A stopped run trained
+    episodes (RunState: the networks, their optimisers and statistics, R and the archive (their filled rows), the
+    recipe's arrays beside R, epsilon, every Generator, the training env's Generator and the recorder's rows), written atomically with pickle.  A stopped run trained
     again with the same checkpoint resumes after the last episode saved, with the numbers of a run never stopped.
     ``key`` (the repository's: a digest of the code) must match the saved one, else the file is stale and the run
     starts afresh.  A checkpoint is a pickle: load only your own."""
@@ -27,9 +30,13 @@ class Checkpoint:
         if episode % self.every:
             return
         head = {"episode": episode, "key": self.key, "config": dataclasses.asdict(state.cfg)}
-        blob = {"agent": state.agent, "buffer": state.buffer, "archive": state.archive, "eps": state.explore.eps,
+        log, n = state.log, state.buffer.n
+        blob = {"agent": state.agent, "buffer": filled(vars(state.buffer), n),
+                "archive": filled(vars(state.archive), state.archive.n), "eps": state.explore.eps,
+                "schedule": filled({k: v for k, v in vars(state.schedule).items() if isinstance(v, np.ndarray)}, n),
                 "rng": [g.bit_generator.state for g in state.rng], "env_rng": state.env.np_random.bit_generator.state,
-                "log": state.log.state()}
+                "log": {"rows": log.rows, "snapshots": log.snapshots, "diverged": log.diverged, "above": log.above,
+                        "elapsed": time.perf_counter() - log.start}}
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
         atomic_write(self.path, lambda f: [pickle.dump(x, f, protocol=pickle.HIGHEST_PROTOCOL) for x in (head, blob)])
 
@@ -60,11 +67,27 @@ class Checkpoint:
         if not self.current(state.cfg):
             return 0
         head, blob = self.read(whole=True)
-        for name in ("agent", "buffer", "archive"):  # in place: the schedule and the strategies hold these objects
-            vars(getattr(state, name)).update(vars(blob[name]))
+        vars(state.agent).update(vars(blob["agent"]))  # in place: the schedule and the strategies hold these objects
+        vars(state.buffer).update(unfilled(blob["buffer"], state.buffer.size))
+        vars(state.archive).update(unfilled(blob["archive"], state.archive.size))
+        vars(state.schedule).update(unfilled(blob["schedule"], state.buffer.size))  # the recipe's arrays beside R
         state.explore.eps = blob["eps"]
         for g, saved in zip(state.rng, blob["rng"]):
             g.bit_generator.state = saved
         state.env.np_random.bit_generator.state = blob["env_rng"]
-        state.log.load_state(blob["log"])
+        saved = blob["log"]  # wall_time counts on from the saved run's
+        state.log.rows, state.log.snapshots, state.log.diverged, state.log.above = (
+            saved[k] for k in ("rows", "snapshots", "diverged", "above"))
+        state.log.start = time.perf_counter() - saved["elapsed"]
         return head["episode"]
+
+
+def filled(attributes, n):
+    """A ring's attributes with each array cut to its n filled rows (a ring fills from slot 0 before it wraps)."""
+    return {k: v[:n] if isinstance(v, np.ndarray) else v for k, v in attributes.items()}
+
+
+def unfilled(attributes, size):
+    """filled() undone: each array padded with zero rows to the ring's ``size``."""
+    return {k: np.concatenate([v, np.zeros((size - len(v), *v.shape[1:]), dtype=v.dtype)]) if isinstance(v, np.ndarray)
+            else v for k, v in attributes.items()}

@@ -16,6 +16,7 @@ import numpy as np
 import maxher
 from envs import PointGoalEnv
 from maxher import METRICS, STRATEGIES
+from tooling.recipe import Baselines
 
 
 def make_env(cfg):
@@ -28,11 +29,12 @@ def make_env(cfg):
     return gymgoal.make(cfg.env, cfg.max_steps, cfg.continuing)
 
 
-def checked_train(cfg, env_factory=None, recorder=None, **kwargs):
+def checked_train(cfg, env_factory=None, recorder=None, schedule=Baselines, **kwargs):
     """maxher.train() as the command line and the studies run it: the env built by make_env (or
     ``env_factory``), every reset, step and reward computation checked (Guard), its contract and the run's
-    memory checked before anything is allocated (preflight), and the ground truth's recorder with
-    Config.ground_truth.  A broken env is a ValueError naming the method; ``kwargs`` go to train()."""
+    memory checked before anything is allocated (preflight), OpenAI baselines' recipe (tooling/recipe.py) for
+    the Config fields that ask for it, and the ground truth's recorder with Config.ground_truth.  A broken env
+    is a ValueError naming the method; ``kwargs`` go to train()."""
     if not isinstance(cfg, maxher.Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
     make = guarded(env_factory or functools.partial(make_env, cfg), cfg)
@@ -40,7 +42,8 @@ def checked_train(cfg, env_factory=None, recorder=None, **kwargs):
     preflight(cfg, probed[0])
     if recorder is None and cfg.ground_truth:
         from tooling.record import GroundTruthRecorder as recorder
-    return maxher.train(cfg, env_factory=lambda: probed.pop() if probed else make(), recorder=recorder, **kwargs)
+    return maxher.train(cfg, env_factory=lambda: probed.pop() if probed else make(), recorder=recorder,
+                        schedule=schedule, **kwargs)
 
 
 def preflight(cfg, env):
@@ -117,7 +120,7 @@ def memory_estimate(cfg, dims, max_steps):
     per_transition = strategy.goals(cfg.k)  # relabelled goals per transition, from the registry
     parts = {
         "replay buffer": cfg.buffer_size * (row + goal + (goal + 1 if cfg.replay_k else 0)) * f,  # R, archive,
-        # and with replay_k each transition's achieved goal and count of later steps (ReplayBuffer(future_goals))
+        # and with replay_k each transition's achieved goal and count of later steps (tooling.recipe.Baselines)
         "networks": 8 * params * f,  # online and target, Adam's m and v, gradients, temporaries
         "minibatch": 12 * cfg.batch_size * (row + 2 * cfg.depth * h) * f,
         "relabelled transitions": 4 * max_steps * per_transition * (row + goal + 2) * f,

@@ -2,6 +2,7 @@
 never stopped."""
 
 import dataclasses
+import functools
 import pickle
 
 import numpy as np
@@ -9,17 +10,22 @@ import pytest
 
 import maxher
 from maxher import Config, train
-from tooling.checkpoint import Checkpoint
+from tooling.checkpoint import Checkpoint, filled, unfilled
+from tooling.recipe import Baselines
 
 
 @pytest.mark.parametrize("cfg", [Config(dim=1, strategy="max", episodes=12, seed=3),
                                  Config(dim=2, strategy="random", episodes=12, seed=1),
-                                 Config(dim=2, strategy="future", episodes=12, seed=2, dtype="float32")],
-                         ids=["1D max", "2D random", "2D future float32"])
+                                 Config(dim=2, strategy="future", episodes=12, seed=2, dtype="float32"),
+                                 Config(dim=1, strategy="future", episodes=12, seed=4, batch_size=16, updates=3,
+                                        replay_k=4, normalise=True, target_update="episode", buffer_size=300)],
+                         ids=["1D max", "2D random", "2D future float32", "1D baselines' recipe, R wrapped"])
 def test_a_stopped_run_resumes_from_its_checkpoint_bit_for_bit(cfg, tmp_path):
     """Catches a checkpoint that misses any state the next episodes read (a Generator, the env's, epsilon, R, the
-    archive random draws from, Adam's moments, the recorder's rows): a run stopped after episode 7, with a
-    checkpoint every 4 episodes, trained again from it, against the run never stopped."""
+    archive random draws from, Adam's moments, the recorder's rows, the recipe's arrays beside R and its input
+    statistics): a run stopped after episode 7, with a checkpoint every 4 episodes, trained again from it, against
+    the run never stopped."""
+    train = functools.partial(maxher.train, schedule=Baselines)  # the recipe off: Alg. 1's schedule
     whole = train(cfg)
     checkpoint, done = Checkpoint(tmp_path / "c.pkl", every=4), []
     cut = train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 7, checkpoint=checkpoint)
@@ -63,15 +69,13 @@ def test_a_checkpoint_head_is_read_alone_and_a_ring_is_kept_as_its_filled_rows(t
     with pytest.raises(ValueError, match="the checkpoint of another run"):
         checkpoint.current(dataclasses.replace(cfg, seed=1))
     for n in (3, 10, 25):  # part filled, exactly full, wrapped round
-        ring = maxher.ReplayBuffer(2, 1, 1, size=10, future_goals=True)
+        ring = maxher.ReplayBuffer(2, 1, 1, size=10)
         for i in range(n):
             ring.add(maxher.Batch.one(np.full(2, i + 1.0), np.ones(1), -1.0, np.zeros(2), np.ones(1), i % 2))
-        blob = pickle.dumps(ring)
-        back = pickle.loads(blob)
-        assert vars(back).keys() == vars(ring).keys()
+        back = unfilled(pickle.loads(pickle.dumps(filled(vars(ring), ring.n))), ring.size)
+        assert back.keys() == vars(ring).keys()
         for name, value in vars(ring).items():
-            assert np.array_equal(getattr(back, name), value) and np.asarray(getattr(back, name)).dtype == \
-                np.asarray(value).dtype, name
-    big = maxher.ReplayBuffer(10, 4, 3, size=100_000)
-    big.add(maxher.Batch.one(np.ones(10), np.ones(4), -1.0, np.ones(10), np.ones(3), False))
-    assert len(pickle.dumps(big)) < 10_000 < big.o.nbytes  # one row kept, not 100,000
+            assert np.array_equal(back[name], value) and np.asarray(back[name]).dtype == np.asarray(value).dtype, name
+    big = Config(dim=1, strategy="future", episodes=2, seed=0, n_eval=0, buffer_size=1_000_000)
+    train(big, checkpoint=Checkpoint(tmp_path / "big.pkl", every=1))  # R: 6 arrays of 10^6 rows, 48 MB
+    assert (tmp_path / "big.pkl").stat().st_size < 1_000_000  # its few hundred filled rows kept, not 10^6
