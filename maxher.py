@@ -10,15 +10,15 @@ Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience Replay"
     optimise .......... one optimisation step + soft update                                 Eq. (7)
     STRATEGIES ........ none, final, future, episode, random, max; beyond the paper: max-soft, max-future, future+max
     max_her_scores .... Max HER's delta(g^) for every candidate                              Eq. (8)-(10)
-    Schedule .......... when the agent learns: Alg. 1's step, or OpenAI baselines' recipe; the stop poll
+    Schedule .......... when the agent learns (Alg. 1: a step after every env step), and the stop poll
     train ............. the episode loop of Algorithm 1, line by line
     Recorder .......... metrics by name, the paper's evaluation, Q-landscape snapshots
     main .............. python maxher.py --dim 1 --strategy max: runs over seeds, table, CSV, figure
 
 This file, nets.py and envs.py stand alone (NumPy, and matplotlib for figures).  The repository's tooling/
-builds on them -- run folders, --resume, --eval, Dask, Gymnasium envs, the env guard -- and its entry point hands the
-command line to it when it is there.  Where the paper is wrong or silent, a comment says so and points to the
-README's "Errata" and "Choices the paper leaves open".
+builds on them -- run folders, --resume, --eval, Dask, Gymnasium envs, the env guard, OpenAI baselines' recipe -- and
+its entry point hands the command line to it when it is there.  Where the paper is wrong or silent, a comment says
+so and points to the README's "Errata" and "Choices the paper leaves open".
 """
 
 import os
@@ -756,7 +756,8 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
 
     ``env_factory()``: a goal env (default: the paper's task of ``cfg``).  ``callback(episode, row)`` after every
     episode.  ``should_stop()``: once true, the unfinished episode is dropped and the history marked "interrupted".
-    ``recorder(cfg, env, eval_envs, eval_rng)``: default Recorder.  ``checkpoint`` (the repository's
+    ``recorder(cfg, env, eval_envs, eval_rng)``: default Recorder.  ``schedule``: default Schedule (Alg. 1's; the
+    repository's tooling.recipe.Baselines adds OpenAI baselines' recipe).  ``checkpoint`` (the repository's
     tooling.checkpoint.Checkpoint): saved after the episodes it is due, and restored first if its file exists.
     """
     if not isinstance(cfg, Config):
@@ -776,7 +777,8 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
     log = (recorder or Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
     log.poll = schedule.poll  # a stop reaches the evaluation episodes too
     env_seed = int(rng.env.integers(2 ** 63))
-    state, checkpoint = RunState(cfg, agent, buffer, archive, explore, rng, log, env, schedule), checkpoint or NoCheckpoint()
+    state = RunState(cfg, agent, buffer, archive, explore, rng, log, env, schedule)
+    checkpoint = checkpoint or NoCheckpoint()
     first = checkpoint.restore(state) + 1  # 1, or the episode after the checkpoint's
     try:
         for m in range(first, cfg.episodes + 1):  # for episode = 1, M

@@ -560,15 +560,16 @@ def test_the_assignment_folder_holds_every_module_the_exercises_import():
         if path in needed:
             continue
         needed.add(path)
-        for node in ast.walk(ast.parse((ROOT / path).read_text())):
-            if isinstance(node, ast.Import):
+        tree = ast.parse((ROOT / path).read_text())
+        entry = {id(n) for top in tree.body if path == "maxher.py" and isinstance(top, ast.If) and ast.unparse(top.test)
+                 == "__name__ == '__main__'" for n in ast.walk(top)}  # its entry point hands the command line to tooling/
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import) and id(node) not in entry:
                 names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module:
+            elif isinstance(node, ast.ImportFrom) and node.module and id(node) not in entry:
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
             else:
                 continue
-            if path == "maxher.py":  # its entry point hands the command line to tooling/ where it is, else runs main()
-                names = [n for n in names if n.split(".")[0] != "tooling"]
             todo += [p for p in map(path_of, names) if p]
     assert {"maxher.py", "course/classroom.py"} <= needed and not any(p.startswith(("tooling/", "studies/"))
                                                                      for p in needed)  # the core and classroom only

@@ -644,7 +644,7 @@ def main(argv=None):
     if args.dask:
         result = dask_against_pool()
         if result is None:
-            p.exit(2, "benchmark.py: error: --dask needs distributed: pip install -r requirements-extra.txt\n")
+            p.error("--dask needs distributed: pip install -r requirements-extra.txt")
         print(", ".join(f"{k} {v:.1f} s" for k, v in result.items() if k.endswith("_s")) +
               f"; Dask 2 workers over 1: {result['dask_2_over_1']:.2f}; overhead per run against the pool: " +
               ", ".join(f"{v:+.2f} s with {j}" for j, v in result["overhead_per_run"].items()))

@@ -1,13 +1,15 @@
 """The support code of maxher: everything that runs, records, saves, plots or checks, none of it the algorithm.
 
-    cli.py       the command line of maxher.py (flags from Config, run folders, --eval, --resume)
-    runs.py      many runs in worker processes, stopping on a signal, run folders saved and loaded
-    cluster.py   the same runs on a Dask cluster (--dask; the optional extra distributed)
-    record.py    the ground truth's recording hook (maxher.Recorder plus the critic against Q*)
-    checks.py    checked_train, the guarded entry point: envs by name, the Guard, the env's contract, the memory
-    plots.py     the paper's Fig. 1-4 over seeds, trajectories
-    gymgoal.py   Gymnasium goal envs such as PointMaze (the optional extra)
-    optimal.py   the closed-form Q* and fewest steps of the paper's tasks (the ground truth)
+    cli.py         the command line of maxher.py (flags from Config, run folders, --eval, --resume)
+    runs.py        many runs in worker processes, stopping on a signal, run folders saved and loaded
+    cluster.py     the same runs on a Dask cluster (--dask; the optional extra distributed)
+    record.py      the ground truth's recording hook (maxher.Recorder plus the critic against Q*)
+    checks.py      checked_train, the guarded entry point: envs by name, the Guard, the env's contract, the memory
+    recipe.py      OpenAI baselines' recipe, a maxher.Schedule that checked_train passes to train()
+    checkpoint.py  episode-level checkpoints of one run, which --resume goes on from (train(cfg, checkpoint=...))
+    plots.py       the paper's Fig. 1-4 over seeds, trajectories
+    gymgoal.py     Gymnasium goal envs such as PointMaze (the optional extra)
+    optimal.py     the closed-form Q* and fewest steps of the paper's tasks (the ground truth)
 
 and here, imported by all of them:
 

@@ -16,10 +16,11 @@ from nets import atomic_write
 class Checkpoint:
     """Episode-level checkpoints of one run in the file ``path``: every ``every`` episodes, the state between two
     episodes (RunState: the networks, their optimisers and statistics, R and the archive (their filled rows), the
-    recipe's arrays beside R, epsilon, every Generator, the training env's Generator and the recorder's rows), written atomically with pickle.  A stopped run trained
-    again with the same checkpoint resumes after the last episode saved, with the numbers of a run never stopped.
-    ``key`` (the repository's: a digest of the code) must match the saved one, else the file is stale and the run
-    starts afresh.  A checkpoint is a pickle: load only your own."""
+    recipe's arrays beside R, epsilon, every Generator, the training env's Generator and the recorder's rows),
+    written atomically with pickle. A stopped run trained again with the same checkpoint resumes after the last
+    episode saved, with the numbers of a run never stopped. ``key`` (the repository's: a digest of the code) must
+    match the saved one, else the file is stale and the run starts afresh. A checkpoint is a pickle: load only your
+    own."""
 
     def __init__(self, path, every=50, key=None):
         require((is_integer(every) and every >= 1, f"every must be a positive integer, got {every!r}"))
