@@ -713,7 +713,7 @@ class Schedule:
         self.buffer.add(new)
 
     def after_episode(self):
-        """What comes after an episode's last step: nothing in Alg. 1 (the recipe's updates): the losses."""
+        """The optimisation steps after an episode's last step, and their losses: none in Alg. 1 (the recipe's)."""
         return []
 
 

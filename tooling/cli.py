@@ -371,8 +371,8 @@ def train_locked(args, folder, configs, dims, remote=None):
                 except ValueError as err:
                     raise UsageError(str(err)) from None
                 print(f"maxher.py: {run_name(cfg)}: " + (f"going on from its checkpoint, after episode {after:,} "
-                      if after else "its checkpoint was made by other code (maxher.py, nets.py or envs.py has "
-                      "changed since): training it from the start ") + f"({os.path.join(where, CHECKPOINT)})",
+                      if after else "its checkpoint was made by other code (maxher.py, nets.py, envs.py or "
+                      "tooling/recipe.py has changed since): training it from the start ") + f"({os.path.join(where, CHECKPOINT)})",
                       file=sys.stderr)
             probe_writable(where)
             todo.append(cfg)

@@ -51,8 +51,12 @@ class Baselines(Schedule):
         return maxher.optimise(self.agent, batch, self.cfg, self.bounds)
 
     def after_step(self):
-        """Alg. 1's step of optimisation after each environment step; none with ``updates``."""
-        return super().after_step() if not self.cfg.updates else self.poll() or []
+        """Alg. 1's step of optimisation after each environment step; none with ``updates``, which come after the
+        episode: the losses."""
+        if not self.cfg.updates:
+            return super().after_step()
+        self.poll()
+        return []
 
     def store(self, episode, new):
         """Store the relabelled transitions in R (with replay_k: mark the episode's slots instead, whose goals each

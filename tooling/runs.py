@@ -195,18 +195,22 @@ class Outcomes:
         return [self.out[i] for i in sorted(self.out)]
 
 
+CODE = ("maxher.py", "nets.py", "envs.py", os.path.join("tooling", "recipe.py"))  # what code_digest reads
+
+
 def code_digest(folder=None):
-    """A digest of the algorithm's code (maxher.py, nets.py, envs.py): a worker elsewhere must train with the same
-    code, and a kept run (a study's progress file, a checkpoint) is trained again once the code changes.
+    """A digest of the algorithm's code (maxher.py, nets.py, envs.py, and tooling/recipe.py, whose schedule trains the
+    recipe's runs): a worker elsewhere must train with the same code, and a kept run (a study's progress file, a
+    checkpoint) is trained again once the code changes.
 
     It is the code as Python parses it, without comments and docstrings (ast.unparse of the tree with every
     docstring removed): an edit to the prose, or to the layout of a line, keeps the runs; any change a run could
-    see, down to one constant, does not.  ``folder``: where the three files are (default: this repository).
+    see, down to one constant, does not.  ``folder``: where the four files are (default: this repository).
     The files are read at every call; they are parsed again only when their text changed (parsing takes ~0.2 s).
     """
     here = folder or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     sources = []
-    for name in ("maxher.py", "nets.py", "envs.py"):
+    for name in CODE:
         with open(os.path.join(here, name), encoding="utf-8") as f:
             sources.append(f.read())
     return _code_digest(tuple(sources))
@@ -214,7 +218,7 @@ def code_digest(folder=None):
 
 @functools.lru_cache(maxsize=4)
 def _code_digest(sources):
-    """code_digest of the three files' texts."""
+    """code_digest of the four files' texts."""
     import ast
     import hashlib
 

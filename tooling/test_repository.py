@@ -311,8 +311,11 @@ def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_c
 
 def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
     """Catches a digest of the files' bytes (a docstring edit would retrain every kept run) and a digest that misses a
-    change of code (a kept run of other code would be reused): maxher.py edited three ways in a copy."""
-    for name in ("maxher.py", "nets.py", "envs.py"):
+    change of code (a kept run of other code would be reused): maxher.py edited three ways in a copy, and the
+    recipe's schedule, part of the algorithm though it lives in tooling/."""
+    assert runs.CODE == ("maxher.py", "nets.py", "envs.py", os.path.join("tooling", "recipe.py"))
+    for name in runs.CODE:
+        os.makedirs(os.path.dirname(tmp_path / name), exist_ok=True)
         shutil.copy(HERE / name, tmp_path / name)
     before = runs.code_digest(str(tmp_path))
     assert before == runs.code_digest()
@@ -326,6 +329,12 @@ def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
         assert text != source, what
         (tmp_path / "maxher.py").write_text(text)
         assert (runs.code_digest(str(tmp_path)) == before) == (what != "a constant"), what
+    (tmp_path / "maxher.py").write_text(source)
+    recipe = (tmp_path / "tooling" / "recipe.py").read_text()
+    assert "self.p = 1 - 1 / (1 + cfg.replay_k)" in recipe
+    (tmp_path / "tooling" / "recipe.py").write_text(recipe.replace("self.p = 1 - 1 / (1 + cfg.replay_k)",
+                                                                   "self.p = 1 - 1 / (2 + cfg.replay_k)"))
+    assert runs.code_digest(str(tmp_path)) != before  # the recipe's numbers changed: its kept runs are trained again
 
 
 def test_the_suite_runs_on_a_worker_per_usable_cpu_only_where_xdist_is_installed(monkeypatch):
