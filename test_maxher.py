@@ -1362,6 +1362,37 @@ def test_train_is_algorithm_1_in_at_most_60_lines():
     assert sum(1 for i, line in enumerate(lines, 1) if line.strip() and i not in doc) <= 60
 
 
+def code_lines(source):
+    """Line numbers (1-based) of ``source`` that hold code: not blank, not a comment, not part of a docstring."""
+    import ast
+
+    prose = set()
+    for node in ast.walk(ast.parse(source)):
+        body = getattr(node, "body", None)
+        if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef)) and body and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
+            prose.update(range(body[0].lineno, body[0].end_lineno + 1))
+    return {i for i, line in enumerate(source.splitlines(), 1)
+            if line.strip() and not line.strip().startswith("#") and i not in prose}
+
+
+def test_maxher_py_holds_at_most_900_lines_of_code_650_of_them_the_algorithm_and_250_the_command_line():
+    """Catches the core growing again: counted as code lines (docstrings, comments and blank lines aside), at most
+    900 in maxher.py, 650 from Config through train(), 250 in the command-line section; and code_lines itself
+    miscounting a docstring, a comment or a blank line as code."""
+    assert code_lines('"""Doc.\n\nMore."""\n\n# a comment\nx = 1  # code\n\n\ndef f():\n    """Doc."""\n    return x\n') \
+        == {6, 9, 11}
+    source = (HERE / "maxher.py").read_text()
+    lines, code = source.splitlines(), code_lines(source)
+    start = lambda banner: next(i for i, line in enumerate(lines, 1) if line.startswith(banner))  # noqa: E731
+    algorithm = range(start("# ---- Config"), start("# ---- What train() records"))
+    command_line = range(start("# ---- The command line"), len(lines) + 1)
+    assert lines[max(code & set(algorithm)) - 1] == "    return log.history(agent)"  # the section ends with train()
+    assert len(code) <= 900
+    assert len(code & set(algorithm)) <= 650
+    assert len(code & set(command_line)) <= 250
+
+
 def test_watch_update_order_passes_alg_1_and_catches_the_actor_updated_first(monkeypatch):
     """Catches a watcher that cannot fail: an optimisation step that updates the actor before the critic."""
     seen = watch_update_order()
