@@ -1030,7 +1030,7 @@ PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "s
 # (history key, title, y label, the paper's figure number, the task that figure is of): the paper
 # shows the evaluation measure only for 1D (Fig. 1-2) and the training measure only for 2D (Fig. 3-4).
 NEEDS_REPOSITORY = {"env": "any env but 'point'", "ground_truth": "on", "updates": "above 0", "replay_k": "above 0",
-                    "normalise": "on", "target_update": "episode"}  # flags that need tooling/ (main; the last four: Schedule)
+                    "normalise": "on", "target_update": "episode"}  # need tooling/: main checks 2, Schedule.runs 4
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # each stops a command, keeping what finished
 
 
