@@ -294,7 +294,11 @@ class ReplayBuffer:
 
     def sample(self, batch_size, rng):
         """A uniform minibatch of N transitions (with replacement)."""
-        return self.rows(rng.integers(0, self.n, size=batch_size))  # sample a random minibatch of N transitions from R
+        return self.rows(self.slots(batch_size, rng))  # sample a random minibatch of N transitions from R
+
+    def slots(self, batch_size, rng):
+        """N slots of R drawn uniformly, with replacement, from the filled ones."""
+        return rng.integers(0, self.n, size=batch_size)
 
     def rows(self, i):
         """The transitions in slots ``i``, as a Batch (x.take(i, axis=0) is x[i])."""
@@ -686,7 +690,7 @@ class Schedule:
     def __init__(self, cfg, agent, buffer, env, rng, bounds, should_stop=never):
         require((self.runs(cfg), "updates, replay_k, normalise and target_update 'episode' are OpenAI baselines' "
                  "recipe: train(cfg, schedule=tooling.recipe.Baselines), as the repository's checked_train does"))
-        self.cfg, self.agent, self.buffer, self.env, self.rng, self.bounds = cfg, agent, buffer, env, rng, bounds
+        self.cfg, self.agent, self.buffer, self.rng, self.bounds = cfg, agent, buffer, rng, bounds
         self.should_stop = should_stop
 
     @staticmethod

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import maxher
+from tooling.test_repository import is_entry_block  # the repository's one test of an `if __name__ == "__main__":`
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 sys.path.insert(0, str(ROOT / "course"))  # as the exercises import it: `from classroom import checking`
@@ -561,8 +562,8 @@ def test_the_assignment_folder_holds_every_module_the_exercises_import():
             continue
         needed.add(path)
         tree = ast.parse((ROOT / path).read_text())
-        entry = {id(n) for top in tree.body if path == "maxher.py" and isinstance(top, ast.If) and ast.unparse(top.test)
-                 == "__name__ == '__main__'" for n in ast.walk(top)}  # its entry point hands the command line to tooling/
+        entry = {id(n) for top in tree.body if path == "maxher.py" and is_entry_block(top)
+                 for n in ast.walk(top)}  # its entry point hands the command line to tooling/
         for node in ast.walk(tree):
             if isinstance(node, ast.Import) and id(node) not in entry:
                 names = [a.name for a in node.names]

@@ -35,7 +35,7 @@ class Baselines(Schedule):
 
     def __init__(self, cfg, agent, buffer, env, rng, bounds, should_stop=never):
         super().__init__(cfg, agent, buffer, env, rng, bounds, should_stop)
-        self.p = 1 - 1 / (1 + cfg.replay_k)  # OpenAI baselines' future_p
+        self.env, self.p = env, 1 - 1 / (1 + cfg.replay_k)  # what rewards the new goals; OpenAI baselines' future_p
         if cfg.replay_k:  # beside R, slot for slot: what each stored transition achieved, and what follows it
             self.ag2 = np.zeros((buffer.size, agent.goal_dim))  # ag_{t+1}
             self.left = np.zeros(buffer.size, dtype=np.int64)  # T - 1 - t: the transitions after t in its episode
@@ -46,7 +46,7 @@ class Baselines(Schedule):
         self.steps_in_episode += 1
         if not self.cfg.replay_k:
             return super().optimise()
-        i = self.rng.integers(0, self.buffer.n, size=self.cfg.batch_size)  # as ReplayBuffer.sample draws them
+        i = self.buffer.slots(self.cfg.batch_size, self.rng)
         batch = relabel_minibatch_future(self.buffer.rows(i), i, self.ag2, self.left, self.p, self.env, self.rng)
         return maxher.optimise(self.agent, batch, self.cfg, self.bounds)
 

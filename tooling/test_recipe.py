@@ -55,7 +55,7 @@ def test_minibatch_future_draws_each_later_goal_of_its_own_episode_uniformly():
     later = {o: goals for o, goals in stored[-buffer.n:]}  # what survives in the ring of 8: the goals after each t
     assert len(later) == 8 and 0.0 not in later and 1.0 not in later and 2.0 in later  # A's last one survives
     rng = np.random.default_rng(0)
-    slots = [rng.integers(0, buffer.n, size=256) for _ in range(80)]
+    slots = [buffer.slots(256, rng) for _ in range(80)]
     draws = [relabel_minibatch_future(buffer.rows(i), i, schedule.ag2, schedule.left, 0.8, env, rng) for i in slots]
     o, g, r, done = (np.concatenate([getattr(b, f) for b in draws]) for f in ("o", "g", "r", "done"))
     o, g = o[:, 0], g[:, 0]

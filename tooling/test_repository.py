@@ -331,9 +331,9 @@ def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
         assert (runs.code_digest(str(tmp_path)) == before) == (what != "a constant"), what
     (tmp_path / "maxher.py").write_text(source)
     recipe = (tmp_path / "tooling" / "recipe.py").read_text()
-    assert "self.p = 1 - 1 / (1 + cfg.replay_k)" in recipe
-    (tmp_path / "tooling" / "recipe.py").write_text(recipe.replace("self.p = 1 - 1 / (1 + cfg.replay_k)",
-                                                                   "self.p = 1 - 1 / (2 + cfg.replay_k)"))
+    assert recipe.count("1 - 1 / (1 + cfg.replay_k)") == 1
+    (tmp_path / "tooling" / "recipe.py").write_text(recipe.replace("1 - 1 / (1 + cfg.replay_k)",
+                                                                   "1 - 1 / (2 + cfg.replay_k)"))
     assert runs.code_digest(str(tmp_path)) != before  # the recipe's numbers changed: its kept runs are trained again
 
 
