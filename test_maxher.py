@@ -1378,18 +1378,19 @@ def code_lines(source):
 
 def test_maxher_py_holds_at_most_900_lines_of_code_650_of_them_the_algorithm_and_250_the_command_line():
     """Catches the core growing again: counted as code lines (docstrings, comments and blank lines aside), at most
-    900 in maxher.py, 650 from Config through train(), 250 in the command-line section; and code_lines itself
-    miscounting a docstring, a comment or a blank line as code."""
+    900 in maxher.py, 650 above the command-line section (Config through train() and what train() records, the
+    imports too), 250 in the command-line section; and code_lines itself miscounting a docstring, a comment or a
+    blank line as code."""
     assert code_lines('"""Doc.\n\nMore."""\n\n# a comment\nx = 1  # code\n\n\ndef f():\n    """Doc."""\n    return x\n') \
         == {6, 9, 11}
     source = (HERE / "maxher.py").read_text()
     lines, code = source.splitlines(), code_lines(source)
     start = lambda banner: next(i for i, line in enumerate(lines, 1) if line.startswith(banner))  # noqa: E731
-    algorithm = range(start("# ---- Config"), start("# ---- What train() records"))
-    command_line = range(start("# ---- The command line"), len(lines) + 1)
-    assert lines[max(code & set(algorithm)) - 1] == "    return log.history(agent)"  # the section ends with train()
+    cli = start("# ---- The command line")
+    above, command_line = range(1, cli), range(cli, len(lines) + 1)
+    assert start("# ---- Config") < start("def train(") < start("class Recorder") < cli  # the recorder is above
     assert len(code) <= 900
-    assert len(code & set(algorithm)) <= 650
+    assert len(code & set(above)) <= 650
     assert len(code & set(command_line)) <= 250
 
 
