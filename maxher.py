@@ -1258,7 +1258,7 @@ def main(argv=None):
     """The six files' command line (python maxher.py where tooling/ is absent): runs over seeds in parallel, the
     table, each run's CSV and the PNG.
     Exit 0 when every run completed (a collapse is a warning), 1 when one could not, 128 + the signal when stopped
-    (what finished is kept), 2 for a bad flag.
+    (what finished is kept), 2 for a bad flag or a failed write (a full disk: the runs stop; one line names the file).
     """
     p = Parser(prog="maxher.py", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                description="DDPG + HER with Max HER goal selection on the paper's 1D and 2D tasks.  This is the "
@@ -1286,24 +1286,33 @@ def main(argv=None):
         atomic_write_text(os.path.join(folder, "summary.txt"), "training\n")  # a write probe, before any training
     except (ValueError, OSError) as err:
         p.error(str(err))
-    stopped = []
+    stopped, unwritten = [], []  # the stop signals received; the writes that failed (a full disk)
     for s in STOP_SIGNALS:  # stop every run at its last finished episode, keep what finished
         signal.signal(s, lambda signum, frame: stopped.append(signum))
-    save = lambda h: atomic_write_text(os.path.join(folder, f"{h['config']['strategy']}_seed{h['config']['seed']}.csv"),
-                                       metrics_csv(h))  # noqa: E731
+
+    def keep(write, *args):
+        """write(*args), atomic: none is half-written.  One that fails stops the runs (nothing more can be kept)."""
+        try:
+            write(*args)
+        except OSError as err:
+            unwritten.append(err)
+
+    save = lambda h: keep(atomic_write_text, os.path.join(folder, f"{h['config']['strategy']}_seed{h['config']['seed']}"
+                                                         ".csv"), metrics_csv(h))  # noqa: E731
     try:
-        histories, failed = run_seeds(configs, args.jobs, on_done=save, should_stop=lambda: bool(stopped)), []
+        histories = run_seeds(configs, args.jobs, on_done=save, should_stop=lambda: bool(stopped or unwritten))
+        failed = []
     except Exception as err:  # a dead worker (BrokenProcessPool), a broken env: the run could not complete
         histories, failed = [], [f"{type(err).__name__}: {err}"]
     failed += [f"{h['config']['strategy']} seed {h['config']['seed']}: {h['failed']}" for h in histories if h["failed"]]
     groups = by_strategy([h for h in histories if len(h["episode"])])
     table = summary_table(groups) if groups else "no run finished an episode"
-    atomic_write_text(os.path.join(folder, "summary.txt"), table + "\n")
-    if groups and not args.no_plot:
+    keep(atomic_write_text, os.path.join(folder, "summary.txt"), table + "\n")
+    if groups and not args.no_plot and not unwritten:
         import matplotlib
 
         matplotlib.use("Agg")
-        save_figure(plot_curves(groups, f"{args.dim}D task", args.dim), os.path.join(folder, "curves.png"))
+        keep(save_figure, plot_curves(groups, f"{args.dim}D task", args.dim), os.path.join(folder, "curves.png"))
     print(f"{table}\nresults: {folder}")
     for h in histories:
         for what in ("diverged", "collapsed"):
@@ -1312,6 +1321,8 @@ def main(argv=None):
                       file=sys.stderr)
     for line in failed:
         print(f"maxher.py: failed: {line}", file=sys.stderr)
+    if unwritten:  # as the repository's command line says it
+        p.error(f"cannot write {unwritten[0].filename}: {unwritten[0].strerror}")
     if stopped:
         print(f"maxher.py: stopped by {signal.Signals(stopped[0]).name}: the finished episodes of each run are in "
               f"{folder}", file=sys.stderr)

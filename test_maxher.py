@@ -1527,6 +1527,30 @@ def test_the_standalone_command_line_reports_a_run_that_could_not_complete_and_e
     assert code == 1 and "failed: max seed 0: non-finite loss at episode 1" in err
 
 
+def test_the_standalone_command_line_stops_on_a_full_disk_in_one_line_naming_the_file(tmp_path, capsys, monkeypatch):
+    """Catches a write that fails mid-command (a full disk) ending in a traceback, a half-written file, or the other
+    runs training on with nothing kept."""
+    import errno
+
+    real, trained = maxher.atomic_write_text, []
+
+    def full(path, text):
+        if path.endswith(".csv"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
+        real(path, text)
+
+    monkeypatch.setattr(maxher, "atomic_write_text", full)
+    monkeypatch.setattr(maxher, "train", lambda cfg, **kw: trained.append(cfg.seed) or train(cfg, **kw))
+    with pytest.raises(SystemExit) as info:
+        maxher.main(["--episodes", "2", "--seeds", "3", "--jobs", "1", "--out", str(tmp_path)])
+    (folder,) = tmp_path.iterdir()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and trained == [0]  # the first write failed: the other two runs never started
+    assert err == [f"maxher.py: error: cannot write {folder / 'max_seed0.csv'}: No space left on device (see --help)"]
+    assert [p.name for p in folder.iterdir()] == ["summary.txt"]  # no temporary file left, no figure begun
+    assert (folder / "summary.txt").read_text().startswith("strategy ")  # what could be written was: the table
+
+
 def test_bootstrap_intervals():
     """Catches bootstrap intervals (exercise 9's and the studies') that do not approach the normal-theory interval,
     or a difference that resamples the groups together."""
