@@ -1034,7 +1034,7 @@ PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "s
 # (history key, title, y label, the paper's figure number, the task that figure is of): the paper
 # shows the evaluation measure only for 1D (Fig. 1-2) and the training measure only for 2D (Fig. 3-4).
 NEEDS_REPOSITORY = {"env": "any env but 'point'", "ground_truth": "on", "updates": "above 0", "replay_k": "above 0",
-                    "normalise": "on", "target_update": "episode"}  # need tooling/: main checks 2, Schedule.runs 4
+                    "normalise": "on", "target_update": "episode"}  # the flags whose values here need tooling/
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # each stops a command, keeping what finished
 
 
@@ -1271,15 +1271,13 @@ def main(argv=None):
     p.add_argument("--no-plot", action="store_true", help="write no PNG")
     args = p.parse_args(argv)
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
-    for name in ("env", "ground_truth"):
-        if fields[name] != Config.__dataclass_fields__[name].default:
-            p.error(f"--{name.replace('_', '-')} {NEEDS_REPOSITORY[name]} needs the repository's tooling/ (only the six "
-                    "files are here)")
     try:
         configs = [Config(**{**fields, "strategy": s, "seed": args.seed + i}) for s in
                    (STRATEGIES if args.strategy == "all" else [args.strategy]) for i in range(args.seeds)]
-        require(*((Schedule.runs(c.resolved()), "--updates, --replay-k above 0, --normalise and --target-update "
-                   "episode are OpenAI baselines' recipe: they need the repository's tooling/") for c in configs))
+        for name in NEEDS_REPOSITORY:  # valid, but only its default or off is for here (--updates 0 is Alg. 1's)
+            if fields[name] not in (Config.__dataclass_fields__[name].default, PLAIN.get(name)):
+                p.error(f"--{name.replace('_', '-')} {NEEDS_REPOSITORY[name]} needs the repository's tooling/ (only "
+                        "the six files are here)")
         folder = os.path.join(args.out, f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}D_{args.strategy}_seed{args.seed}"
                               + (f"x{args.seeds}" if args.seeds > 1 else ""))
         os.makedirs(folder)

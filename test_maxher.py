@@ -1480,6 +1480,11 @@ def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure
     (["--strategy", "bogus"], "--strategy: invalid choice"),
     (["--env", "PointMaze_UMaze-v3"], "--env any env but 'point' needs the repository's tooling/"),
     (["--ground-truth"], "--ground-truth on needs the repository's tooling/"),
+    (["--updates", "5"], "--updates above 0 needs the repository's tooling/"),
+    (["--strategy", "future", "--replay-k", "4", "--updates", "9"], "--updates above 0 needs the repository's tooling/"),
+    (["--normalise"], "--normalise on needs the repository's tooling/"),
+    (["--target-update", "episode"], "--target-update episode needs the repository's tooling/"),
+    (["--target-update", "bogus"], "target_update must be 'step' or 'episode'"),
     (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
     (["--dask", "local"], "unrecognized arguments: --dask local"),
 ])
