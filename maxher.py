@@ -1228,7 +1228,8 @@ def workers_for(jobs, n_runs):
 def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
     """Train every config in at most ``jobs`` worker processes (never more than runs or usable CPUs); the histories
     in input order, the same numbers for any ``jobs``.  Once ``should_stop()``, no run starts and the running ones
-    stop at their last finished episode.
+    stop at their last finished episode.  A dead worker raises BrokenProcessPool, after on_done of every run that
+    finished; the pool's other workers are killed.
     """
     workers, histories = workers_for(jobs, len(configs)), {}
     if workers == 1:
@@ -1239,18 +1240,25 @@ def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
         return [histories[i] for i in sorted(histories)]
     import concurrent.futures
 
+    others = set(multiprocessing.active_children())  # child processes from before the pool: never signalled here
     with concurrent.futures.ProcessPoolExecutor(workers, initializer=start_worker) as pool:
+        pool_workers = lambda: [p for p in multiprocessing.active_children() if p not in others]  # noqa: E731
         pending, stopping = {pool.submit(train_stoppable, cfg): i for i, cfg in enumerate(configs)}, False
-        while pending:
-            done, _ = concurrent.futures.wait(pending, timeout=0.2, return_when="FIRST_COMPLETED")
-            for future in done:
-                histories[pending.pop(future)] = future.result()  # a dead worker: BrokenProcessPool
-                on_done(future.result())
-            if should_stop() and not stopping:  # queued runs never start; running ones get SIGTERM
-                stopping = True
-                pending = {f: i for f, i in pending.items() if not f.cancel()}
-                for worker in multiprocessing.active_children():
-                    worker.terminate()
+        try:
+            while pending:
+                done, _ = concurrent.futures.wait(pending, timeout=0.2, return_when="FIRST_COMPLETED")
+                for future in sorted(done, key=lambda f: f.exception() is not None):  # the finished runs first
+                    histories[pending.pop(future)] = future.result()  # a dead worker: BrokenProcessPool
+                    on_done(future.result())
+                if should_stop() and not stopping:  # queued runs never start; running ones get SIGTERM
+                    stopping = True
+                    pending = {f: i for f, i in pending.items() if not f.cancel()}
+                    for worker in pool_workers():
+                        worker.terminate()
+        except BaseException:  # a broken pool returns no more results: kill its workers, whom its SIGTERM does not
+            for worker in pool_workers():  # stop (start_worker), or its exit waits for them for
+                worker.kill()  # ever
+            raise
     return [histories[i] for i in sorted(histories)]
 
 
@@ -1295,13 +1303,19 @@ def main(argv=None):
         except OSError as err:
             unwritten.append(err)
 
-    save = lambda h: keep(atomic_write_text, os.path.join(folder, f"{h['config']['strategy']}_seed{h['config']['seed']}"
-                                                         ".csv"), metrics_csv(h))  # noqa: E731
+    finished = {}  # each run's history as it finishes, in case a later one breaks the pool
+
+    def save(h):
+        finished[h["config"]["strategy"], h["config"]["seed"]] = h
+        keep(atomic_write_text, os.path.join(folder, f"{h['config']['strategy']}_seed{h['config']['seed']}.csv"),
+             metrics_csv(h))
+
     try:
-        histories = run_seeds(configs, args.jobs, on_done=save, should_stop=lambda: bool(stopped or unwritten))
+        run_seeds(configs, args.jobs, on_done=save, should_stop=lambda: bool(stopped or unwritten))
         failed = []
     except Exception as err:  # a dead worker (BrokenProcessPool), a broken env: the run could not complete
-        histories, failed = [], [f"{type(err).__name__}: {err}"]
+        failed = [f"{type(err).__name__}: {err}"]
+    histories = [finished[c.strategy, c.seed] for c in configs if (c.strategy, c.seed) in finished]  # in input order
     failed += [f"{h['config']['strategy']} seed {h['config']['seed']}: {h['failed']}" for h in histories if h["failed"]]
     groups = by_strategy([h for h in histories if len(h["episode"])])
     table = summary_table(groups) if groups else "no run finished an episode"

@@ -1556,6 +1556,35 @@ def test_the_standalone_command_line_stops_on_a_full_disk_in_one_line_naming_the
     assert (folder / "summary.txt").read_text().startswith("strategy ")  # what could be written was: the table
 
 
+def test_the_standalone_command_line_ends_when_a_worker_is_killed_and_keeps_the_finished_runs(tmp_path):
+    """Catches a worker killed mid-command (the OOM killer, kill -9) hanging the command for ever -- the pool's exit
+    waited for workers that its SIGTERM does not stop -- or dropping the runs that had finished from the table."""
+    if maxher.usable_cpus() < 2:
+        pytest.skip("one usable CPU: run_seeds trains in this process, with no worker to kill")
+    script = f"""if True:
+        import dataclasses, os, signal, time, maxher, numpy
+        real, started = maxher.train, os.path.join({str(tmp_path)!r}, "seed 2 started")
+        def train(cfg, **kw):  # seed 1's worker dies while seed 2, whose history is large, trains in the other
+            if cfg.seed == 2:
+                open(started, "w").close()
+                return {{**real(dataclasses.replace(cfg, episodes=10 ** 6), **kw), "large": numpy.zeros(10 ** 6)}}
+            while cfg.seed == 1 and not os.path.exists(started):
+                time.sleep(0.05)
+            if cfg.seed == 1:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return real(cfg, **kw)
+        maxher.train = train
+        raise SystemExit(maxher.main(["--episodes", "3", "--seeds", "4", "--jobs", "2", "--no-plot",
+                                      "--out", os.path.join({str(tmp_path)!r}, "runs")]))"""
+    proc = subprocess.run([sys.executable, "-c", script], cwd=HERE, capture_output=True, text=True, timeout=600)
+    (folder,) = (tmp_path / "runs").iterdir()
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and len(err) == 1 and err[0].startswith("maxher.py: failed: BrokenProcessPool"), err
+    kept = sorted(p.name for p in folder.glob("*.csv"))
+    assert "max_seed0.csv" in kept and "max_seed1.csv" not in kept
+    assert re.search(rf"^max +{len(kept)} ", (folder / "summary.txt").read_text(), re.M)  # the finished ones, tabled
+
+
 def test_bootstrap_intervals():
     """Catches bootstrap intervals (exercise 9's and the studies') that do not approach the normal-theory interval,
     or a difference that resamples the groups together."""
