@@ -31,6 +31,7 @@ import copy
 import functools
 import os
 import shutil
+import signal
 import sys
 import time
 
@@ -352,6 +353,8 @@ def main(argv=None):
         return 0
     import grading
 
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a stop ends the grading in one line (Stopped, below)
+        signal.signal(s, stop)
     try:
         if args.marks_only:
             if not os.path.isfile(os.path.join(args.out, "grades.csv")):
@@ -372,10 +375,32 @@ def main(argv=None):
         results = grading.grade(args.submitted, args.source, args.out, args.timeout, args.limit, memory, args.jobs)
     except ValueError as err:
         p.error(str(err))
+    except grading.WorkerDied as err:
+        print(f"classroom.py: failed: {err}", file=sys.stderr)
+        return 1
+    except (Stopped, KeyboardInterrupt) as err:  # KeyboardInterrupt: nbclient puts Python's own SIGINT handler back
+        signum = getattr(err, "signum", signal.SIGINT)
+        print(f"classroom.py: stopped by {signal.Signals(signum).name} before the grading was complete: grade "
+              "again (no file is half-written)", file=sys.stderr)
+        return 128 + signum
     print(f"{grading.summary_line(results)}; in {time.perf_counter() - start:.0f} s: "
           f"{os.path.join(args.out, 'totals.csv')}, grades.csv, feedback/, written/ (enter marks in marks.csv, "
           f"then --marks-only)")
     return 0
+
+
+class Stopped(BaseException):
+    """A stop signal (Ctrl-C, SIGTERM, SIGHUP) reached the grader (a BaseException, as KeyboardInterrupt: no
+    ``except Exception`` takes it for an error of the notebook's)."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def stop(signum, frame):
+    """The grader's handler of the stop signals: Stopped, wherever the grading is."""
+    raise Stopped(signum)
 
 
 def parse_size(text):

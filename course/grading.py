@@ -644,11 +644,23 @@ def _grade_in_worker(args):
 _NAMESPACE = None  # the teacher's judges, built once per grading worker
 
 
+class WorkerDied(RuntimeError):
+    """A grading worker died (killed, or out of memory) before the class was graded: nothing of it was written."""
+
+
+def start_grader():
+    """A grading worker: it dies with the grader, and leaves Ctrl-C to the grader (which then ends it)."""
+    from maxher import die_with_parent
+
+    die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1, progress=print):
     """Grade every submission in ``submitted`` into the folder ``out``; returns {student: result}."""
     import nbformat
 
-    from maxher import die_with_parent, workers_for
+    from maxher import workers_for
 
     with open(source, "rb") as f:
         teacher = nbformat.reads(f.read().decode("utf-8"), as_version=4)
@@ -657,18 +669,31 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
     students = read_class(submitted)
     if not students:
         raise ValueError(f"{submitted} holds no student folder with a notebook")
+    stops = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     keys = reference_keys(teacher, opts)
+    if threading.current_thread() is threading.main_thread():  # nbclient leaves Python's defaults: the grader's back
+        for s, handler in stops.items():
+            signal.signal(s, handler)
     work = [(s, name, raw, w, teacher, keys, opts) for s, (name, raw, w) in students.items()]
     results = {}
     workers = workers_for(jobs, len(work))
     # spawn, not fork: the grader's process runs nbclient's threads and event loop, which a fork would copy mid-use
+    others = set(multiprocessing.active_children())  # child processes from before the pool: never signalled here
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                                initializer=die_with_parent) as pool:
-        for student, result in pool.map(_grade_in_worker, work):
-            results[student] = result
-            auto = sum(r[2] for r in result["rows"] if r[4] == "auto")
-            progress(f"  {student}: {auto:g} automatic points" + (f" ({'; '.join(result['notes'])})"
-                                                                  if result["notes"] else ""))
+                                                initializer=start_grader) as pool:
+        try:
+            for student, result in pool.map(_grade_in_worker, work):
+                results[student] = result
+                auto = sum(r[2] for r in result["rows"] if r[4] == "auto")
+                progress(f"  {student}: {auto:g} automatic points" + (f" ({'; '.join(result['notes'])})"
+                                                                      if result["notes"] else ""))
+        except BaseException as err:  # a stop, a dead worker: the pool's workers go now (its exit would wait for
+            for process in set(multiprocessing.active_children()) - others:  # them), and nothing is written
+                process.kill()
+            if isinstance(err, concurrent.futures.process.BrokenProcessPool):
+                raise WorkerDied(f"a grading worker died (killed, or out of memory) with {len(results)} of "
+                                 f"{len(work)} submissions graded; nothing was written: grade again") from None
+            raise
     write_results(out, teacher, results)
     return results
 

@@ -7,6 +7,7 @@ pass, every wrong one must get "not yet" with a message that names what is wrong
 Run:  python -m pytest -q
 """
 
+import contextlib
 import copy
 import csv
 from dataclasses import asdict as dataclasses_asdict
@@ -532,6 +533,52 @@ def test_classroom_commands_from_the_readme(tmp_path):
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and said in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert os.path.getsize(tmp_path / "handout" / "exercises.ipynb") < 200_000
+
+
+def test_a_stopped_grader_and_a_killed_grading_worker_end_in_one_line_and_write_nothing(tmp_path):
+    """Catches Ctrl-C or SIGTERM while a class is graded ending in a traceback (nbclient puts Python's own SIGINT and
+    SIGTERM handlers back after the teacher's notebook runs), and a killed grading worker doing so, or hanging."""
+    import signal
+    import subprocess
+    import time
+
+    classroom.release(classroom.SOURCE, tmp_path / "release")
+    for student in ("ann", "bob", "cat"):
+        (tmp_path / "submitted" / student).mkdir(parents=True)
+        shutil.copy(tmp_path / "release" / "exercises.ipynb", tmp_path / "submitted" / student)
+
+    def grade_until_the_workers_start(stop):
+        proc = subprocess.Popen([sys.executable, str(ROOT / "course" / "classroom.py"), "grade", "submitted", "--out",
+                                 "graded", "--jobs", "2"], cwd=tmp_path, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 600
+            while not (workers := grading_workers(proc.pid)) and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.2)  # after the teacher's notebook has run, once the pool has started
+            assert workers, "the grading workers never started"
+            stop(proc, workers)
+            _, err = proc.communicate(timeout=120)
+        finally:
+            proc.kill()
+        assert not (tmp_path / "graded").exists()  # nothing was written
+        return proc.returncode, err.strip().splitlines()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        code, err = grade_until_the_workers_start(lambda proc, workers: proc.send_signal(signum))
+        assert code == 128 + signum and err == [f"classroom.py: stopped by {signal.Signals(signum).name} before the "
+                                                "grading was complete: grade again (no file is half-written)"], err
+    code, err = grade_until_the_workers_start(lambda proc, workers: os.kill(workers[0], signal.SIGKILL))
+    assert code == 1 and len(err) == 1 and err[0].startswith("classroom.py: failed: a grading worker died"), err
+
+
+def grading_workers(pid):
+    """The pids of the grading pool's workers among the children of process ``pid`` (Linux /proc)."""
+    workers = []
+    with contextlib.suppress(OSError):  # a process that has just ended
+        for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                workers.append(int(child))
+    return workers
 
 
 def test_the_assignment_folder_holds_every_module_the_exercises_import():
