@@ -648,12 +648,27 @@ class WorkerDied(RuntimeError):
     """A grading worker died (killed, or out of memory) before the class was graded: nothing of it was written."""
 
 
+STOPS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+
+
 def start_grader():
     """A grading worker: it dies with the grader, and leaves Ctrl-C to the grader (which then ends it)."""
     from maxher import die_with_parent
 
     die_with_parent()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # first: a Ctrl-C held back while it started (stops_held) is dropped
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPS)  # and the kernels it starts get no blocked signal
+
+
+@contextlib.contextmanager
+def stops_held():
+    """The stop signals held back until the block ends: a stop then never lands while the pool starts a worker,
+    which would start with half its start-up data and die in a traceback."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOPS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPS)
 
 
 def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1, progress=print):
@@ -669,20 +684,19 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
     students = read_class(submitted)
     if not students:
         raise ValueError(f"{submitted} holds no student folder with a notebook")
-    stops = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    keys = reference_keys(teacher, opts)
-    if threading.current_thread() is threading.main_thread():  # nbclient leaves Python's defaults: the grader's back
-        for s, handler in stops.items():
-            signal.signal(s, handler)
-    work = [(s, name, raw, w, teacher, keys, opts) for s, (name, raw, w) in students.items()]
-    results = {}
-    workers = workers_for(jobs, len(work))
-    # spawn, not fork: the grader's process runs nbclient's threads and event loop, which a fork would copy mid-use
+    results, workers = {}, workers_for(jobs, len(students))
+    # Every notebook runs in a worker, the teacher's too: nbclient takes SIGINT and SIGTERM over while it runs, and
+    # the grader's stop must stay the grader's.  spawn, not fork: a worker starts clean of the grader's threads.
     others = set(multiprocessing.active_children())  # child processes from before the pool: never signalled here
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                                 initializer=start_grader) as pool:
         try:
-            for student, result in pool.map(_grade_in_worker, work):
+            with stops_held():  # the pool starts its workers as tasks are submitted
+                keys = pool.submit(reference_keys, teacher, opts)
+            work = [(s, name, raw, w, teacher, keys.result(), opts) for s, (name, raw, w) in students.items()]
+            with stops_held():
+                graded = pool.map(_grade_in_worker, work)
+            for student, result in graded:
                 results[student] = result
                 auto = sum(r[2] for r in result["rows"] if r[4] == "auto")
                 progress(f"  {student}: {auto:g} automatic points" + (f" ({'; '.join(result['notes'])})"
@@ -692,7 +706,7 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
                 process.kill()
             if isinstance(err, concurrent.futures.process.BrokenProcessPool):
                 raise WorkerDied(f"a grading worker died (killed, or out of memory) with {len(results)} of "
-                                 f"{len(work)} submissions graded; nothing was written: grade again") from None
+                                 f"{len(students)} submissions graded; nothing was written: grade again") from None
             raise
     write_results(out, teacher, results)
     return results

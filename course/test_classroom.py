@@ -536,25 +536,30 @@ def test_classroom_commands_from_the_readme(tmp_path):
 
 
 def test_a_stopped_grader_and_a_killed_grading_worker_end_in_one_line_and_write_nothing(tmp_path):
-    """Catches Ctrl-C or SIGTERM while a class is graded ending in a traceback (nbclient puts Python's own SIGINT and
-    SIGTERM handlers back after the teacher's notebook runs), and a killed grading worker doing so, or hanging."""
+    """Catches Ctrl-C or SIGTERM while a class is graded ending in a traceback, or, while the teacher's notebook
+    runs, taken by nbclient for that notebook failing; and a killed grading worker doing so, or hanging."""
     import signal
     import subprocess
-    import time
 
     classroom.release(classroom.SOURCE, tmp_path / "release")
-    for student in ("ann", "bob", "cat"):
+    for student in ("ann", "bob", "cat", "dan", "eve", "fay"):
         (tmp_path / "submitted" / student).mkdir(parents=True)
         shutil.copy(tmp_path / "release" / "exercises.ipynb", tmp_path / "submitted" / student)
 
-    def grade_until_the_workers_start(stop):
+    def grade_and(stop, when):
+        """Grade the class, and stop(proc, its workers) once ``when``: "kernel", a notebook's kernel runs and no
+        student is graded yet (the teacher's notebook runs); "student", one student is graded."""
         proc = subprocess.Popen([sys.executable, str(ROOT / "course" / "classroom.py"), "grade", "submitted", "--out",
                                  "graded", "--jobs", "2"], cwd=tmp_path, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+                                stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                                start_new_session=True)  # its own process group, as a terminal's foreground job
         try:
+            if when == "student":
+                assert "automatic points" in proc.stdout.readline()
             deadline = time.monotonic() + 600
-            while not (workers := grading_workers(proc.pid)) and proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.2)  # after the teacher's notebook has run, once the pool has started
+            while not any(b"ipykernel" in cmd for cmd in descendants(proc.pid).values()) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            workers = [pid for pid, cmd in descendants(proc.pid, depth=1).items() if b"spawn_main" in cmd]
             assert workers, "the grading workers never started"
             stop(proc, workers)
             _, err = proc.communicate(timeout=120)
@@ -563,22 +568,24 @@ def test_a_stopped_grader_and_a_killed_grading_worker_end_in_one_line_and_write_
         assert not (tmp_path / "graded").exists()  # nothing was written
         return proc.returncode, err.strip().splitlines()
 
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        code, err = grade_until_the_workers_start(lambda proc, workers: proc.send_signal(signum))
+    for signum, when in ((signal.SIGINT, "kernel"), (signal.SIGTERM, "student")):  # Ctrl-C: to the whole group
+        code, err = grade_and(lambda proc, workers: os.killpg(proc.pid, signum) if signum == signal.SIGINT
+                              else proc.send_signal(signum), when)
         assert code == 128 + signum and err == [f"classroom.py: stopped by {signal.Signals(signum).name} before the "
                                                 "grading was complete: grade again (no file is half-written)"], err
-    code, err = grade_until_the_workers_start(lambda proc, workers: os.kill(workers[0], signal.SIGKILL))
+    code, err = grade_and(lambda proc, workers: os.kill(workers[0], signal.SIGKILL), "kernel")
     assert code == 1 and len(err) == 1 and err[0].startswith("classroom.py: failed: a grading worker died"), err
 
 
-def grading_workers(pid):
-    """The pids of the grading pool's workers among the children of process ``pid`` (Linux /proc)."""
-    workers = []
+def descendants(pid, depth=8):
+    """{pid: command line} of the processes below process ``pid``, to ``depth`` generations (Linux /proc)."""
+    found = {}
     with contextlib.suppress(OSError):  # a process that has just ended
         for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
-            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
-                workers.append(int(child))
-    return workers
+            found[int(child)] = Path(f"/proc/{child}/cmdline").read_bytes()
+            if depth > 1:
+                found.update(descendants(int(child), depth - 1))
+    return found
 
 
 def test_the_assignment_folder_holds_every_module_the_exercises_import():
