@@ -1585,6 +1585,31 @@ def test_the_standalone_command_line_ends_when_a_worker_is_killed_and_keeps_the_
     assert re.search(rf"^max +{len(kept)} ", (folder / "summary.txt").read_text(), re.M)  # the finished ones, tabled
 
 
+def test_run_seeds_interrupted_in_a_notebook_stops_its_workers_at_once(tmp_path):
+    """Catches Ctrl-C or a notebook's interrupt during run_seeds waiting for every queued run to finish (the pool's
+    exit runs them all), or leaving a worker behind."""
+    if maxher.usable_cpus() < 2:
+        pytest.skip("one usable CPU: run_seeds trains in this process, with no worker to stop")
+    script = f"""if True:
+        import os, signal, threading, time, maxher
+        def train(cfg, **kw):  # a run that never ends
+            open(os.path.join({str(tmp_path)!r}, f"started {{cfg.seed}}"), "w").close()
+            while True:
+                time.sleep(0.05)
+        def interrupt():  # once both workers train
+            while len(os.listdir({str(tmp_path)!r})) < 2:
+                time.sleep(0.05)
+            os.kill(os.getpid(), signal.SIGINT)
+        maxher.train = train
+        threading.Thread(target=interrupt, daemon=True).start()
+        try:
+            maxher.run_seeds([maxher.Config(dim=1, seed=s) for s in range(4)], jobs=2)
+        except KeyboardInterrupt:
+            print("interrupted;", len(maxher.multiprocessing.active_children()), "workers left")"""
+    proc = subprocess.run([sys.executable, "-c", script], cwd=HERE, capture_output=True, text=True, timeout=600)
+    assert proc.stdout.strip() == "interrupted; 0 workers left", (proc.stdout, proc.stderr)
+
+
 def test_bootstrap_intervals():
     """Catches bootstrap intervals (exercise 9's and the studies') that do not approach the normal-theory interval,
     or a difference that resamples the groups together."""
