@@ -25,7 +25,6 @@ changes what it should only read, and ``judge`` marks the checks the grader
 reruns on values.  No answer is in this file.
 """
 
-import argparse
 import contextlib
 import copy
 import functools
@@ -33,6 +32,7 @@ import os
 import shutil
 import signal
 import sys
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # course/
@@ -330,7 +330,9 @@ def graded_cells(nb):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="classroom.py", description=__doc__.splitlines()[0])
+    from maxher import Parser  # one line and status 2 for a mistake, as python maxher.py
+
+    p = Parser(prog="classroom.py", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("release", help="write the hand-out: the student version and the code it imports")
     r.add_argument("--source", default=SOURCE, help="the teacher's notebook")
@@ -349,7 +351,11 @@ def main(argv=None):
     if not os.path.isfile(args.source):
         p.error(f"no teacher's notebook at {args.source}")
     if args.command == "release":
-        print(f"hand-out: {release(args.source, args.out)}")
+        try:
+            writable(args.out)
+            print(f"hand-out: {release(args.source, args.out)}")
+        except (ValueError, OSError) as err:  # OSError: a disk that fills as the hand-out is written
+            p.error(str(err) if isinstance(err, ValueError) else f"cannot write {err.filename}: {err.strerror}")
         return 0
     import grading
 
@@ -371,10 +377,13 @@ def main(argv=None):
         problem = grading.sandbox_problem()
         if problem:
             p.error(f"{problem}; grade in a Linux container, or with nbgrader (course/README.md)")
+        writable(args.out)  # before the class is graded, not after
         start = time.perf_counter()
         results = grading.grade(args.submitted, args.source, args.out, args.timeout, args.limit, memory, args.jobs)
     except ValueError as err:
         p.error(str(err))
+    except OSError as err:  # a disk that fills as the grades are written: each file is whole, the old or the new
+        p.error(f"cannot write {err.filename}: {err.strerror}")
     except grading.WorkerDied as err:
         print(f"classroom.py: failed: {err}", file=sys.stderr)
         return 1
@@ -387,6 +396,19 @@ def main(argv=None):
           f"{os.path.join(args.out, 'totals.csv')}, grades.csv, feedback/, written/ (enter marks in marks.csv, "
           f"then --marks-only)")
     return 0
+
+
+def writable(folder):
+    """ValueError unless ``folder`` is a folder this process can write in, or could make one (nothing is left)."""
+    near = os.path.abspath(folder)
+    while not os.path.exists(near):  # the nearest folder that exists, where the first write would go
+        near = os.path.dirname(near)
+    if not os.path.isdir(near):
+        raise ValueError(f"cannot write to {folder}: {near} is not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=near))
+    except OSError as err:
+        raise ValueError(f"cannot write to {folder}: {err.strerror} (in {near})") from None
 
 
 class Stopped(BaseException):

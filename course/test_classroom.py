@@ -10,6 +10,7 @@ Run:  python -m pytest -q
 import contextlib
 import copy
 import csv
+import errno
 from dataclasses import asdict as dataclasses_asdict
 import os
 import shutil
@@ -24,6 +25,7 @@ import numpy as np
 import pytest
 
 import maxher
+import nets
 from tooling.test_repository import is_entry_block  # the repository's one test of an `if __name__ == "__main__":`
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
@@ -471,9 +473,10 @@ def test_a_hang_a_dead_kernel_and_a_memory_hog_cost_only_what_they_stopped(grade
 
 @ONE_CLASS
 @CLASS
-def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(graded_class, capsys):
+def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(graded_class, capsys, monkeypatch):
     """Catches output a teacher cannot use: totals that are a cell's maximum, feedback without messages,
-    written answers left in the notebooks, marks that do not reach the totals or accept nonsense."""
+    written answers left in the notebooks, marks that do not reach the totals or accept nonsense; and a full disk
+    that ends in a traceback or a half-written file."""
     out = graded_class["out"]
     totals = {r["student"]: r for r in table(out, "totals.csv")}
     assert totals["bob"]["automatic"] == "19" and totals["bob"]["written_pending"] == "8"
@@ -494,6 +497,19 @@ def test_the_teacher_gets_totals_feedback_written_answers_and_a_marks_form(grade
     with pytest.raises(SystemExit) as info:
         classroom.main(["grade", "unused", "--out", str(out), "--marks-only"])
     assert info.value.code == 2 and "marks.csv:2: 3 is outside 0..1 for ex1_why" in capsys.readouterr().err
+    with open(out / "marks.csv", "w") as f:  # a disk that is full when the totals are written
+        f.write("student,exercise,points\nbob,ex1_why,1\n")
+    before = (out / "totals.csv").read_bytes()
+
+    def full(path, text):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(nets, "atomic_write_text", full)
+    with pytest.raises(SystemExit) as info:
+        classroom.main(["grade", "unused", "--out", str(out), "--marks-only"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and len(err) == 1 and err[0].endswith(": No space left on device (see --help)"), err
+    assert (out / "totals.csv").read_bytes() == before  # whole, and as it was
 
 
 @CLASS
@@ -528,10 +544,14 @@ def test_classroom_commands_from_the_readme(tmp_path):
     assert proc.returncode == 0 and (tmp_path / "handout" / "exercises.ipynb").is_file()
     for bad, said in ((["grade", str(tmp_path / "nowhere")], "is not a folder of submissions"),
                       (["grade", str(tmp_path), "--memory", "lots"], "is not a size"),
-                      (["grade", str(tmp_path), "--jobs", "0"], "--jobs must be at least 1")):
+                      (["grade", str(tmp_path), "--jobs", "0"], "--jobs must be at least 1"),
+                      (["release", "--out", "/proc/handout"], "cannot write to /proc/handout"),  # before any write
+                      (["grade", str(tmp_path), "--out", str(tmp_path / "handout" / "exercises.ipynb" / "graded")],
+                       "exercises.ipynb is not a folder")):  # found before the class is graded, not after
         proc = subprocess.run([sys.executable, str(ROOT / "course" / "classroom.py"), *bad],
                               capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2 and said in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+        assert proc.returncode == 2 and said in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, \
+            proc.stderr
     assert os.path.getsize(tmp_path / "handout" / "exercises.ipynb") < 200_000
 
 
