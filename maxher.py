@@ -1215,6 +1215,11 @@ def start_worker():
         signal.signal(s, signal.SIG_IGN)
 
 
+def started_since(before):
+    """The child processes started since ``before`` (a set of multiprocessing.active_children()): a pool's workers."""
+    return [p for p in multiprocessing.active_children() if p not in before]
+
+
 def usable_cpus():
     """The CPUs this process may run on (its affinity: `taskset -c 0` gives 1), else the machine's count."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
@@ -1242,7 +1247,6 @@ def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
 
     others = set(multiprocessing.active_children())  # child processes from before the pool: never signalled here
     with concurrent.futures.ProcessPoolExecutor(workers, initializer=start_worker) as pool:
-        pool_workers = lambda: [p for p in multiprocessing.active_children() if p not in others]  # noqa: E731
         pending, stopping = {pool.submit(train_stoppable, cfg): i for i, cfg in enumerate(configs)}, False
         try:
             while pending:
@@ -1253,10 +1257,10 @@ def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
                 if should_stop() and not stopping:  # queued runs never start; running ones get SIGTERM
                     stopping = True
                     pending = {f: i for f, i in pending.items() if not f.cancel()}
-                    for worker in pool_workers():
+                    for worker in started_since(others):
                         worker.terminate()
         except BaseException:  # a broken pool returns no more results: kill its workers, whom its SIGTERM does not
-            for worker in pool_workers():  # stop (start_worker), or its exit waits for them for
+            for worker in started_since(others):  # stop (start_worker), or its exit waits for them for
                 worker.kill()  # ever
             raise
     return [histories[i] for i in sorted(histories)]

@@ -330,7 +330,7 @@ def graded_cells(nb):
 
 
 def main(argv=None):
-    from maxher import Parser  # one line and status 2 for a mistake, as python maxher.py
+    from maxher import STOP_SIGNALS, Parser  # Parser: one line and status 2 for a mistake, as python maxher.py
 
     p = Parser(prog="classroom.py", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -350,18 +350,15 @@ def main(argv=None):
     args = p.parse_args(argv)
     if not os.path.isfile(args.source):
         p.error(f"no teacher's notebook at {args.source}")
-    if args.command == "release":
-        try:
-            writable(args.out)
-            print(f"hand-out: {release(args.source, args.out)}")
-        except (ValueError, OSError) as err:  # OSError: a disk that fills as the hand-out is written
-            p.error(str(err) if isinstance(err, ValueError) else f"cannot write {err.filename}: {err.strerror}")
-        return 0
     import grading
 
-    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a stop ends the grading in one line (Stopped, below)
-        signal.signal(s, stop)
     try:
+        if args.command == "release":
+            writable(args.out)
+            print(f"hand-out: {release(args.source, args.out)}")
+            return 0
+        for s in STOP_SIGNALS:  # a stop ends the grading in one line (Stopped, below)
+            signal.signal(s, stop)
         if args.marks_only:
             if not os.path.isfile(os.path.join(args.out, "grades.csv")):
                 p.error(f"{args.out} holds no grades.csv: grade the class first")
@@ -382,16 +379,15 @@ def main(argv=None):
         results = grading.grade(args.submitted, args.source, args.out, args.timeout, args.limit, memory, args.jobs)
     except ValueError as err:
         p.error(str(err))
-    except OSError as err:  # a disk that fills as the grades are written: each file is whole, the old or the new
+    except OSError as err:  # a disk that fills as the grades or the hand-out are written: each file is whole
         p.error(f"cannot write {err.filename}: {err.strerror}")
     except grading.WorkerDied as err:
         print(f"classroom.py: failed: {err}", file=sys.stderr)
         return 1
-    except (Stopped, KeyboardInterrupt) as err:  # KeyboardInterrupt: nbclient puts Python's own SIGINT handler back
-        signum = getattr(err, "signum", signal.SIGINT)
-        print(f"classroom.py: stopped by {signal.Signals(signum).name} before the grading was complete: grade "
+    except Stopped as err:  # (nbclient, which takes SIGINT and SIGTERM over, runs only in the grading workers)
+        print(f"classroom.py: stopped by {signal.Signals(err.signum).name} before the grading was complete: grade "
               "again (no file is half-written)", file=sys.stderr)
-        return 128 + signum
+        return 128 + err.signum
     print(f"{grading.summary_line(results)}; in {time.perf_counter() - start:.0f} s: "
           f"{os.path.join(args.out, 'totals.csv')}, grades.csv, feedback/, written/ (enter marks in marks.csv, "
           f"then --marks-only)")

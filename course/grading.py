@@ -14,7 +14,7 @@ How a grade is made, and why it means what it says:
    ``unshare``): the whole file system is read-only; the repository, the submissions, the output
    folder and the teacher's notebook are hidden under empty folders; the kernel works in a private
    folder in memory; it sees only its own processes, all of which die with it; and it has an
-   address-space limit (``--memory``).  nbclient drives the kernel from the grader's process, so
+   address-space limit (``--memory``).  nbclient drives the kernel from a grading worker, outside it, so
    what ran is read from the kernel's messages, cell by cell, and kept when a later cell hangs or
    the kernel dies.
 3. A check cell's verdict is *not* taken from the kernel.  Each check hands the values the
@@ -648,34 +648,33 @@ class WorkerDied(RuntimeError):
     """A grading worker died (killed, or out of memory) before the class was graded: nothing of it was written."""
 
 
-STOPS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
-
-
 def start_grader():
     """A grading worker: it dies with the grader, and leaves Ctrl-C to the grader (which then ends it)."""
-    from maxher import die_with_parent
+    from maxher import STOP_SIGNALS, die_with_parent
 
     die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # first: a Ctrl-C held back while it started (stops_held) is dropped
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPS)  # and the kernels it starts get no blocked signal
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # and the kernels it starts get no blocked signal
 
 
 @contextlib.contextmanager
 def stops_held():
     """The stop signals held back until the block ends: a stop then never lands while the pool starts a worker,
     which would start with half its start-up data and die in a traceback."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, STOPS)
+    from maxher import STOP_SIGNALS
+
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPS)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
 
 
 def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1, progress=print):
     """Grade every submission in ``submitted`` into the folder ``out``; returns {student: result}."""
     import nbformat
 
-    from maxher import workers_for
+    from maxher import started_since, workers_for
 
     with open(source, "rb") as f:
         teacher = nbformat.reads(f.read().decode("utf-8"), as_version=4)
@@ -702,7 +701,7 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
                 progress(f"  {student}: {auto:g} automatic points" + (f" ({'; '.join(result['notes'])})"
                                                                       if result["notes"] else ""))
         except BaseException as err:  # a stop, a dead worker: the pool's workers go now (its exit would wait for
-            for process in set(multiprocessing.active_children()) - others:  # them), and nothing is written
+            for process in started_since(others):  # them), and nothing is written
                 process.kill()
             if isinstance(err, concurrent.futures.process.BrokenProcessPool):
                 raise WorkerDied(f"a grading worker died (killed, or out of memory) with {len(results)} of "
