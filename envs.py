@@ -8,9 +8,8 @@
     rollouts(act, envs, seeds)                # noise-free episodes of a policy, in lockstep (Sec. VI-A)
     landscape_points(env)                     # the (s, a, g) grid of Fig. 5 and Fig. 6
 
-No Gymnasium import: the spaces below only carry ``low``, ``high``, ``shape``
-and a ``sample(rng)``.  The paper leaves the time step, episode length,
-start/goal distribution and wall behaviour open; each is a constructor argument
+No Gymnasium import: the spaces below only carry ``low``, ``high``, ``shape`` and a ``sample(rng)``.  The paper
+leaves the time step, episode length, start/goal distribution and wall behaviour open; each is a constructor argument
 whose default is explained in the README's "choices the paper leaves open".
 """
 
@@ -53,19 +52,16 @@ class Box:
 class PointGoalEnv:
     """A holonomic point robot that must reach a goal position (Sec. V).
 
-    dim=1: position on the line [-5, 5].  dim=2: position in the 3 x 3 square
-    [-1.5, 1.5]^2.  Action: a velocity, each component in [-1, 1]; actions
-    outside that range are clipped to it.  Dynamics: s' = s + a * dt, then
+    dim=1: position on the line [-5, 5].  dim=2: position in the 3 x 3 square [-1.5, 1.5]^2.  Action: a velocity,
+    each component in [-1, 1]; actions outside that range are clipped to it.  Dynamics: s' = s + a * dt, then
     clipped to the box (the robot stops at a wall).
 
-    Reward: ``goal_reward`` (+100) on reaching within ``tolerance`` (0.05,
-    Euclidean) of the goal, which also *terminates* the episode; otherwise
-    ``step_reward`` (-1).  After ``max_steps`` steps the episode is *truncated*:
+    Reward: ``goal_reward`` (+100) on reaching within ``tolerance`` (0.05, Euclidean) of the goal, which also
+    *terminates* the episode; otherwise ``step_reward`` (-1).  After ``max_steps`` steps the episode is *truncated*:
     a time limit, not a terminal state.
 
-    Start and goal are drawn independently and uniformly from the box; a start
-    already within the tolerance of the goal is redrawn, so no episode is won
-    at t = 0.
+    Start and goal are drawn independently and uniformly from the box; a start already within the tolerance of the
+    goal is redrawn, so no episode is won at t = 0.
     """
 
     def __init__(self, dim=1, dt=0.1, max_steps=100, tolerance=0.05,
@@ -92,8 +88,7 @@ class PointGoalEnv:
         box = Box(-half * np.ones(dim), half * np.ones(dim))
         self.observation_space = {"observation": box, "achieved_goal": box, "desired_goal": box}
         self.action_space = Box(-np.ones(dim), np.ones(dim))
-        self.reward_range = (min(self.step_reward, self.goal_reward),
-                             max(self.step_reward, self.goal_reward))
+        self.reward_range = (min(self.step_reward, self.goal_reward), max(self.step_reward, self.goal_reward))
         self._rng = None
         self._pos = None
         self._goal = None
@@ -197,41 +192,13 @@ class PointGoalEnv:
 # ----------------------------------------------------------------------------
 def rollouts(act, envs, seeds, record=False, poll=lambda: None):
     """Run one noise-free episode of the policy ``act(o, g) -> a`` (batched) in each env (reset with its seed), in
-    lockstep: the evaluation of Sec. VI-A.
-
-    Returns success (n,): the goal was reached at some step; final (n,): ``info["is_success"]`` of the last step,
-    the field's measure on Fetch (OpenAI baselines, Stable-Baselines3); return (n,); and, if ``record``, each
-    episode's achieved goals (list of (T_i+1, goal_dim)) and desired goal.
+    lockstep: the evaluation of Sec. VI-A, in PointGoalEnvs of one task (the repository's tooling/gymgoal.py runs
+    any goal env).  Returns success (n,): the goal was reached at some step; final (n,): the goal reached at the last
+    step; return (n,); and, if ``record``, each episode's achieved goals (list of (T_i+1, goal_dim)) and desired goal.
     """
-    obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
-    if one_point_task(envs):
-        return evaluate_point(act, envs[0], obs, record, poll)
-    n = len(envs)
-    success, final, ret = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n)
-    paths = [[o["achieved_goal"]] for o in obs]
-    goals = [o["desired_goal"] for o in obs]
-    active = list(range(n))
-    while active:
-        poll()  # the caller's stop (raises), once a lockstep step
-        o = np.stack([obs[i]["observation"] for i in active])
-        g = np.stack([obs[i]["desired_goal"] for i in active])
-        a = act(o, g)  # (n_active, act_dim)
-        still = []
-        for row, i in enumerate(active):
-            obs[i], r, terminated, truncated, info = envs[i].step(a[row])
-            ret[i] += r
-            final[i] = bool(info.get("is_success", terminated))  # the last step's, once the episode is over
-            success[i] |= final[i]
-            if record:
-                paths[i].append(obs[i]["achieved_goal"])
-            if not (terminated or truncated):
-                still.append(i)
-        active = still
-    out = {"success": success, "final": final, "return": ret}
-    if record:
-        out["paths"] = [np.array(p) for p in paths]
-        out["goals"] = np.array(goals)
-    return out
+    if not one_point_task(envs):
+        raise ValueError("rollouts() runs PointGoalEnvs of one task (the same dim, dt, tolerance, step limit, rewards)")
+    return evaluate_point(act, envs[0], [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)], record, poll)
 
 
 def one_point_task(envs):
@@ -241,7 +208,7 @@ def one_point_task(envs):
 
 
 def evaluate_point(act, env, obs, record, poll=lambda: None):
-    """evaluate() for PointGoalEnvs of one task, just reset to ``obs``: every episode moved in one batch per step
+    """rollouts() for PointGoalEnvs of one task, just reset to ``obs``: every episode moved in one batch per step
     with env.move, compute_terminated and compute_reward, the numbers of stepping each env (tested) at a
     fraction of the cost (evaluation was about 45% of a default 2D run).  The envs themselves are not stepped."""
     pos = np.stack([o["observation"] for o in obs])  # (n, dim): the position is the observation here

@@ -1,24 +1,25 @@
 """DDPG + Hindsight Experience Replay with the paper's Max HER goal selection.
 
-Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience Replay", in reading order:
+Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience Replay", in reading order (line: part):
 
-    Config ............ every hyperparameter, documented: the paper's, then the recipe's   (Sec. IV, README)
-    Agent ............. actor mu(s, g), critic Q(s, a, g), targets                         (Sec. II-B, II-C)
-    ReplayBuffer ...... preallocated ring of (s, a, r, s', g, done)
-    compute_loss_q .... Bellman target and critic loss                                      Eq. (4), (5)
-    compute_loss_pi ... deterministic policy gradient                                       Eq. (6)
-    optimise .......... one optimisation step + soft update                                 Eq. (7)
-    STRATEGIES ........ none, final, future, episode, random, max; beyond the paper: max-soft, max-future, future+max
-    max_her_scores .... Max HER's delta(g^) for every candidate                              Eq. (8)-(10)
-    Schedule .......... when the agent learns (Alg. 1: a step after every env step), and the stop poll
-    train ............. the episode loop of Algorithm 1, line by line
-    Recorder .......... metrics by name, the paper's evaluation, Q-landscape snapshots
-    main .............. python maxher.py --dim 1 --strategy max: runs over seeds, table, CSV, figure
+      66  Config ............ the paper's hyperparameters, documented            Sec. IV, README
+     169  Agent ............. actor mu(s, g), critic Q(s, a, g), targets         Sec. II-B, II-C (UVFA)
+     227  ReplayBuffer ...... preallocated ring of (s, a, r, s', g, done)
+     294  compute_loss_q .... Bellman target and critic loss                  Eq. (4), (5)
+     303  compute_loss_pi ... deterministic policy gradient                   Eq. (6)
+     326  optimise .......... one optimisation step and the soft update       Eq. (7)
+     399  relabel_none ...... HER's strategies relabel_none, _final, _future, _episode, _random
+     451  max_her_scores .... Max HER's delta(g^) for every candidate          Eq. (8)-(10)
+     493  STRATEGIES ........ the one registry of goal strategies, relabel(ep, ctx) -> (t, goals)
+     575  train ............. the episode loop of Algorithm 1, line by line
+     667  Recorder .......... metrics by name, the paper's evaluation, Q-landscape snapshots
+    1105  main .............. python maxher.py --dim 1 --strategy max: runs over seeds, table, CSV, figure
 
-This file, nets.py and envs.py stand alone (NumPy, and matplotlib for figures).  The repository's tooling/
-builds on them -- run folders, --resume, --eval, Dask, Gymnasium envs, the env guard, OpenAI baselines' recipe -- and
-its entry point hands the command line to it when it is there.  Where the paper is wrong or silent, a comment says
-so and points to the README's "Errata" and "Choices the paper leaves open".
+This file, nets.py and envs.py stand alone (NumPy, and matplotlib for figures).  The repository's tooling/ extends
+them -- other tasks and its config (tooling/config.py), OpenAI baselines' recipe (tooling/recipe.py), strategies
+beyond the paper (tooling/variants.py), run folders, --resume, Dask -- and this file's entry point hands the command
+line to it when it is there.  Where the paper is wrong or silent, a comment says so and points to the README's
+"Errata" and "Choices the paper leaves open".
 """
 
 import os
@@ -34,7 +35,6 @@ if __name__ == "__main__":  # before NumPy is imported: one BLAS thread per proc
 import argparse
 import collections
 import dataclasses
-import functools
 import math
 import multiprocessing
 import signal
@@ -48,7 +48,7 @@ import numpy as np
 
 from envs import PointGoalEnv, is_finite_number, is_integer, landscape_points, rollouts
 
-from nets import MLP, Adam, InputNorm, RunningNorm, atomic_write, atomic_write_text, soft_update
+from nets import MLP, Adam, atomic_write, atomic_write_text, soft_update
 
 
 # ---- Config ------------------------------------------------------------------
@@ -66,7 +66,6 @@ PAPER = dict(eps_schedule="episode", max_her_critic="online", clip_target=False,
 class Config:
     """Every hyperparameter of a run.  ``None`` means "the default for this task" (TASK_DEFAULTS)."""
 
-    # -- The paper's algorithm and tasks (Sec. IV-V) --
     dim: int = _field(1, "task: 1 = the line [-5, 5], 2 = the 3x3 square (Sec. V)")
     strategy: str = _field("max", "goal-selection strategy, a key of STRATEGIES")
     episodes: int = _field(None, "training episodes")
@@ -74,7 +73,7 @@ class Config:
     hidden: int = _field(None, "hidden units per layer of actor and critic (Sec. IV-A for the paper's tasks)")
     depth: int = _field(None, "hidden layers of actor and critic (Sec. IV-A: one)")
     dt: float = _field(0.1, "time step of s' = s + a dt (paper silent)")
-    max_steps: int = _field(None, "steps before an episode is truncated (paper silent; a Gymnasium env: its own)")
+    max_steps: int = _field(None, "steps before an episode is truncated (paper silent)")
     tolerance: float = _field(0.05, "goal reached within this distance (Sec. V)")
     gamma: float = _field(0.98, "discount factor (paper silent)")
     tau: float = _field(0.05, "soft-update rate of Eq. (7), tau << 1 (paper silent)")
@@ -82,7 +81,7 @@ class Config:
     lr_critic: float = _field(None, "Adam learning rate of the critic; large for the paper's Q in [-50, 100] (silent)")
     batch_size: int = _field(None, "minibatch size N of Alg. 1 (paper silent)")
     buffer_size: int = _field(200_000, "replay capacity, a ring that overwrites its oldest transition (paper silent)")
-    k: int = _field(4, "relabelled goals per transition (max-future: candidates per transition) (HER paper's 4)")
+    k: int = _field(4, "relabelled goals per transition (HER paper's 4)")
     eps_start: float = _field(None, "initial exploration factor epsilon (Sec. IV-B)")
     eps_decay: float = _field(0.999, "epsilon <- max(eps_min, eps_decay * epsilon) (Sec. IV-B)")
     eps_min: float = _field(None, "floor of epsilon (Sec. IV-B for the paper's tasks)")
@@ -94,58 +93,33 @@ class Config:
     n_eval: int = _field(10, "noise-free evaluation episodes at each evaluation (Sec. VI-A)")
     eval_every: int = _field(None, "training episodes between evaluations (Sec. VI-A: every episode)")
     snapshot_every: int = _field(10, "episodes between Q-landscape snapshots (Fig. 5, 6), also the first, last; 0: none")
-    # -- Beyond the paper: other tasks, max-soft, OpenAI baselines' recipe (docs/reference.md), the ground truth --
-    env: str = _field("point", "'point': the paper's task of --dim, or a Gymnasium goal env id (requirements-extra)")
-    continuing: bool = _field(True, "maze envs: Gymnasium-Robotics' continuing_task, no termination on success")
-    alpha: float = _field(1.0, "max-soft: P(goal) proportional to delta(goal)^alpha (0: episode; large: max)")
-    action_l2: float = _field(None, "actor penalty action_l2 * mean(a^2) (OpenAI baselines' HER: 1)")
-    action_noise: float = _field(None, "Gaussian action noise, std in half-widths of the action range (baselines: 0.2)")
-    normalise: bool = _field(None, "actor and critic see s and g as running z-scores within +-norm_clip (baselines)")
-    norm_clip: float = _field(5.0, "clip of the normalised observation and goal (OpenAI baselines' HER: 5)")
-    updates: int = _field(None, "optimisation steps after each episode, instead of one per env step (0: Alg. 1)")
-    target_update: str = _field(None, "Eq. (7) after every optimisation 'step' (Alg. 1), or once per 'episode'")
-    replay_k: int = _field(None, "future only: goals drawn at minibatch time with P 1 - 1/(1 + replay_k); 0: stored")
-    dtype: str = _field(None, "the networks' numbers (parameters, activations, gradients, Adam): float64 or float32")
-    ground_truth: bool = _field(False, "measure the critic against the optimal Q* at each snapshot (needs tooling/)")
+
+    recipe = recorder = None  # what train() builds besides Alg. 1's own parts: none here (the repository's config
+    # names OpenAI baselines' recipe where it asks for it, and its recorder: tooling/config.py)
 
     def __post_init__(self):
         check_config(self)  # plain ifs on every field; ValueError naming the field
 
-    @property
-    def task(self):
-        """The key of TASK_DEFAULTS for this config: 1, 2 (the paper's tasks), "fetch" or "gym"."""
-        return self.dim if self.env == "point" else "fetch" if self.env.startswith("Fetch") else "gym"
-
     def defaults(self):
-        """What ``None`` means for each field of TASK_FIELDS in this config (replay_k is future's alone)."""
-        return {**TASK_DEFAULTS[self.task], **({} if self.strategy == "future" else {"replay_k": 0})}
+        """What ``None`` means for each field that may be None, in this config's task (TASK_DEFAULTS)."""
+        return TASK_DEFAULTS[self.dim]
 
     def resolved(self):
-        """The same config with every ``None`` replaced by its task's default (TASK_DEFAULTS)."""
-        defaults = self.defaults()
-        return dataclasses.replace(self, **{k: defaults[k] for k in TASK_FIELDS if getattr(self, k) is None})
+        """The same config with every ``None`` replaced by its task's default."""
+        return dataclasses.replace(self, **{k: v for k, v in self.defaults().items() if getattr(self, k) is None})
+
+    def make_env(self):
+        """The paper's task of this config (Sec. V)."""
+        return PointGoalEnv(self.dim, dt=self.dt, max_steps=self.resolved().max_steps, tolerance=self.tolerance)
 
 
-# The defaults that differ between tasks, each None in Config (README, "Choices the paper leaves open";
-# studies/README.md, "On a real benchmark" and "Fetch").  "gym" is for Gymnasium envs such as PointMaze, where
-# max_steps None keeps the env's own time limit (300 for PointMaze_UMaze-v3); "fetch" is for Gymnasium-Robotics' Fetch
-# envs (50 steps), which take OpenAI baselines' HER recipe (docs/reference.md): the rest leave it off.
-PLAIN = dict(eps_start=1.0, action_l2=0.0, action_noise=0.0, normalise=False, updates=0, target_update="step",
-             replay_k=0, dtype="float64")
+# The defaults that differ between the paper's two tasks, each None in Config (README, "Choices the paper leaves open").
 TASK_DEFAULTS = {
-    1: dict(episodes=100, hidden=4, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1,
-            **PLAIN),
-    2: dict(episodes=300, hidden=20, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_min=0.05, eval_every=1,
-            **PLAIN),
-    "gym": dict(episodes=300, hidden=64, depth=2, max_steps=None, lr_critic=1e-3, batch_size=128, eps_min=0.2,
-                eval_every=5, **PLAIN),
-    "fetch": dict(episodes=200, hidden=256, depth=3, max_steps=None, lr_critic=1e-3, batch_size=256, eps_min=0.3,
-                  eval_every=5, eps_start=0.3, action_l2=1.0, action_noise=0.2, normalise=True, updates=20,
-                  target_update="episode", replay_k=4, dtype="float32"),
+    1: dict(episodes=100, hidden=4, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_start=1.0,
+            eps_min=0.05, eval_every=1),
+    2: dict(episodes=300, hidden=20, depth=1, max_steps=100, lr_critic=3e-2, batch_size=64, eps_start=1.0,
+            eps_min=0.05, eval_every=1),
 }
-TASK_FIELDS = tuple(TASK_DEFAULTS[1])
-OFF_AT_ZERO = ("updates", "replay_k")  # the counts among them for which 0 means "not used"
-MAX_UPDATES = 10_000  # optimisation steps after an episode: a bound on what a typo of --updates can cost
 KINDS = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string"}
 IS_KIND = {bool: lambda v: isinstance(v, bool), int: is_integer, float: is_finite_number, str: lambda v: isinstance(v, str)}
 
@@ -159,21 +133,21 @@ def require(*rules):
 
 def check_config(cfg):
     """ValueError naming the first field of ``cfg`` whose type or value is out of range."""
+    require((is_integer(cfg.dim), f"dim must be an integer, got {cfg.dim!r}"),  # first: what the task is
+            (cfg.dim in (1, 2), f"dim must be 1 or 2, got {cfg.dim!r}"))
+    may_be_none = cfg.defaults()
     for f in dataclasses.fields(cfg):  # types first: booleans are booleans, counts are integers, nan is no number
         value = getattr(cfg, f.name)
-        if not (value is None and f.name in TASK_FIELDS or IS_KIND[f.type](value)):
+        if not (value is None and f.name in may_be_none or IS_KIND[f.type](value)):
             raise ValueError(f"{f.name} must be {KINDS[f.type]}, got {value!r}")
         if isinstance(value, np.generic):  # a NumPy scalar: keep the Python number (JSON, repr)
             object.__setattr__(cfg, f.name, value.item())
-        if f.name in TASK_FIELDS and f.type is int and f.name not in OFF_AT_ZERO and value is not None and value < 1:
+        if f.name in TASK_DEFAULTS[1] and f.type is int and value is not None and value < 1:
             raise ValueError(f"{f.name} must be positive")
-    require((cfg.dim in (1, 2), f"dim must be 1 or 2, got {cfg.dim!r}"),
-            (cfg.env == "point" or cfg.env.strip() == cfg.env != "", f"env must be 'point' or a Gymnasium env id, "
-             f"got {cfg.env!r}"),
-            (cfg.strategy in STRATEGIES, f"strategy must be one of {', '.join(STRATEGIES)}, got {cfg.strategy!r}"),
+    require((cfg.strategy in STRATEGIES, f"strategy must be one of {', '.join(STRATEGIES)}, got {cfg.strategy!r}"),
             (isinstance(STRATEGIES.get(cfg.strategy), Strategy), f"STRATEGIES[{cfg.strategy!r}] must be a "
              f"Strategy(relabel, goals=..., ...), got {STRATEGIES.get(cfg.strategy)!r}"))
-    value = {**cfg.defaults(), **{k: getattr(cfg, k) for k in TASK_FIELDS if getattr(cfg, k) is not None}}
+    value = {**may_be_none, **{k: getattr(cfg, k) for k in may_be_none if getattr(cfg, k) is not None}}
     require(
         (cfg.seed >= 0, f"seed must be non-negative, got {cfg.seed}"),
         (0 < cfg.gamma < 1, "gamma must lie in (0, 1)"),
@@ -181,29 +155,13 @@ def check_config(cfg):
         (cfg.lr_actor > 0 and (cfg.lr_critic is None or cfg.lr_critic > 0), "learning rates must be positive"),
         (cfg.buffer_size >= value["batch_size"], "buffer_size must be at least batch_size"),
         (cfg.k >= 1, "k must be positive"),
-        (cfg.alpha >= 0, "alpha must be non-negative"),
-        (0 <= value["action_l2"] <= 1e3, "action_l2 must lie in [0, 1000] (OpenAI baselines' HER: 1)"),
-        (0 <= value["action_noise"] <= 10, "action_noise must lie in [0, 10] half-widths of the action range (OpenAI "
-         "baselines' HER: 0.2; past about 3 every action is clipped to the box anyway)"),
-        (cfg.norm_clip > 0, "norm_clip must be positive"),
-        (0 <= value["updates"] <= MAX_UPDATES, f"updates must lie in [0, {MAX_UPDATES:,}] per episode (0: one "
-         "optimisation step per environment step; at Fetch's size a step takes about 30 ms, so the bound is about "
-         "5 minutes an episode)"),
-        (value["target_update"] in ("step", "episode"), "target_update must be 'step' or 'episode'"),
-        (value["dtype"] in ("float64", "float32"), f"dtype must be 'float64' or 'float32', got {value['dtype']!r}"),
-        (value["replay_k"] >= 0, "replay_k must be non-negative (0: future stores its k goals, as the paper)"),
-        (not value["replay_k"] or cfg.strategy == "future", "replay_k draws future's goals at minibatch time: it "
-         f"needs strategy 'future', not {cfg.strategy!r}"),
-        (not value["replay_k"] or value["updates"], "replay_k needs updates > 0: goals are drawn from whole "
-         "episodes, so the optimisation steps come after each episode"),
         (0 <= value["eps_min"] <= value["eps_start"] <= 1, "need 0 <= eps_min <= eps_start <= 1"),
         (0 < cfg.eps_decay <= 1, "eps_decay must lie in (0, 1]"),
         (cfg.eps_schedule in EPS_SCHEDULES, "eps_schedule must be 'step' or 'episode'"),
         (cfg.max_her_critic in ("target", "online"), "max_her_critic must be 'target' or 'online'"),
         (cfg.n_eval >= 0, "n_eval must be non-negative"),
         (cfg.snapshot_every >= 0, "snapshot_every must be non-negative"))
-    if cfg.env == "point":
-        PointGoalEnv(cfg.dim, dt=cfg.dt, tolerance=cfg.tolerance)  # checks dt and tolerance
+    PointGoalEnv(cfg.dim, dt=cfg.dt, tolerance=cfg.tolerance)  # checks dt and tolerance
 
 
 # ---- Networks: actor mu(s, g | theta^mu) and critic Q(s, a, g | theta^Q) -----
@@ -214,13 +172,12 @@ class Agent:
     def __init__(self, obs_dim, act_dim, goal_dim, cfg, rng):
         hidden = [cfg.hidden] * cfg.depth
         self.obs_dim, self.act_dim, self.goal_dim = obs_dim, act_dim, goal_dim
-        self.actor = MLP([obs_dim + goal_dim, *hidden, act_dim], out_activation="tanh", rng=rng, dtype=cfg.dtype)
-        self.critic = MLP([obs_dim + act_dim + goal_dim, *hidden, 1], rng=rng, dtype=cfg.dtype)
-        self.obs_norm = self.goal_norm = None
-        if cfg.normalise:  # not the paper: s and g enter both networks as running z-scores (OpenAI baselines' HER)
-            self.obs_norm, self.goal_norm = RunningNorm(obs_dim, cfg.norm_clip), RunningNorm(goal_dim, cfg.norm_clip)
-            self.actor.inputs = InputNorm((self.obs_norm, obs_dim), (self.goal_norm, goal_dim))
-            self.critic.inputs = InputNorm((self.obs_norm, obs_dim), (None, act_dim), (self.goal_norm, goal_dim))
+        self.actor = MLP([obs_dim + goal_dim, *hidden, act_dim], out_activation="tanh", rng=rng)
+        self.critic = MLP([obs_dim + act_dim + goal_dim, *hidden, 1], rng=rng)
+        self.copy_targets(cfg)
+
+    def copy_targets(self, cfg):
+        """Alg. 1, line 2: the targets as copies; the optimisers and gradient buffers (tooling/recipe.py calls it too)."""
         self.actor_targ = self.actor.copy()  # theta^mu' <- theta^mu
         self.critic_targ = self.critic.copy()  # theta^Q' <- theta^Q
         self.actor_opt = Adam(self.actor.params, lr=cfg.lr_actor)
@@ -232,11 +189,6 @@ class Agent:
         """mu(s, g) for one state: (obs_dim,), (goal_dim,) -> (act_dim,)."""
         a, _ = self.actor.forward(np.concatenate([o, g])[None])
         return a[0]
-
-    def observe(self, o, g):
-        """Add states (B, obs_dim) and goals (B, goal_dim) to the running statistics (Config.normalise)."""
-        self.obs_norm.update(o)
-        self.goal_norm.update(g)
 
 
 def q_value(critic, o, a, g):
@@ -293,12 +245,8 @@ class ReplayBuffer:
         self.n = min(self.n + m, self.size)
 
     def sample(self, batch_size, rng):
-        """A uniform minibatch of N transitions (with replacement)."""
-        return self.rows(self.slots(batch_size, rng))  # sample a random minibatch of N transitions from R
-
-    def slots(self, batch_size, rng):
-        """N slots of R drawn uniformly, with replacement, from the filled ones."""
-        return rng.integers(0, self.n, size=batch_size)
+        """A uniform minibatch of N transitions (with replacement): N slots drawn uniformly from the filled ones."""
+        return self.rows(rng.integers(0, self.n, size=batch_size))  # sample a random minibatch of N transitions from R
 
     def rows(self, i):
         """The transitions in slots ``i``, as a Batch (x.take(i, axis=0) is x[i])."""
@@ -322,15 +270,14 @@ class GoalArchive:
 
 
 # ---- DDPG losses and the optimisation step, Eq. (4)-(7) ----------------------
-def target_bounds(cfg, reward_range, continuing=False):
-    """The attainable range of Q, which clips the Bellman target (README, choices): [r_min / (1 - gamma), r_max] when
-    r_max is paid only on the terminal step (the paper's +100), up to r_max / (1 - gamma) for a continuing task.
+def target_bounds(cfg, reward_range):
+    """The attainable range of Q, which clips the Bellman target (README, choices): [r_min / (1 - gamma), r_max], as
+    r_max is paid only on the terminal step (the paper's +100); unclipped without a reward range or clip_target.
     """
     if not cfg.clip_target or reward_range is None:
         return -np.inf, np.inf
     r_min, r_max = reward_range
-    top = max(r_max, r_max / (1 - cfg.gamma)) if continuing else r_max
-    return min(r_min / (1 - cfg.gamma), r_min), top
+    return min(r_min / (1 - cfg.gamma), r_min), r_max
 
 
 def bellman_target(agent, r, o2, g, done, gamma, bounds, critic="target"):
@@ -353,32 +300,33 @@ def compute_loss_q(agent, batch, gamma, bounds, out=None):
     return float(err @ err) / len(err), grads  # Eq. (4): L = 1/N sum (y - Q(s, a, g))^2
 
 
-def compute_loss_pi(agent, o, g, action_l2=0.0, out=None):
+def compute_loss_pi(agent, o, g, out=None):
     """Eq. (6): ascend J = 1/N sum Q(s, mu(s, g), g).  Returns -J and d(-J)/dtheta^mu (into ``out`` if given).
 
     dJ/dtheta^mu is dQ/da, the critic's *input* gradient, times da/dtheta^mu, the actor's backward pass.
-    ``action_l2`` adds OpenAI baselines' penalty action_l2 * mean(a^2) to -J (not in the paper).
     """
     a, actor_cache = policy(agent.actor, o, g)  # a = mu(s, g)     (N, act_dim)
+    loss, da = minus_j(agent, o, a, g)
+    grads, _ = agent.actor.backward(da, actor_cache, out=out)  # Eq. (6): grad_a Q times grad_theta mu
+    return loss, grads
+
+
+def minus_j(agent, o, a, g):
+    """-J = -1/N sum Q(s, a, g) at the actions a (N, act_dim), and d(-J)/da, the critic's input gradient there."""
     q, critic_cache = q_value(agent.critic, o, a, g)
     dq = np.full((len(q), 1), -1.0 / len(q))  # d(-J)/dQ
     _, dx = agent.critic.backward(dq, critic_cache, param_grads=False)  # dx = d(-J)/d[s, a, g]: grad_a Q
-    da = dx[:, agent.obs_dim:agent.obs_dim + agent.act_dim]  # keep the action columns
-    loss = -float(q.sum()) / len(q)
-    if action_l2:
-        da = da + action_l2 * 2.0 * a / a.size  # d/da of action_l2 * mean(a^2)
-        loss += action_l2 * float(np.mean(a ** 2))
-    grads, _ = agent.actor.backward(da, actor_cache, out=out)  # Eq. (6): grad_a Q times grad_theta mu
-    return loss, grads
+    return -float(q.sum()) / len(q), dx[:, agent.obs_dim:agent.obs_dim + agent.act_dim]  # keep the action columns
 
 
 class Diverged(RuntimeError):
     """A loss became non-finite: training cannot go on."""
 
 
-def optimise(agent, batch, cfg, bounds):
+def optimise(agent, batch, cfg, bounds, loss_pi=None, targets=None):
     """Alg. 1, "Perform one step of optimization" on a minibatch: critic, actor, targets.  Returns (critic loss, actor
-    loss); Diverged if either is not finite.
+    loss); Diverged if either is not finite.  ``loss_pi`` and ``targets(agent, cfg)``: Eq. (6) and Eq. (7) unless the
+    caller passes others (OpenAI baselines' recipe: tooling/recipe.py).
     """
     with np.errstate(over="ignore", invalid="ignore"):  # a non-finite loss is reported below
         # The gradients go into the agent's two reused buffers (out=): the same numbers as fresh
@@ -387,10 +335,9 @@ def optimise(agent, batch, cfg, bounds):
             batch = batch._replace(done=np.zeros_like(batch.done))
         loss_q, grads_q = compute_loss_q(agent, batch, cfg.gamma, bounds, out=agent.critic_grads)  # y_t; Eq. (4)
         agent.critic_opt.step(grads_q)  # update the critic by minimising L (Eq. 3's step, by gradient descent)
-        loss_pi, grads_pi = compute_loss_pi(agent, batch.o, batch.g, cfg.action_l2, out=agent.actor_grads)  # Eq. (6)
+        loss_pi, grads_pi = (loss_pi or compute_loss_pi)(agent, batch.o, batch.g, out=agent.actor_grads)  # Eq. (6)
         agent.actor_opt.step(grads_pi)  # one step of gradient ascent on J
-        if cfg.target_update == "step":  # (target_update "episode": once after the episode, tooling.recipe)
-            update_targets(agent, cfg)
+        (targets or update_targets)(agent, cfg)  # Eq. (7)
     if not (math.isfinite(loss_q) and math.isfinite(loss_pi)):
         raise Diverged(f"critic {loss_q}, actor {loss_pi}")
     return loss_q, loss_pi
@@ -424,16 +371,10 @@ class Episode:
         return len(self.actions)
 
 
-def hindsight_outcome(ag2, goals, env):
-    """r^_t and done^_t of transitions that achieved ``ag2``, for new ``goals``: (M, goal_dim) each -> (M,), (M,)."""
-    r_hat = env.compute_reward(ag2, goals, {})  # r^_t for the new goal
-    done_hat = env.compute_terminated(ag2, goals, {}).astype(np.float64)  # reached the new goal: terminal
-    return r_hat, done_hat
-
-
 def relabelled_transitions(ep, t, goals, env):
     """Transitions t of ``ep`` with new goals, as a Batch: reward *and* done recomputed for them."""
-    r_hat, done_hat = hindsight_outcome(ep.ag[t + 1], goals, env)
+    r_hat = env.compute_reward(ep.ag[t + 1], goals, {})  # r^_t for the new goal
+    done_hat = env.compute_terminated(ep.ag[t + 1], goals, {}).astype(np.float64)  # reached the new goal: terminal
     return Batch(ep.obs[t], ep.actions[t], r_hat, ep.obs[t + 1], goals, done_hat)
 
 
@@ -442,16 +383,16 @@ class RelabelContext:
     """What a strategy may use besides the episode."""
 
     rng: np.random.Generator
-    k: int  # goals per transition, or candidates per transition (max-future): Config.k
+    k: int  # goals per transition: Config.k
     agent: Agent = None  # Max HER scores goals with the critic
     env: object = None  # for compute_reward / compute_terminated
     gamma: float = None  # the discount in Max HER's target (Config.gamma)
     bounds: tuple = (-np.inf, np.inf)  # the clip of the Bellman target (target_bounds)
     seen: np.ndarray = None  # (M, goal_dim) goals achieved so far in training (random)
-    alpha: float = None  # max-soft's exponent (Config.alpha)
     terminal: bool = True  # Config.terminal_in_target: False scores with Alg. 1's printed target (erratum 5)
     critic: str = "target"  # the critic inside the scores' target: "target" (theta^Q') or "online" (erratum 3)
-    poll: Callable = never  # raises Interrupted once the run is asked to stop (Schedule.poll): long scorings check it
+    poll: Callable = never  # raises Interrupted once the run is asked to stop: long scorings check it
+    cfg: object = None  # the run's Config, for a registered strategy's own settings
 
 
 # -- Goal strategies: one registry, one signature  relabel(ep, ctx) -> (t, goals) --
@@ -499,7 +440,7 @@ def squared_bellman_errors(ep, t, goals, agent, env, gamma, bounds, terminal=Tru
 
 
 MAX_HER_WHOLE = 2 ** 14  # (candidate, transition) pairs scored in one batch: the paper's T <= 128 episodes
-MAX_HER_ROWS = 6144  # longer episodes in batches of at most this many pairs: PointMaze's T = 300 (studies/benchmark.py)
+MAX_HER_ROWS = 6144  # longer episodes in batches of at most this many pairs (studies/benchmark.py)
 
 
 def max_her_rows(T):
@@ -517,7 +458,7 @@ def max_her_scores(ep, agent, env, gamma, bounds, terminal=True, critic="target"
 
     with the *target* networks in the target, as in Alg. 1's training target (the paper prints theta^Q: erratum 3).
     The T x T pairs go through the networks in batches of about ``rows`` pairs (max_her_rows): one for T = 100,
-    fifteen for PointMaze's T = 300, the same deltas to rounding with bounded memory.
+    several for longer episodes, the same deltas to rounding with bounded memory.
     """
     T = ep.T
     cand = ep.ag[1:]  # (T, goal_dim) candidate goals: for g^ in E, every state the episode reached
@@ -539,80 +480,31 @@ def relabel_max(ep, ctx):
     return np.arange(ep.T), np.repeat(g_new[None], ep.T, axis=0)
 
 
-# -- Beyond the paper: variants of Bellman-error goal selection (studies/README.md, "Beyond the paper") --
-def relabel_max_soft(ep, ctx):
-    """Max-soft: k goals per transition, each ag[j] with probability proportional to delta(ag[j])^alpha.
-
-    Prioritized replay's idea applied to goals: alpha = 0 is `episode`, alpha -> infinity is Max HER.  No
-    importance weights: the critic is conditioned on the goal, and in these deterministic tasks the choice of goals
-    changes where it is accurate, not any (s, a, g)'s target (studies/README.md, "Beyond the paper").
-    """
-    _, delta = max_her_scores(ep, ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic, poll=ctx.poll)
-    top = delta.max()
-    p = (delta / top) ** ctx.alpha if top > 0 else np.ones(ep.T)  # scaled by the max: no overflow
-    t = np.repeat(np.arange(ep.T), ctx.k)
-    j = ctx.rng.choice(ep.T, size=len(t), p=p / p.sum()) + 1
-    return t, ep.ag[j]
-
-
-def relabel_max_future(ep, ctx):
-    """Max-future: per transition, k future candidates drawn as `future` draws them, keeping the one of largest
-    squared Bellman error for that transition (close to Hindsight Goal Ranking, Luu & Yoo 2019).  Unweighted.
-    """
-    t = np.repeat(np.arange(ep.T), ctx.k)
-    j = ctx.rng.integers(t + 1, ep.T + 1)  # as in relabel_future: never looks backwards
-    err = squared_bellman_errors(ep, t, ep.ag[j], ctx.agent, ctx.env, ctx.gamma, ctx.bounds, ctx.terminal, ctx.critic)
-    best = j.reshape(ep.T, ctx.k)[np.arange(ep.T), err.reshape(ep.T, ctx.k).argmax(axis=1)]
-    return np.arange(ep.T), ep.ag[best]
-
-
-def relabel_future_max(ep, ctx):
-    """Future + max: future's k goals per transition, plus the episode once more with Max HER's goal (coverage plus
-    the goal the critic is most wrong about, as curriculum-guided HER trades proximity against diversity).
-    """
-    t1, g1 = relabel_future(ep, ctx)
-    t2, g2 = relabel_max(ep, ctx)
-    return np.concatenate([t1, t2]), np.concatenate([g1, g2])
-
-
 @dataclass(frozen=True)
 class Strategy:
     """A registry entry: the relabel function and everything the rest of the code needs to know about it."""
 
     relabel: Callable  # relabel(ep, ctx) -> (t, goals)
-    goals: Callable  # goals(k): relabelled goals per transition (the memory estimate of tooling/checks.py)
-    uses_k: bool = False  # reads ctx.k (the CLI refuses --k otherwise)
-    uses_alpha: bool = False  # reads ctx.alpha (the CLI refuses --alpha otherwise)
-    scored_pairs: Callable = None  # scored_pairs(T, k): (transition, goal) pairs scored by the critic at once
-
-    @property
-    def reads_critic(self):
-        return self.scored_pairs is not None
+    goals: Callable  # goals(k): relabelled goals per transition (for a memory estimate)
+    uses_k: bool = False  # reads ctx.k (the repository's command line refuses --k otherwise)
+    scored_pairs: Callable = None  # scored_pairs(T, k): (transition, goal) pairs the critic scores at once, or None
 
 
-def max_her_batch(T, k):
-    """The (transition, goal) pairs max_her_scores puts through the networks at once: T x T, in batches."""
-    return T * min(T, max(1, max_her_rows(T) // T))
-
-
-STRATEGIES = {  # the paper's six, then the variants of "Beyond the paper"
+STRATEGIES = {  # the paper's and HER's; the repository registers more (tooling/variants.py)
     "none": Strategy(relabel_none, goals=lambda k: 0),
     "final": Strategy(relabel_final, goals=lambda k: 1),
     "future": Strategy(relabel_future, goals=lambda k: k, uses_k=True),
     "episode": Strategy(relabel_episode, goals=lambda k: k, uses_k=True),
     "random": Strategy(relabel_random, goals=lambda k: k, uses_k=True),
-    "max": Strategy(relabel_max, goals=lambda k: 1, scored_pairs=max_her_batch),
-    "max-soft": Strategy(relabel_max_soft, goals=lambda k: k, uses_k=True, uses_alpha=True, scored_pairs=max_her_batch),
-    "max-future": Strategy(relabel_max_future, goals=lambda k: 1, uses_k=True, scored_pairs=lambda T, k: T * k),
-    "future+max": Strategy(relabel_future_max, goals=lambda k: k + 1, uses_k=True, scored_pairs=max_her_batch),
+    "max": Strategy(relabel_max, goals=lambda k: 1,
+                    scored_pairs=lambda T, k: T * min(T, max(1, max_her_rows(T) // T))),  # max_her_scores' batches
 }
 
 
 # ---- Exploration, Sec. IV-B --------------------------------------------------
 class EpsilonGreedy:
-    """With probability eps a uniform random action, else mu(s, g) (Sec. IV-B), plus ``cfg.action_noise``'s Gaussian
-    noise (OpenAI baselines' HER).  eps <- max(eps_min, eps_decay * eps) after every step or every episode
-    (cfg.eps_schedule; erratum 4).  Random actions come from the run's own Generator.
+    """With probability eps a uniform random action, else mu(s, g) (Sec. IV-B).  eps <- max(eps_min, eps_decay * eps)
+    after every step or every episode (cfg.eps_schedule; erratum 4).  Random actions come from the run's own Generator.
     """
 
     def __init__(self, cfg, action_space, rng):
@@ -624,11 +516,7 @@ class EpsilonGreedy:
         """a_t for state o and goal g."""
         if self.rng.random() < self.eps:
             return self.low + (self.high - self.low) * self.rng.random(self.low.shape)  # uniform over the box
-        a = agent.act(o, g)
-        if self.cfg.action_noise:  # not the paper: mu(s, g) + N(0, (noise * half-width)^2), clipped (baselines' HER)
-            a = np.clip(a + self.cfg.action_noise * (self.high - self.low) / 2 * self.rng.normal(size=a.shape),
-                        self.low, self.high)
-        return a
+        return agent.act(o, g)
 
     def decay(self, when):
         """Decay eps if the schedule is ``when``: "step" or "episode"."""
@@ -679,111 +567,47 @@ class Interrupted(Exception):
     """Training was asked to stop (Ctrl-C or SIGTERM): the unfinished episode is dropped."""
 
 
-class Schedule:
-    """When and on what the agent learns, called by train() at Algorithm 1's points: one optimisation step after every
-    env step once R holds a minibatch, and the relabelled transitions stored in R.  OpenAI baselines' recipe (Config's
-    updates, replay_k, normalise, target_update) is a Schedule of the repository's: tooling.recipe.Baselines.
-    ``poll`` raises Interrupted once ``should_stop()``: after every env step, before each update, and in Max HER's
-    scoring and the evaluation episodes.
-    """
-
-    def __init__(self, cfg, agent, buffer, env, rng, bounds, should_stop=never):
-        require((self.runs(cfg), "updates, replay_k, normalise and target_update 'episode' are OpenAI baselines' "
-                 "recipe: train(cfg, schedule=tooling.recipe.Baselines), as the repository's checked_train does"))
-        self.cfg, self.agent, self.buffer, self.rng, self.bounds = cfg, agent, buffer, rng, bounds
-        self.should_stop = should_stop
-
-    @staticmethod
-    def runs(cfg):
-        """Whether this schedule trains ``cfg``: Alg. 1's leaves the recipe off."""
-        return not (cfg.updates or cfg.replay_k or cfg.normalise) and cfg.target_update == "step"
-
-    def poll(self):
-        """Interrupted once ``should_stop()`` is true."""
-        if self.should_stop():
-            raise Interrupted
-
-    def optimise(self):
-        """One optimisation step on a minibatch from R: (critic loss, actor loss)."""
-        return optimise(self.agent, self.buffer.sample(self.cfg.batch_size, self.rng), self.cfg, self.bounds)
-
-    def after_step(self):
-        """Alg. 1's step of optimisation after each environment step, once R holds a minibatch: its losses."""
-        self.poll()
-        return [self.optimise()] if self.buffer.n >= self.cfg.batch_size else []
-
-    def store(self, episode, new):
-        """Store the relabelled transitions in R."""
-        self.buffer.add(new)
-
-    def after_episode(self):
-        """The optimisation steps after an episode's last step, and their losses: none in Alg. 1 (the recipe's)."""
-        return []
-
-
 # What train() holds from one episode to the next: all a checkpoint needs to go on bit for bit (env: the training
 # env, whose Generator env.np_random draws the next episode).
-RunState = collections.namedtuple("RunState", "cfg agent buffer archive explore rng log env schedule")
+RunState = collections.namedtuple("RunState", "cfg agent buffer archive explore rng log env recipe")
 
 
-class NoCheckpoint:
-    """train()'s default: nothing saved, nothing restored (the repository's is tooling.checkpoint.Checkpoint)."""
-
-    save = staticmethod(lambda state, episode: None)
-    restore = staticmethod(lambda state: 0)
-
-
-def relabel_context(cfg, rng, agent, env, bounds, archive, poll=never):
-    """What the strategies may read this episode (RelabelContext), from the run's config."""
-    return RelabelContext(rng=rng, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma, bounds=bounds, seen=archive.seen(),
-                          alpha=cfg.alpha, terminal=cfg.terminal_in_target, critic=cfg.max_her_critic, poll=poll)
-
-
-def make_env(cfg):
-    """The paper's task of this config.  Other envs (Gymnasium's) come from the caller's ``env_factory``: the
-    repository's tooling/gymgoal.py builds them by name, and tooling/checks.py's checked_train guards them."""
-    cfg = cfg.resolved()
-    if cfg.env != "point":
-        raise ValueError(f"env {cfg.env!r} is a Gymnasium env: train it through the repository's support code "
-                         "(python maxher.py --env ... in the repository, or tooling.checks.checked_train)")
-    return PointGoalEnv(cfg.dim, dt=cfg.dt, max_steps=cfg.max_steps, tolerance=cfg.tolerance)
-
-
-def dims_of(env):
-    """(obs_dim, act_dim, goal_dim) of a goal env."""
-    space = env.observation_space
-    return space["observation"].shape[0], env.action_space.shape[0], space["desired_goal"].shape[0]
-
-
-def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None, checkpoint=None, schedule=None):
+def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None, checkpoint=None, recipe=None):
     """Train one agent by Algorithm 1; returns the history (a dict of arrays, docs/reference.md).
 
-    ``env_factory()``: a goal env (default: the paper's task of ``cfg``).  ``callback(episode, row)`` after every
+    ``env_factory()``: a goal env (default: cfg.make_env, the paper's task).  ``callback(episode, row)`` after every
     episode.  ``should_stop()``: once true, the unfinished episode is dropped and the history marked "interrupted".
-    ``recorder(cfg, env, eval_envs, eval_rng)``: default Recorder.  ``schedule``: default Schedule (Alg. 1's; the
-    repository's tooling.recipe.Baselines adds OpenAI baselines' recipe).  ``checkpoint`` (the repository's
-    tooling.checkpoint.Checkpoint): saved after the episodes it is due, and restored first if its file exists.
+    ``recorder(cfg, env, eval_envs, eval_rng)``: default cfg.recorder or Recorder.  The repository's seams:
+    ``checkpoint`` (tooling/checkpoint.py) is restored first and saved after every episode; ``recipe(cfg, agent,
+    buffer, explore, env, rng, bounds, poll)`` (default cfg.recipe; tooling/recipe.py) takes over the agent, the
+    exploration, the optimisation steps and the storing of relabelled transitions at their lines below.
     """
     if not isinstance(cfg, Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
     cfg = cfg.resolved()
     rng = RunGenerators.from_seed(cfg.seed)
-    make = env_factory or functools.partial(make_env, cfg)
+    make = env_factory or cfg.make_env
     env = make()
-    obs_dim, act_dim, goal_dim = dims_of(env)
+    obs_dim, goal_dim = env.observation_space["observation"].shape[0], env.observation_space["desired_goal"].shape[0]
+    act_dim = env.action_space.shape[0]
     relabel = STRATEGIES[cfg.strategy].relabel
-    bounds = target_bounds(cfg, getattr(env, "reward_range", None), getattr(env, "continuing", False))
+    bounds = target_bounds(cfg, getattr(env, "reward_range", None))
+    def poll():  # after every env step, in Max HER's scoring and in the evaluation episodes: a stop ends the run there
+        if should_stop():
+            raise Interrupted
     agent = Agent(obs_dim, act_dim, goal_dim, cfg, rng.init)  # lines 1-2: Q, mu at random; Q' <- Q, mu' <- mu
     buffer = ReplayBuffer(obs_dim, act_dim, goal_dim, cfg.buffer_size)  # line 3: initialise replay buffer R
-    schedule = (schedule or Schedule)(cfg, agent, buffer, env, rng.replay, bounds, should_stop)
     explore = EpsilonGreedy(cfg, env.action_space, rng.explore)
+    recipe = recipe or cfg.recipe
+    if recipe is not None:  # not the paper: OpenAI baselines' recipe, at the lines marked "recipe" below
+        recipe = recipe(cfg, agent, buffer, explore, env, rng.replay, bounds, poll)
+        agent, explore = recipe.agent, recipe.explore
     archive = GoalArchive(goal_dim, cfg.buffer_size)  # every achieved goal so far, for `random`
-    log = (recorder or Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
-    log.poll = schedule.poll  # a stop reaches the evaluation episodes too
+    log = (recorder or cfg.recorder or Recorder)(cfg, env, [make() for _ in range(cfg.n_eval)], rng.eval)
+    log.poll = poll  # a stop reaches the evaluation episodes too
     env_seed = int(rng.env.integers(2 ** 63))
-    state = RunState(cfg, agent, buffer, archive, explore, rng, log, env, schedule)
-    checkpoint = checkpoint or NoCheckpoint()
-    first = checkpoint.restore(state) + 1  # 1, or the episode after the checkpoint's
+    state = RunState(cfg, agent, buffer, archive, explore, rng, log, env, recipe)
+    first = checkpoint.restore(state) + 1 if checkpoint else 1  # 1, or the episode after the checkpoint's
     try:
         for m in range(first, cfg.episodes + 1):  # for episode = 1, M
             E = EpisodeRecorder(env.reset(seed=env_seed if m == 1 else None)[0])  # E = []; reset: s_t, g
@@ -793,19 +617,29 @@ def train(cfg, env_factory=None, callback=None, should_stop=never, recorder=None
                 obs, r, terminated, truncated, info = env.step(a)  # execute a_t, observe r_t and s_{t+1}
                 buffer.add(Batch.one(o, a, r, obs["observation"], g, terminated))  # store (s_t,a_t,r_t,s_t+1,g) in R
                 E.add(a, obs, r, terminated, truncated, info)  # add (s_t, a_t, s_{t+1}) to E
-                E.losses += schedule.after_step()  # perform one step of optimisation, Eq. (4)-(7)
+                poll()
+                if recipe is not None:  # recipe: its optimisation steps (none while it learns after episodes)
+                    E.losses += recipe.after_step()
+                elif buffer.n >= cfg.batch_size:  # once R holds a minibatch:
+                    batch = buffer.sample(cfg.batch_size, rng.replay)  # sample a random minibatch of N transitions
+                    E.losses.append(optimise(agent, batch, cfg, bounds))  # perform one step of optimisation
                 explore.decay("step")  # decay the exploration factor, if per step (the default; erratum 4)
                 o = obs["observation"]
             episode = E.episode()
             archive.add(episode.ag[1:])
-            ctx = relabel_context(cfg, rng.relabel, agent, env, bounds, archive, schedule.poll)
+            ctx = RelabelContext(rng=rng.relabel, k=cfg.k, agent=agent, env=env, gamma=cfg.gamma, bounds=bounds,
+                                 seen=archive.seen(), terminal=cfg.terminal_in_target, critic=cfg.max_her_critic,
+                                 poll=poll, cfg=cfg)  # what the strategy may read
             t, goals = relabel(episode, ctx)  # the strategy's new goals (Max HER: g_new = arg max delta, Eq. 9-10)
             new = relabelled_transitions(episode, t, goals, env)  # compute r^_t (and done^_t) for the new goals
-            schedule.store(episode, new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
-            E.losses += schedule.after_episode()  # (OpenAI baselines' recipe: its updates; none in Alg. 1)
+            if recipe is not None:  # recipe: it stores them (or marks the episode's slots), then its updates
+                E.losses += recipe.after_episode(episode, new)
+            else:
+                buffer.add(new)  # store the new transitions (s_t, a_t, r^_t, s_{t+1}, g_new) in R
             explore.decay("episode")  # decay the exploration factor, if per episode (--eps-schedule episode)
             row = log.record(m, E, episode, new, agent, explore.eps)  # metrics, evaluation, Q snapshots
-            checkpoint.save(state, m)
+            if checkpoint:
+                checkpoint.save(state, m)
             if callback is not None:
                 callback(m, row)
     except Diverged as err:
@@ -832,20 +666,18 @@ EVALUATED = ("eval_success", "eval_return", "eval_success_any", "eval_success_la
 
 class Recorder:
     """train()'s recording hook: per-episode metrics by name (METRICS), the paper's evaluation, Q-landscape snapshots.
-    A replacement (``train(cfg, recorder=...)``) is built the same way and has the same attributes.
+    A replacement (``train(cfg, recorder=...)``; the repository's is tooling/record.py's) is built the same way and has
+    the same attributes.
     """
 
-    measures_q_star = False  # Config.ground_truth needs a recorder that does (tooling.record.GroundTruthRecorder)
+    record_paths = False  # whether evaluations at snapshots keep their episodes' paths (for a subclass that reads them)
 
     def __init__(self, cfg, env, eval_envs, eval_rng):
-        if cfg.ground_truth and not self.measures_q_star:
-            raise ValueError("ground_truth needs the repository's tooling.record.GroundTruthRecorder (the closed-"
-                             "form Q*): pass it as train(cfg, recorder=...), or use python maxher.py there")
         self.cfg, self.env, self.eval_envs, self.eval_rng = cfg, env, eval_envs, eval_rng
         self.success_at = getattr(env, "success_at", "any")  # the task's measure of eval_success (METRICS)
         require((self.success_at in ("any", "last"), f"env.success_at must be 'any' or 'last', got {self.success_at!r}"))
         self.rows = {m: [] for m in METRICS}
-        self.snapshots = {"episode": [], "q": [], "axes": None, "truth": []}
+        self.snapshots = {"episode": [], "q": [], "axes": None}
         self.diverged = self.failed = None  # failed: why the run could not complete (a non-finite loss)
         self.poll = never  # train() sets its Schedule.poll: a stop reaches the evaluation episodes
         self.interrupted = False
@@ -854,8 +686,7 @@ class Recorder:
         if reward_range is None:
             self.loss_limit = np.inf  # no range to judge by
         else:
-            lo, hi = target_bounds(dataclasses.replace(cfg, clip_target=True), reward_range,
-                                   getattr(env, "continuing", False))
+            lo, hi = target_bounds(dataclasses.replace(cfg, clip_target=True), reward_range)
             self.loss_limit = (DIVERGED_SPAN * (hi - lo)) ** 2
         self.start = time.perf_counter()
 
@@ -868,8 +699,8 @@ class Recorder:
         row.update(dict.fromkeys(EVALUATED, np.nan))
         ev = None
         if self.eval_envs and evaluation_due(episode, self.cfg.eval_every, self.cfg.episodes):
-            ev = evaluate(agent.actor, self.eval_envs, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
-                          record=snapshot and self.measures_q_star, poll=self.poll)  # paths: against_q_star's
+            ev = self.evaluate(agent, self.eval_rng.integers(2 ** 63, size=len(self.eval_envs)),
+                               record=snapshot and self.record_paths)
             row["eval_success_any"], row["eval_success_last"] = ev["success"].mean(), ev["final"].mean()
             row["eval_success"], row["eval_return"] = row[f"eval_success_{self.success_at}"], ev["return"].mean()
         elif self.eval_envs:  # between evaluations: the latest one
@@ -881,13 +712,21 @@ class Recorder:
         for m in METRICS:
             self.rows[m].append(row[m])
         if snapshot:
-            land = q_landscape(agent.critic, self.env)
-            if land is not None:
-                self.snapshots["episode"].append(episode)
-                self.snapshots["q"].append(land[0])
-                self.snapshots["axes"] = land[1:]
-                self.snapshots["truth"].append(self.against_q_star(agent, ev))
+            self.snapshot(episode, agent, ev)
         return row
+
+    def evaluate(self, agent, seeds, record):
+        """The paper's evaluation of the current actor: one noise-free episode in each evaluation env."""
+        return evaluate(agent.actor, self.eval_envs, seeds, record, poll=self.poll)
+
+    def snapshot(self, episode, agent, ev):
+        """Keep Q over the landscape grid (Fig. 5, 6) after ``episode``; whether there is one for this env."""
+        land = q_landscape(agent.critic, self.env)
+        if land is not None:
+            self.snapshots["episode"].append(episode)
+            self.snapshots["q"].append(land[0])
+            self.snapshots["axes"] = land[1:]
+        return land is not None
 
     def watch_divergence(self, episode, critic_loss):
         """Mark the run diverged once its critic loss has stayed beyond loss_limit for DIVERGED_EPISODES."""
@@ -896,11 +735,6 @@ class Recorder:
             self.diverged = (f"the critic diverged though its numbers stay finite: its loss has been above "
                              f"{self.loss_limit:.3g}, a Bellman error {DIVERGED_SPAN:g} times the width of Q's "
                              f"attainable range, since episode {episode - DIVERGED_EPISODES + 1}")
-
-    def against_q_star(self, agent, ev):
-        """(RMS of Q - Q* on a grid, RMS on the states visited, steps beyond the fewest): NaN here; the
-        repository's tooling.record.GroundTruthRecorder measures them (Config.ground_truth)."""
-        return np.nan, np.nan, np.nan
 
     def history(self, agent):
         """The history dict of the run: every metric as an array, plus summaries and the agent."""
@@ -915,13 +749,10 @@ class Recorder:
         out["episodes_to_90_train"] = first_reach(out["train_success_last10"])
         out["episodes_to_sustained_90_eval"] = sustained_from(out["eval_success"])
         completed = not (self.interrupted or self.failed)  # a run cut short has no end to judge
-        out["collapsed"] = collapse(out["eval_success"], out["episodes_to_90_eval"], TASK_DEFAULTS[self.cfg.task]["episodes"]) \
+        out["collapsed"] = collapse(out["eval_success"], out["episodes_to_90_eval"], self.cfg.defaults()["episodes"]) \
             if completed else None
-        truth = np.array(self.snapshots["truth"], dtype=np.float64).reshape(-1, 3)
         out["q_snapshots"] = {"episode": np.array(self.snapshots["episode"]),
-                              "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"],
-                              "critic_rms_grid": truth[:, 0], "critic_rms_visited": truth[:, 1],
-                              "optimality_gap": truth[:, 2]}
+                              "q": np.array(self.snapshots["q"]), "axes": self.snapshots["axes"]}
         out["agent"] = agent
         return out
 
@@ -1004,7 +835,8 @@ def relabel_stats(ep, goals, done):
 
 
 def evaluate(actor, envs, seeds, record=False, poll=never):
-    """envs.rollouts of the actor's policy mu(s, g): one noise-free episode in each env (Sec. VI-A)."""
+    """envs.rollouts of the actor's policy mu(s, g): one noise-free episode in each env of the paper's task (Sec.
+    VI-A).  The repository's tooling/gymgoal.py runs any goal env."""
     return rollouts(lambda o, g: policy(actor, o, g)[0], envs, seeds, record, poll)
 
 
@@ -1022,30 +854,31 @@ def q_landscape(critic, env, n=41):
 # One colour per strategy in every figure of the project (notebook, READMEs, studies), from Okabe and Ito's palette
 # for colour-blind readers: max, future and episode are blue, orange and reddish purple.  Others take the cycle.
 COLOURS = {"none": "#999999", "final": "#009E73", "future": "#E69F00", "episode": "#CC79A7", "random": "#D55E00",
-           "max": "#0072B2", "max-soft": "#000000", "max-future": "#56B4E9", "future+max": "#F0E442"}
+           "max": "#0072B2"}  # (tooling/variants.py adds its strategies')
 # And one dash pattern: where two strategies' curves lie on each other (at success 1.0), the dashed one, drawn on top,
 # lets the solid one show through its gaps.
 DASHES = {"none": (0, (1, 1.5)), "final": (0, (6, 2)), "future": (0, (3, 1.5)), "episode": (0, (6, 1.5, 1, 1.5)),
-          "random": (0, (1, 1)), "max": "-", "max-soft": "-", "max-future": (0, (4, 1, 1, 1)), "future+max": (0, (2, 3))}
+          "random": (0, (1, 1)), "max": "-"}
 PANELS = (("eval_success", "success rate, 10 noise-free evaluation episodes", "success rate", 1, 1),
           ("eval_return", "average return, 10 evaluation episodes", "return", 2, 1),
           ("train_success_last10", "success rate, last 10 training episodes", "success rate", 3, 2),
           ("train_return_last10", "average return, last 10 training episodes", "return", 4, 2))
 # (history key, title, y label, the paper's figure number, the task that figure is of): the paper
 # shows the evaluation measure only for 1D (Fig. 1-2) and the training measure only for 2D (Fig. 3-4).
-NEEDS_REPOSITORY = {"env": "any env but 'point'", "ground_truth": "on", "updates": "above 0", "replay_k": "above 0",
-                    "normalise": "on", "target_update": "episode"}  # the flags whose values here need tooling/
+# The repository's flags (tooling/config.py's fields, tooling/cli.py's modes): here, each is one line that says so.
+REPOSITORY_FLAGS = ("env", "continuing", "alpha", "action_l2", "action_noise", "normalise", "norm_clip", "updates",
+                    "target_update", "replay_k", "dtype", "ground_truth", "preset", "dask", "quiet", "strict", "eval",
+                    "eval_episodes", "checkpoint_every", "resume")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # each stops a command, keeping what finished
 
 
-def task_defaults_help(name):
-    """'; None: 100 for dim 1, 300 for dim 2, 300 for other --env, 200 for --env Fetch*' for a field of TASK_FIELDS."""
-    if name not in TASK_FIELDS:
+def task_defaults_help(name, tasks):
+    """'; None: 100 for dim 1, 300 for dim 2' for a field that may be None; ``tasks``: {where: defaults}."""
+    if name not in next(iter(tasks.values())):
         return ""
-    where = {1: "dim 1", 2: "dim 2", "gym": "other --env", "fetch": "--env Fetch*"}
     shown = lambda v: "its own" if v is None else ("on" if v else "off") if isinstance(v, bool) else (  # noqa: E731
         v if isinstance(v, str) else format(v, "g"))
-    return "; None: " + ", ".join(f"{shown(d[name])} for {where[task]}" for task, d in TASK_DEFAULTS.items())
+    return "; None: " + ", ".join(f"{shown(d[name])} for {where}" for where, d in tasks.items())
 
 
 def count_type(least):
@@ -1062,13 +895,16 @@ def count_type(least):
     return parse
 
 
-def config_flags(parser, note=lambda name: ""):
-    """One flag per Config field, generated from its type, default and help (the repository's CLI adds more)."""
-    for f in dataclasses.fields(Config):
-        flag, help = "--" + f.name.replace("_", "-"), f.metadata["help"] + task_defaults_help(f.name) + note(f.name)
+def config_flags(parser, config=Config, tasks=None, off_at_zero=()):
+    """One flag per field of ``config`` (Config, or the repository's), from its type, default and help.  ``tasks``:
+    {where: defaults} for the help (default: the paper's two tasks); ``off_at_zero``: counts for which 0 is "not used".
+    """
+    tasks = tasks or {f"dim {d}": defaults for d, defaults in TASK_DEFAULTS.items()}
+    for f in dataclasses.fields(config):
+        flag, help = "--" + f.name.replace("_", "-"), f.metadata["help"] + task_defaults_help(f.name, tasks)
         kind = f.type  # counts that None may leave open are positive, or non-negative where 0 means "not used"
-        if f.name in TASK_FIELDS and f.type is int:
-            kind = count_type(0 if f.name in OFF_AT_ZERO else 1)
+        if f.name in next(iter(tasks.values())) and f.type is int:
+            kind = count_type(0 if f.name in off_at_zero else 1)
         choices = {"eps_schedule": EPS_SCHEDULES, "strategy": [*STRATEGIES, "all"], "dim": (1, 2)}.get(f.name)
         if f.name == "strategy":
             help += "; 'all' trains every one"
@@ -1274,23 +1110,24 @@ def main(argv=None):
     """
     p = Parser(prog="maxher.py", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                description="DDPG + HER with Max HER goal selection on the paper's 1D and 2D tasks.  This is the "
-               "command line of the six design files alone; flags marked 'needs the repository' and its modes "
-               "(run folders, --resume, --eval, --dask) come with the repository's tooling/.")
-    config_flags(p, lambda name: f" ({NEEDS_REPOSITORY[name]}: needs the repository)" if name in NEEDS_REPOSITORY else "")
+               "command line of the six design files alone; the flags of other envs, the recipe, the variants and "
+               "the ground truth, and the modes (run folders, --resume, --eval, --dask) need the repository's tooling/.")
+    config_flags(p)
     p.add_argument("--seeds", type=count_type(1), default=1, help="repeat over seeds seed, seed+1, ...")
     p.add_argument("--jobs", type=count_type(1), default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--out", default="runs", help="folder in which the run's folder is made")
     p.add_argument("--no-plot", action="store_true", help="write no PNG")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    for arg in argv:  # a flag of the repository's: say so, rather than argparse's "unrecognized arguments"
+        name = arg.split("=")[0]
+        if name.startswith("--") and name[2:].replace("-", "_").removeprefix("no_") in REPOSITORY_FLAGS:
+            p.error(f"{name} needs the repository's tooling/ (only the six files are here)")
     args = p.parse_args(argv)
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
     try:
         configs = [Config(**{**fields, "strategy": s, "seed": args.seed + i}) for s in
                    (STRATEGIES if args.strategy == "all" else [args.strategy]) for i in range(args.seeds)]
-        for name in NEEDS_REPOSITORY:  # valid, but only its default or off is for here (--updates 0 is Alg. 1's)
-            if fields[name] not in (Config.__dataclass_fields__[name].default, PLAIN.get(name)):
-                p.error(f"--{name.replace('_', '-')} {NEEDS_REPOSITORY[name]} needs the repository's tooling/ (only "
-                        "the six files are here)")
-        folder = os.path.join(args.out, f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}D_{args.strategy}_seed{args.seed}"
+        folder = os.path.join(args.out, f"{time.strftime('%Y%m%d-%H%M%S')}_{args.dim}d_{args.strategy}_seed{args.seed}"
                               + (f"x{args.seeds}" if args.seeds > 1 else ""))
         os.makedirs(folder)
         atomic_write_text(os.path.join(folder, "summary.txt"), "training\n")  # a write probe, before any training

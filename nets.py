@@ -4,7 +4,6 @@ Everything here is NumPy, float64 (or float32 by choice: MLP's dtype), and writt
 
     MLP.forward(x)          -> (y, cache)      nothing is kept on the object
     MLP.backward(dy, cache) -> (grads, dx)     grads mirrors MLP.params
-    RunningNorm(size)(x)                       x as a running z-score, clipped (OpenAI baselines' HER; opt-in)
     Adam(params).step(grads)                   Kingma & Ba, in place
     soft_update(target, source, tau)           Eq. (7)
     numerical_grad(f, x)                       centred finite differences, to check every backward
@@ -16,6 +15,7 @@ ordinary ordered dict of arrays -- but it lets Adam and the soft update be a
 handful of whole-vector operations instead of a Python loop over layers.
 """
 
+import copy
 import functools
 import math
 import os
@@ -80,9 +80,9 @@ class MLP:
     were PyTorch ones): every weight and bias ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
     Weights are stored as ``(n_in, n_out)`` so a layer is ``x @ W + b``.
 
-    ``dtype`` float32 (not the paper; Config.dtype) keeps the parameters, activations, gradients and Adam's
-    moments in float32: the same initial draws, rounded, and matrix products about twice as fast at Fetch's size
-    (studies/benchmark.py).  Inputs and output gradients of any dtype are cast to it on the way in.
+    ``dtype`` float32 (not the paper; the repository's recipe, tooling/recipe.py) keeps the parameters, activations,
+    gradients and Adam's moments in float32: the same initial draws, rounded, and matrix products about twice as fast
+    at Fetch's size (studies/benchmark.py).  Inputs and output gradients of any dtype are cast to it on the way in.
     """
 
     def __init__(self, sizes, out_activation=None, rng=None, dtype=np.float64):
@@ -93,7 +93,6 @@ class MLP:
         self.sizes = [int(n) for n in sizes]
         self.out_activation = out_activation
         self.n_layers = len(self.sizes) - 1
-        self.inputs = None  # or an InputNorm that every input passes first (not the paper: Config.normalise)
         shapes = []
         for i, (m, n) in enumerate(zip(self.sizes[:-1], self.sizes[1:]), start=1):
             shapes += [(f"W{i}", (m, n)), (f"b{i}", (n,))]
@@ -106,8 +105,7 @@ class MLP:
 
     def forward(self, x):
         """x: (B, n_in) -> y: (B, n_out), cache for backward."""
-        h = x if self.inputs is None else self.inputs(x)  # as is, unless the inputs are normalised
-        h = h.astype(self.params.flat.dtype, copy=False)  # the network's dtype (float64: h itself, no copy)
+        h = x.astype(self.params.flat.dtype, copy=False)  # the network's dtype (float64: x itself, no copy)
         cache = [h]  # the input of every layer, then the output
         for i, (W, b) in enumerate(self.params.layers, start=1):
             z = h @ W  # affine map, (B, n_i): z = h W + b, with the sum and the activation written
@@ -123,9 +121,6 @@ class MLP:
 
     def backward(self, dy, cache, param_grads=True, out=None):
         """dy = dL/dy, (B, n_out) -> (grads like params, dx = dL/dx (B, n_in)).
-
-        With normalised inputs, dx is the gradient with respect to the normalised
-        input: for a part that is not normalised (the critic's action) that is dL/dx.
 
         ``param_grads=False`` skips dL/dtheta and returns (None, dx): the actor
         update only needs the critic's input gradient.  ``out``, as in NumPy: a
@@ -157,19 +152,15 @@ class MLP:
         return self
 
     def copy(self):
-        """An independent network with the same parameters (Alg. 1, line 2)."""
-        other = MLP.__new__(MLP)
+        """An independent network with the same parameters (Alg. 1, line 2); anything else on it is shared."""
+        other = copy.copy(self)  # the same class and attributes
         other.sizes = list(self.sizes)
-        other.out_activation = self.out_activation
-        other.n_layers = self.n_layers
         other.params = self.params.copy()
-        other.inputs = self.inputs  # shared: a target network normalises with the same statistics
         return other
 
     def save(self, path):
-        """Write the parameters (and the input statistics, if normalised) to ``path`` (.npz), atomically."""
+        """Write the parameters to ``path`` (.npz), atomically."""
         arrays = {name: value for name, value in self.params.items()}
-        arrays.update(self.inputs.state() if self.inputs is not None else {})
         atomic_write(path, lambda f: np.savez(f, **arrays))
 
     def load(self, path):
@@ -187,89 +178,18 @@ class MLP:
                      if not (np.issubdtype(value.dtype, np.number) and np.all(np.isfinite(value))))
         if bad:
             raise ValueError(f"{path} holds values that are not finite numbers in {', '.join(bad)}")
-        statistics = {name: stored.pop(name) for name in list(stored) if name.startswith("norm")}
+        self.load_extra(stored, path)  # takes out what a subclass saved besides the parameters
         expected = {name: shape for name, shape in self.params.shapes}
         got = {name: value.shape for name, value in stored.items()}
         if got != expected:
             raise ValueError(f"{path} holds parameters {got}, but this network "
                              f"(sizes {self.sizes}) needs {expected}")
-        if (self.inputs is not None) != bool(statistics):
-            raise ValueError(f"{path} holds {'no ' if self.inputs is not None else ''}input statistics, but this "
-                             f"network's inputs are {'' if self.inputs is not None else 'not '}normalised")
         for name, value in stored.items():
             self.params[name] = value
-        if self.inputs is not None:
-            self.inputs.load_state(statistics, path)
         return self
 
-
-class RunningNorm:
-    """x -> clip((x - mean) / std, -clip, clip), with the mean and std of every x seen so far.
-
-    OpenAI baselines' HER (her/normalizer.py) does this to the observation and the
-    goal: std = sqrt(max(eps^2, E[x^2] - E[x]^2)) with eps = 0.01, x first clipped to
-    +-200 (its clip_obs), the result to +-5 (norm_clip).  Before any update it is
-    mean 0 and std 1: x clipped.
-    """
-
-    def __init__(self, size, clip=5.0, eps=0.01, clip_raw=200.0):
-        self.clip, self.eps, self.clip_raw = float(clip), float(eps), float(clip_raw)
-        self.sum, self.sumsq, self.count = np.zeros(size), np.zeros(size), 0
-        self.mean, self.std = np.zeros(size), np.ones(size)
-
-    def update(self, x):
-        """Add the rows of x, (B, size), to the statistics."""
-        x = np.clip(x, -self.clip_raw, self.clip_raw)
-        self.sum += x.sum(axis=0)
-        self.sumsq += (x * x).sum(axis=0)
-        self.count += len(x)
-        self.recompute()
-
-    def recompute(self):
-        """mean and std from the sums."""
-        self.mean = self.sum / self.count  # E[x]
-        self.std = np.sqrt(np.maximum(self.eps ** 2, self.sumsq / self.count - self.mean ** 2))  # E[x^2] - E[x]^2
-
-    def __call__(self, x):
-        z = (np.clip(x, -self.clip_raw, self.clip_raw) - self.mean) / self.std
-        return np.clip(z, -self.clip, self.clip)
-
-
-class InputNorm:
-    """A network's input stage when its input is [x_1 | x_2 | ...]: each part through its RunningNorm, or as
-    is where that is None (the critic's action, already in [-1, 1])."""
-
-    def __init__(self, *parts):
-        self.parts = parts  # (RunningNorm or None, width), in the order of the input's columns
-
-    def __call__(self, x):
-        out, start = [], 0
-        for norm, width in self.parts:
-            block = x[:, start:start + width]
-            out.append(block if norm is None else norm(block))
-            start += width
-        return np.concatenate(out, axis=1)
-
-    def state(self):
-        """The statistics as arrays named norm<part>_<what>, for save."""
-        return {f"norm{i}_{what}": np.asarray(getattr(norm, what), dtype=np.float64)
-                for i, (norm, _) in enumerate(self.parts) if norm is not None for what in ("sum", "sumsq", "count")}
-
-    def load_state(self, arrays, path):
-        """Set the statistics from arrays that state() wrote; ValueError naming ``path`` if they do not fit."""
-        want = self.state()
-        if {k: v.shape for k, v in arrays.items()} != {k: v.shape for k, v in want.items()}:
-            raise ValueError(f"{path} holds input statistics {sorted(arrays)} that do not fit this network's "
-                             f"{sorted(want)}")
-        for name, value in arrays.items():
-            if name.endswith("_count") and not (value >= 0 and value == int(value)):
-                raise ValueError(f"{path} holds the count {value} in {name}, which must be a whole number >= 0")
-        for i, (norm, _) in enumerate(self.parts):
-            if norm is not None:
-                norm.sum, norm.sumsq = arrays[f"norm{i}_sum"].copy(), arrays[f"norm{i}_sumsq"].copy()
-                norm.count = int(arrays[f"norm{i}_count"])
-                if norm.count:
-                    norm.recompute()
+    def load_extra(self, stored, path):
+        """Take what a subclass's save() wrote besides the parameters out of ``stored`` (name -> array): nothing here."""
 
 
 class Adam:

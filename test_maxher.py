@@ -9,13 +9,11 @@ Run:  python -m pytest -q test_maxher.py      (the six design files alone)
       python -m pytest -q                     (the repository: every test)
 """
 
-import contextlib
 import dataclasses
 import inspect
 import json
 import math
 import os
-import pickle
 import re
 import subprocess
 import sys
@@ -26,7 +24,6 @@ import pytest
 
 import maxher
 import nets
-import envs
 from envs import Box, PointGoalEnv
 from maxher import (STRATEGIES, Agent, Batch, Config, Episode, RelabelContext, bellman_target,
                     compute_loss_pi, compute_loss_q, first_reach, max_her_scores, policy, q_value,
@@ -34,6 +31,14 @@ from maxher import (STRATEGIES, Agent, Batch, Config, Episode, RelabelContext, b
 from nets import MLP, Adam, numerical_grad, rel_error, soft_update
 
 HERE = Path(__file__).resolve().parent
+CORE_STRATEGIES = ("none", "final", "future", "episode", "random", "max")  # the paper's and HER's
+
+
+@pytest.fixture(autouse=True)
+def core_registry(monkeypatch):
+    """Each test sees the registry as the six files hold it: in the repository's test run another test's import of
+    tooling/variants.py may have registered the variants beyond the paper, which need the repository's RunConfig."""
+    monkeypatch.setattr(maxher, "STRATEGIES", {name: STRATEGIES[name] for name in CORE_STRATEGIES})
 
 
 def constant_critic_agent(c, gamma=0.5):
@@ -65,72 +70,6 @@ def test_mlp_backward_matches_finite_differences(sizes, out_activation):
         assert grads[name].shape == net.params[name].shape
         assert rel_error(grads[name], numerical_grad(loss, net.params[name])) < 1e-6, name
     assert rel_error(dx, numerical_grad(loss, x)) < 1e-6
-
-
-def normwise_error(a, b):
-    """||a - b|| / ||b||: how far a is from b as a whole, which stays meaningful where single entries cancel to ~0."""
-    return float(np.linalg.norm(np.ravel(a) - np.ravel(b)) / np.linalg.norm(np.ravel(b)))
-
-
-# float32's unit roundoff is 2^-24 ~ 6e-8.  A layer's product sums at most a few dozen rounded terms, each about
-# that far off, and a backward pass chains a few layers (measured: about 1.2e-7, 2 u).  The bound 2e-5 is 300 u:
-# loose enough for any BLAS's order of summation, and 10,000 times below what a wrong formula gives (~0.1 or more).
-FLOAT32_GRADIENT_TOLERANCE = 2e-5
-
-
-@pytest.mark.parametrize("out_activation", [None, "tanh"])
-def test_float32_backward_matches_float64_finite_differences(out_activation):
-    """Catches a float32 backward pass that is wrong (a missing mask, a dtype cast in the wrong place), or that
-    silently runs in float64: its gradients against float64 centred differences of the same network, whose
-    parameters are the float32 ones exactly."""
-    rng = np.random.default_rng(5)
-    net32 = MLP([4, 9, 9, 3], out_activation=out_activation, rng=rng, dtype=np.float32)
-    net64 = MLP([4, 9, 9, 3], out_activation=out_activation, rng=rng)
-    net64.params.flat[:] = net32.params.flat  # float32 numbers, held in float64
-    x, w = rng.normal(size=(6, 4)), rng.normal(size=(6, 3))
-    y, cache = net32.forward(x)
-    grads, dx = net32.backward(w, cache)
-    assert y.dtype == grads.flat.dtype == dx.dtype == np.float32 and all(c.dtype == np.float32 for c in cache)
-    loss = lambda: np.sum(w * net64.forward(x)[0])  # noqa: E731
-    for name in net64.params:
-        assert normwise_error(grads[name], numerical_grad(loss, net64.params[name])) < FLOAT32_GRADIENT_TOLERANCE, name
-    assert normwise_error(dx, numerical_grad(loss, x)) < FLOAT32_GRADIENT_TOLERANCE
-    wrong = net32.backward(w * 0 + 1, cache)[0]  # the gradient of another loss: the check can tell
-    assert normwise_error(wrong.flat, net32.backward(w, cache)[0].flat) > 0.1
-
-
-def test_float32_adam_and_soft_update_follow_the_float64_ones():
-    """Catches float32 Adam moments that drift from float64 Adam (a lost bias correction, an eps in the wrong dtype)
-    or that are promoted to float64: 200 steps on the same float32 gradients, and Eq. (7) on the result."""
-    rng = np.random.default_rng(6)
-    nets32 = [MLP([3, 5, 2], rng=np.random.default_rng(1), dtype=np.float32) for _ in range(2)]
-    nets64 = [MLP([3, 5, 2], rng=np.random.default_rng(1)) for _ in range(2)]
-    for a, b in zip(nets64, nets32):
-        a.params.flat[:] = b.params.flat
-    opt32, opt64 = Adam(nets32[0].params, lr=1e-2), Adam(nets64[0].params, lr=1e-2)
-    g32, g64 = nets32[0].params.zeros_like(), nets64[0].params.zeros_like()
-    for _ in range(200):
-        g32.flat[:] = rng.normal(size=g32.flat.shape)
-        g64.flat[:] = g32.flat
-        opt32.step(g32), opt64.step(g64)
-    assert opt32.m.dtype == opt32.v.dtype == nets32[0].params.flat.dtype == np.float32
-    moved = nets64[0].params.flat - nets64[1].params.flat  # 200 steps of about lr each
-    assert normwise_error(nets32[0].params.flat - nets32[1].params.flat, moved) < 1e-4
-    soft_update(nets32[1], nets32[0], 0.05), soft_update(nets64[1], nets64[0], 0.05)
-    assert nets32[1].params.flat.dtype == np.float32
-    assert normwise_error(nets32[1].params.flat, nets64[1].params.flat) < 1e-6
-
-
-def test_float32_runs_train_in_float32_and_float64_stays_the_default():
-    """Catches Config.dtype not reaching the networks, their optimisers or gradient buffers, and a default that is
-    not float64 on the paper's tasks."""
-    assert Config(dim=1).resolved().dtype == Config(dim=2).resolved().dtype == "float64"
-    agent = train(Config(dim=1, strategy="future", episodes=3, dtype="float32", seed=1))["agent"]
-    for net, opt, grads in ((agent.actor, agent.actor_opt, agent.actor_grads),
-                            (agent.critic, agent.critic_opt, agent.critic_grads)):
-        assert {net.params.flat.dtype, opt.m.dtype, opt.v.dtype, grads.flat.dtype} == {np.dtype(np.float32)}
-    with pytest.raises(ValueError, match="dtype must be 'float64' or 'float32', got 'float16'"):
-        Config(dtype="float16")
 
 
 def test_forward_keeps_nothing_on_the_network():
@@ -433,26 +372,23 @@ def test_env_reset_takes_gymnasium_options():
 # ----------------------------------------------------------------------------
 # maxher.py: the DDPG losses, Eq. (4)-(6)
 # ----------------------------------------------------------------------------
-@pytest.mark.parametrize("action_l2", [0.0, 0.7])
-def test_actor_chain_gradient_matches_finite_differences(action_l2):
-    """Catches a wrong chain rule through the critic into the actor (Eq. 6), a wrong gradient of baselines'
-    action_l2 penalty, and an actor update that writes into the critic."""
+def test_actor_chain_gradient_matches_finite_differences():
+    """Catches a wrong chain rule through the critic into the actor (Eq. 6), and an actor update that writes into
+    the critic."""
     rng = np.random.default_rng(1)
     agent = Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng)
     o, g = rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
 
-    def minus_j():  # -J, plus the penalty
+    def minus_j():  # -J
         a, _ = policy(agent.actor, o, g)
-        return -np.mean(q_value(agent.critic, o, a, g)[0]) + action_l2 * np.mean(a ** 2)
+        return -np.mean(q_value(agent.critic, o, a, g)[0])
 
-    loss, grads = compute_loss_pi(agent, o, g, action_l2)
+    loss, grads = compute_loss_pi(agent, o, g)
     assert loss == pytest.approx(minus_j(), abs=1e-12)
     critic_before = agent.critic.params.flat.copy()
     for name in agent.actor.params:
         assert rel_error(grads[name], numerical_grad(minus_j, agent.actor.params[name])) < 1e-6, name
     assert np.array_equal(agent.critic.params.flat, critic_before)
-    if not action_l2:  # a penalty of 0 is no penalty, to the bit
-        assert np.array_equal(grads.flat, compute_loss_pi(agent, o, g)[1].flat)
 
 
 def test_critic_loss_gradient_matches_finite_differences():
@@ -497,17 +433,17 @@ def hand_env():
     return PointGoalEnv(dim=1, dt=1.0, tolerance=0.25)
 
 
-def relabel(strategy, ep, rng=0, k=4, seen=None, agent=None, bounds=(-np.inf, np.inf), gamma=0.98, alpha=1.0):
+def relabel(strategy, ep, rng=0, k=4, seen=None, agent=None, bounds=(-np.inf, np.inf), gamma=0.98, cfg=None):
     ctx = RelabelContext(rng=np.random.default_rng(rng), k=k, agent=agent, env=hand_env(), gamma=gamma,
-                         bounds=bounds, seen=seen, alpha=alpha)
+                         bounds=bounds, seen=seen, cfg=cfg)
     t, goals = STRATEGIES[strategy].relabel(ep, ctx)
     return t, goals, relabelled_transitions(ep, t, goals, hand_env())
 
 
-def test_registry_lists_every_strategy_of_the_paper_then_the_variants():
-    """Catches a strategy missing from the one registry that the CLI reads its choices from."""
-    assert list(STRATEGIES) == ["none", "final", "future", "episode", "random", "max",
-                                "max-soft", "max-future", "future+max"]
+def test_registry_lists_the_paper_s_strategies_and_her_s_first():
+    """Catches a strategy missing from the one registry that the command line reads its choices from (the repository
+    registers its variants after these: tooling/test_variants.py)."""
+    assert list(STRATEGIES)[:6] == list(CORE_STRATEGIES)
 
 
 def test_none_adds_nothing():
@@ -582,57 +518,6 @@ def test_max_her_on_a_critic_with_a_known_landscape(c, expected_delta, expected_
     t, goals, (_, _, r, _, _, done) = relabel("max", ep, agent=agent, gamma=0.5)
     assert t.tolist() == [0, 1, 2] and goals[:, 0].tolist() == [expected_goal] * 3
     assert done.tolist() == ([1.0, 1.0, 0.0] if expected_goal == 1.0 else [0.0, 0.0, 1.0])
-
-
-def goal_frequencies(strategy, ep, agent, alpha, k=3000, seed=0):
-    t, goals, _ = relabel(strategy, ep, rng=seed, k=k, agent=agent, gamma=0.5, alpha=alpha)
-    values, counts = np.unique(goals[:, 0], return_counts=True)
-    return dict(zip(values.tolist(), (counts / len(t)).tolist())), t
-
-
-@pytest.mark.parametrize("alpha, expected", [
-    # delta = [20001, 20001, 10002] for candidates ag[1..3] = 1, 1, 3 (worked out above, Q = 0)
-    (0.0, {1.0: 2 / 3, 3.0: 1 / 3}),  # alpha = 0: uniform over the candidates, as `episode`
-    (1.0, {1.0: 40002 / 50004, 3.0: 10002 / 50004}),  # proportional to delta
-    (200.0, {1.0: 1.0}),  # alpha large: every draw is Max HER's goal
-])
-def test_max_soft_samples_goals_by_delta_to_the_alpha(alpha, expected):
-    """Catches max-soft's probabilities not being delta^alpha normalised (alpha = 0, 1 and large)."""
-    ep = hand_episode((0.0, 1.0, 1.0, 3.0))
-    agent = constant_critic_agent(0.0)
-    freq, t = goal_frequencies("max-soft", ep, agent, alpha)
-    assert np.bincount(t).tolist() == [3000] * 3
-    assert set(freq) == set(expected)
-    for goal, p in expected.items():
-        assert freq[goal] == pytest.approx(p, abs=0.015)
-
-
-@pytest.mark.parametrize("c, expected_goals", [
-    # Q = Q' = 0, gamma 0.5: reaching the goal costs error 100^2, missing it 1, so each
-    # transition keeps the candidate it reaches itself, ag[t+1], whenever it was drawn.
-    (0.0, [1.0, 2.0, 3.0]),
-    # Q = Q' = 200: reaching costs 100^2, missing 101^2, so each keeps a *later* state that it
-    # misses; the last transition has only ag[3] to choose from.
-    (200.0, [3.0, 3.0, 3.0]),
-])
-def test_max_future_keeps_the_largest_error_among_future_candidates(c, expected_goals):
-    """Catches max-future keeping the smallest error, or a candidate from the past."""
-    ep = hand_episode()  # 0, 1, 2, 3
-    t, goals, (_, _, r, _, _, done) = relabel("max-future", ep, rng=0, k=8, agent=constant_critic_agent(c),
-                                              gamma=0.5)
-    assert t.tolist() == [0, 1, 2]
-    assert goals[:, 0].tolist() == expected_goals
-    assert done.tolist() == [float(gi == ep.ag[ti + 1, 0]) for ti, gi in zip(t, goals[:, 0])]
-
-
-def test_future_plus_max_is_future_then_the_max_goal():
-    """Catches future+max dropping either of its two parts."""
-    ep = hand_episode((0.0, 1.0, 1.0, 3.0))
-    agent = constant_critic_agent(0.0)
-    t, goals, _ = relabel("future+max", ep, rng=3, k=4, agent=agent, gamma=0.5)
-    t_future, goals_future, _ = relabel("future", ep, rng=3, k=4)
-    assert np.array_equal(t[:12], t_future) and np.array_equal(goals[:12], goals_future)
-    assert t[12:].tolist() == [0, 1, 2] and goals[12:, 0].tolist() == [1.0, 1.0, 1.0]
 
 
 def test_max_her_batched_scores_equal_a_plain_double_loop():
@@ -711,12 +596,13 @@ class TinyGoalEnv:
         return np.where(self.compute_terminated(ag, g, info), 0.0, -1.0)
 
 
-TINY = dict(hidden=5, episodes=6, batch_size=8, n_eval=2, snapshot_every=2)
+TINY = dict(hidden=5, episodes=6, batch_size=8, n_eval=0, snapshot_every=2)  # evaluation: of the paper's tasks
 
 
-@pytest.mark.parametrize("strategy", list(STRATEGIES))
+@pytest.mark.parametrize("strategy", ["none", "final", "future", "episode", "random", "max"])
 def test_train_runs_every_strategy_on_a_duck_typed_env(strategy):
-    """Catches a strategy or a training loop that assumes the observation is the goal."""
+    """Catches a strategy or a training loop that assumes the observation is the goal (the evaluation of another
+    env is the repository's: tooling/test_gymgoal.py)."""
     hist = train(Config(strategy=strategy, **TINY), env_factory=TinyGoalEnv)
     assert hist["diverged"] is None
     assert len(hist["episode"]) == 6
@@ -724,14 +610,9 @@ def test_train_runs_every_strategy_on_a_duck_typed_env(strategy):
         assert hist[key].shape == (6,)
     assert np.all(np.isfinite(hist["critic_loss"][2:]))
     assert hist["q_snapshots"]["episode"].tolist() == [1, 2, 4, 6]
-    # The last evaluation, redone outside train(): the final actor on the last episode's seeds.
-    eval_rng = maxher.RunGenerators.from_seed(0).eval
-    for _ in range(6):
-        seeds = eval_rng.integers(2 ** 63, size=2)
-    again = maxher.evaluate(hist["agent"].actor, [TinyGoalEnv(), TinyGoalEnv()], seeds)
-    assert hist["eval_success"][-1] == again["success"].mean()
-    assert hist["eval_return"][-1] == again["return"].mean()
     assert (strategy == "none") == bool(np.all(np.isnan(hist["relabel_success"])))
+    with pytest.raises(ValueError, match="rollouts\\(\\) runs PointGoalEnvs of one task"):  # said, not guessed
+        maxher.evaluate(hist["agent"].actor, [TinyGoalEnv(), TinyGoalEnv()], [0, 1])
 
 
 def test_recording_is_a_hook_that_train_calls_once_per_episode():
@@ -749,21 +630,26 @@ def test_recording_is_a_hook_that_train_calls_once_per_episode():
 
 @pytest.mark.parametrize("dim", [1, 2])
 def test_batched_evaluation_gives_the_numbers_of_stepping_each_env(dim):
-    """Catches the lockstep evaluation of the point tasks (one batch per step) drifting from stepping each env:
-    the same successes, returns and paths, bit for bit, against a subclass that evaluate() steps one by one."""
-    class Stepped(PointGoalEnv):  # not a PointGoalEnv by type: evaluate() steps each of these envs itself
-        pass
-
+    """Catches the lockstep evaluation of the paper's tasks (every episode moved in one batch per step, the envs only
+    reset) drifting from stepping each env: the same successes, returns and paths, bit for bit."""
     actor = train(Config(dim=dim, strategy="max", episodes=40 if dim == 1 else 80, seed=3, n_eval=0))["agent"].actor
     seeds = np.random.default_rng(dim).integers(2 ** 63, size=10)
     batched = maxher.evaluate(actor, [PointGoalEnv(dim) for _ in seeds], seeds, record=True)
-    stepped = maxher.evaluate(actor, [Stepped(dim) for _ in seeds], seeds, record=True)
-    assert envs.one_point_task([PointGoalEnv(dim)] * 3) and not envs.one_point_task([Stepped(dim)])
-    assert 0 < batched["success"].sum() and np.array_equal(batched["success"], stepped["success"])
-    assert np.array_equal(batched["return"], stepped["return"]) and np.array_equal(batched["goals"], stepped["goals"])
-    assert all(np.array_equal(p, q) for p, q in zip(batched["paths"], stepped["paths"]))
-    assert not np.array_equal(batched["return"], maxher.evaluate(actor, [PointGoalEnv(dim) for _ in seeds],
-                                                                 seeds + 1)["return"])  # the seeds matter
+    stepped = [PointGoalEnv(dim) for _ in seeds]  # the plain form: each env stepped, the actor on the active ones
+    obs = [env.reset(seed=int(s))[0] for env, s in zip(stepped, seeds)]
+    ret, won, paths = np.zeros(len(seeds)), np.zeros(len(seeds), bool), [[o["achieved_goal"]] for o in obs]
+    active = list(range(len(seeds)))
+    while active:
+        o, g = (np.stack([obs[i][key] for i in active]) for key in ("observation", "desired_goal"))
+        a = policy(actor, o, g)[0]
+        for row, i in enumerate(list(active)):
+            obs[i], r, terminated, truncated, _ = stepped[i].step(a[row])
+            ret[i], won[i] = ret[i] + r, won[i] | terminated
+            paths[i].append(obs[i]["achieved_goal"])
+            if terminated or truncated:
+                active.remove(i)
+    assert 0 < won.sum() and np.array_equal(batched["success"], won) and np.array_equal(batched["return"], ret)
+    assert all(np.array_equal(p, q) for p, q in zip(batched["paths"], paths))
 
 
 def test_time_limit_is_not_terminal_but_reaching_the_goal_is(monkeypatch):
@@ -923,102 +809,9 @@ def test_train_takes_a_config():
 
 
 # -- Gymnasium's goal-env API, without Gymnasium -------------------------------
-class GymLikeBox:
-    """A faithful copy of what train() may touch on gymnasium.spaces.Box: float32 bounds, and a
-    sample(mask=None, probability=None) that uses the space's own RNG and rejects a Generator."""
-
-    def __init__(self, low, high, shape):
-        self.shape, self.dtype = shape, np.dtype(np.float32)
-        self.low, self.high = np.full(shape, low, np.float32), np.full(shape, high, np.float32)
-        self.np_random = np.random.default_rng()
-        self.samples = 0
-
-    def sample(self, mask=None, probability=None):
-        if mask is not None:
-            raise RuntimeError(f"Box.sample cannot be provided a mask, actual value: {mask}")
-        self.samples += 1
-        return self.np_random.uniform(self.low, self.high).astype(np.float32)
-
-
-class GymLikeMaze:
-    """A PointMaze-like goal env with Gymnasium's API: observation (position, velocity) is not the goal,
-    float32 spaces, reward 1.0 on success else 0.0, success does *not* terminate (continuing_task),
-    info["is_success"] as a float, reset(*, seed=None, options=None), compute_truncated, and the
-    time limit in spec.max_episode_steps (Gymnasium's TimeLimit).  No reward_range (Gymnasium 1.x)."""
-
-    spec = type("Spec", (), {"max_episode_steps": 12})()
-
-    def __init__(self):
-        box = GymLikeBox(-1.0, 1.0, (2,))
-        self.observation_space = {"observation": GymLikeBox(-np.inf, np.inf, (4,)), "achieved_goal": box,
-                                  "desired_goal": box}
-        self.action_space = GymLikeBox(-1.0, 1.0, (2,))
-        self.np_random = np.random.default_rng()
-
-    def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.np_random = np.random.default_rng(seed)
-        self.pos, self.vel = self.np_random.uniform(-1, 1, 2), np.zeros(2)
-        self.goal, self.t = self.np_random.uniform(-1, 1, 2), 0
-        return self._obs(), {"is_success": 0.0}
-
-    def _obs(self):
-        return {"observation": np.concatenate([self.pos, self.vel]).astype(np.float32),
-                "achieved_goal": self.pos.astype(np.float32), "desired_goal": self.goal.astype(np.float32)}
-
-    def step(self, action):
-        assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
-        self.vel = 0.8 * self.vel + 0.2 * np.asarray(action)
-        self.pos = np.clip(self.pos + 0.5 * self.vel, -1, 1)
-        self.t += 1
-        obs = self._obs()
-        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
-        terminated = bool(self.compute_terminated(obs["achieved_goal"], obs["desired_goal"], {}))
-        return obs, reward, terminated, self.t >= self.spec.max_episode_steps, {"is_success": float(reward)}
-
-    def compute_reward(self, achieved_goal, desired_goal, info):
-        return (np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1) <= 0.3).astype(np.float64)
-
-    def compute_terminated(self, achieved_goal, desired_goal, info):
-        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)  # continuing task: never terminal
-
-    def compute_truncated(self, achieved_goal, desired_goal, info):
-        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
-
-
-@pytest.mark.parametrize("strategy", list(STRATEGIES))
-def test_gymnasium_style_goal_env_trains_as_it_is(strategy):
-    """Catches train() calling action_space.sample(rng) (Gymnasium's takes a mask), needing reset() without
-    options, or assuming float64 spaces, a terminal success, or a reward_range."""
-    envs = []
-
-    def make():
-        envs.append(GymLikeMaze())
-        return envs[-1]
-
-    hist = train(Config(strategy=strategy, hidden=8, episodes=4, batch_size=8, n_eval=1, snapshot_every=0),
-                 env_factory=make)
-    assert hist["diverged"] is None and len(hist["episode"]) == 4
-    assert hist["train_length"].tolist() == [12] * 4  # success never ends a continuing task
-    assert all(e.action_space.samples == 0 for e in envs)  # exploration drew from the run's own Generator
-    assert hist["agent"].critic.sizes == [4 + 2 + 2, 8, 1]
-    again = train(Config(strategy=strategy, hidden=8, episodes=4, batch_size=8, n_eval=1, snapshot_every=0),
-                  env_factory=GymLikeMaze)
-    assert np.array_equal(hist["critic_loss"], again["critic_loss"], equal_nan=True)
 
 
 # ----------------------------------------------------------------------------
-
-
-def test_target_bounds_for_continuing_and_terminal_tasks_by_hand():
-    """Catches a continuing 0/1 task clipped to [0, 1] (its returns reach 1 / (1 - gamma) = 50), the paper's
-    task losing its tight clip at +100, or a clip invented for an env with no declared reward range."""
-    cfg = Config(gamma=0.98)
-    assert maxher.target_bounds(cfg, (0.0, 1.0), continuing=True) == pytest.approx((0.0, 50.0))
-    assert maxher.target_bounds(cfg, (0.0, 1.0), continuing=False) == (0.0, 1.0)
-    assert maxher.target_bounds(cfg, (-1.0, 100.0)) == pytest.approx((-50.0, 100.0))
-    assert maxher.target_bounds(cfg, None, continuing=True) == (-np.inf, np.inf)
-    assert maxher.target_bounds(Config(clip_target=False), (0.0, 1.0), True) == (-np.inf, np.inf)
 
 
 def test_eval_every_k_evaluates_the_first_every_kth_and_last_episode(monkeypatch):
@@ -1031,8 +824,7 @@ def test_eval_every_k_evaluates_the_first_every_kth_and_last_episode(monkeypatch
         return real(actor, envs, seeds, record, poll)
 
     monkeypatch.setattr(maxher, "evaluate", counting)
-    hist = train(Config(strategy="future", hidden=8, episodes=8, batch_size=8, n_eval=2, eval_every=3),
-                 env_factory=GymLikeMaze)
+    hist = train(Config(strategy="future", hidden=8, episodes=8, batch_size=8, n_eval=2, eval_every=3))
     assert len(calls) == 4  # episodes 1, 4, 7 and 8
     ev = hist["eval_success"]
     assert ev[1] == ev[2] == ev[0] and ev[4] == ev[5] == ev[3] and not np.isnan(ev).any()
@@ -1044,7 +836,7 @@ def test_max_her_in_batches_equals_one_batch_and_leaves_t_100_whole():
     rng = np.random.default_rng(0)
     T = 300
     ep = Episode(rng.normal(size=(T + 1, 4)), rng.normal(size=(T + 1, 2)), rng.uniform(-1, 1, (T, 2)), rng.normal(size=2))
-    agent = Agent(4, 2, 2, Config(env="PointMaze_UMaze-v3").resolved(), rng)
+    agent = Agent(4, 2, 2, Config(hidden=64, depth=2).resolved(), rng)  # a long episode's networks (PointMaze's)
     env = PointGoalEnv(dim=2, tolerance=0.5)  # goals are 2-D points; about a tenth of the pairs reach theirs
     whole = max_her_scores(ep, agent, env, 0.98, (0.0, 50.0), rows=T * T)
     for rows in (1, 1000, maxher.MAX_HER_ROWS):
@@ -1054,137 +846,6 @@ def test_max_her_in_batches_equals_one_batch_and_leaves_t_100_whole():
     assert maxher.max_her_rows(100) == 100 * 100 and maxher.max_her_rows(300) == maxher.MAX_HER_ROWS < 300 * 300
 
 
-# ----------------------------------------------------------------------------
-# OpenAI baselines' DDPG + HER recipe, as options (issue 20): each piece against an independent answer
-# ----------------------------------------------------------------------------
-def test_running_norm_is_numpys_mean_and_std_of_everything_seen():
-    """Catches running statistics that drift from the data's mean and (population) std when fed in uneven
-    chunks, a std without its floor, and a normalisation or clip applied in the wrong order."""
-    from nets import RunningNorm
-
-    rng = np.random.default_rng(0)
-    data = np.column_stack([rng.normal(3.0, 2.0, 1000), rng.uniform(-1, 1, 1000), np.full(1000, 7.0),
-                            rng.normal(0, 500.0, 1000)])
-    norm = RunningNorm(4, clip=5.0)
-    assert np.array_equal(norm(np.array([[1.0, -7.0, 0.5, 300.0]])), [[1.0, -5.0, 0.5, 5.0]])  # before any update
-    for chunk in np.split(data, [1, 30, 400, 401]):
-        norm.update(chunk)
-    seen = np.clip(data, -200, 200)  # baselines clips the raw input to +-200 first
-    assert np.allclose(norm.mean, seen.mean(axis=0), rtol=1e-12, atol=1e-12)
-    assert np.allclose(norm.std[:2], seen.std(axis=0)[:2], rtol=1e-9)
-    assert norm.std[2] == 0.01  # a constant input: the floor eps, not 0
-    x = rng.normal(3.0, 2.0, (50, 4))
-    expected = np.clip((np.clip(x, -200, 200) - seen.mean(axis=0)) / np.maximum(seen.std(axis=0), 0.01), -5, 5)
-    assert np.allclose(norm(x), expected, rtol=1e-9, atol=1e-12)
-
-
-def normalised_agent(rng):
-    """A 2D agent with normalised inputs whose statistics are far from 0 and 1."""
-    agent = Agent(2, 2, 2, Config(dim=2, hidden=6, normalise=True).resolved(), rng)
-    agent.observe(rng.normal(4.0, 3.0, (200, 2)), rng.normal(-2.0, 0.5, (200, 2)))
-    return agent
-
-
-def test_normalised_networks_keep_their_gradients_and_share_statistics_with_their_targets():
-    """Catches normalisation that breaks the hand-written gradients (Eq. 6, and dQ/da, which must stay the
-    derivative with respect to the raw action), a target network with statistics of its own, or an action
-    that gets normalised too."""
-    rng = np.random.default_rng(1)
-    agent = normalised_agent(rng)
-    o, g, a = rng.normal(4.0, 3.0, (7, 2)), rng.normal(-2.0, 0.5, (7, 2)), rng.uniform(-1, 1, (7, 2))
-
-    def minus_j():
-        act, _ = policy(agent.actor, o, g)
-        return -np.mean(q_value(agent.critic, o, act, g)[0])
-
-    loss, grads = compute_loss_pi(agent, o, g)
-    for name in agent.actor.params:
-        assert rel_error(grads[name], numerical_grad(minus_j, agent.actor.params[name])) < 1e-6, name
-    q, cache = q_value(agent.critic, o, a, g)
-    _, dx = agent.critic.backward(np.ones((7, 1)), cache, param_grads=False)
-    dq_da = numerical_grad(lambda: q_value(agent.critic, o, a, g)[0].sum(), a)
-    assert rel_error(dx[:, 2:4], dq_da) < 1e-6
-    assert agent.critic_targ.inputs is agent.critic.inputs and agent.actor_targ.inputs.parts[0][0] is agent.obs_norm
-    plain = MLP(agent.critic.sizes)
-    plain.params.flat[:] = agent.critic.params.flat
-    z = np.column_stack([agent.obs_norm(o), a, agent.goal_norm(g)])  # the action passes as it is
-    assert np.allclose(plain.forward(z)[0][:, 0], q, rtol=1e-12, atol=1e-12)
-
-
-def test_a_normalised_network_saves_and_loads_its_statistics(tmp_path):
-    """Catches --eval of a normalised run with the statistics lost (every action wrong), or a plain file taken
-    for a normalised network without a word."""
-    rng = np.random.default_rng(2)
-    agent = normalised_agent(rng)
-    agent.actor.save(tmp_path / "actor.npz")
-    other = Agent(2, 2, 2, Config(dim=2, hidden=6, normalise=True).resolved(), np.random.default_rng(9))
-    other.actor.load(tmp_path / "actor.npz")
-    o, g = rng.normal(4.0, 3.0, (5, 2)), rng.normal(-2.0, 0.5, (5, 2))
-    assert np.array_equal(policy(other.actor, o, g)[0], policy(agent.actor, o, g)[0])
-    with pytest.raises(ValueError, match="holds input statistics, but this network's inputs are not normalised"):
-        Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng).actor.load(tmp_path / "actor.npz")
-    Agent(2, 2, 2, Config(dim=2, hidden=6).resolved(), rng).actor.save(tmp_path / "plain.npz")
-    with pytest.raises(ValueError, match="holds no input statistics"):
-        other.actor.load(tmp_path / "plain.npz")
-
-
-def test_action_noise_is_gaussian_around_the_actor_and_stays_in_the_box():
-    """Catches noise of the wrong scale (baselines: noise_eps times the half-width), noise that is not centred
-    on the actor's action, an action pushed outside the box, and noise 0 that still draws from the generator."""
-    class Fixed:
-        def __init__(self, mu):
-            self.mu = np.array(mu)
-
-        def act(self, o, g):
-            return self.mu.copy()
-
-    box = Box(np.array([-2.0, -1.0]), np.array([2.0, 1.0]))  # half-widths 2 and 1
-    cfg = Config(dim=2, eps_start=0.0, eps_min=0.0, action_noise=0.2).resolved()
-    explore = maxher.EpsilonGreedy(cfg, box, np.random.default_rng(0))
-    draws = np.array([explore.action(Fixed([0.5, 0.0]), None, None) for _ in range(20_000)])
-    assert np.allclose(draws.mean(axis=0), [0.5, 0.0], atol=5 * 0.4 / np.sqrt(20_000))
-    assert np.allclose(draws.std(axis=0), [0.4, 0.2], rtol=0.03)  # 0.2 x half-width, per coordinate
-    edge = np.array([explore.action(Fixed([1.9, 0.95]), None, None) for _ in range(2_000)])
-    assert edge.max(axis=0).tolist() == [2.0, 1.0] and (edge <= box.high).all()
-    quiet = maxher.EpsilonGreedy(dataclasses.replace(cfg, action_noise=0.0), box, np.random.default_rng(0))
-    assert quiet.action(Fixed([0.5, 0.0]), None, None).tolist() == [0.5, 0.0]
-    reference = np.random.default_rng(0)
-    reference.random()  # the one draw of the epsilon test
-    assert quiet.rng.random() == reference.random()  # and nothing else was drawn
-
-
-def test_fetch_takes_baselines_recipe_and_the_other_tasks_leave_it_off():
-    """Catches a Fetch run without OpenAI baselines' choices (baselines/her/experiment/config.py, DEFAULT_PARAMS),
-    the recipe leaking into the paper's tasks or the maze, and replay_k forced on a strategy it cannot serve."""
-    baselines = dict(hidden=256, depth=3, batch_size=256, lr_actor=1e-3, lr_critic=1e-3, tau=0.05, gamma=0.98,
-                     action_l2=1.0, action_noise=0.2, eps_start=0.3, eps_min=0.3, normalise=True, norm_clip=5.0,
-                     replay_k=4)  # polyak 0.95 is tau 0.05; random_eps 0.3 is eps held at 0.3; gamma 1 - 1/T, T = 50
-    fetch = Config(env="FetchReach-v4", strategy="future").resolved()
-    assert {k: getattr(fetch, k) for k in baselines} == baselines
-    assert (fetch.updates, fetch.target_update) == (20, "episode")  # 40 steps per cycle of 2 episodes, then Eq. (7)
-    assert Config(env="FetchPush-v4", strategy="max").resolved().replay_k == 0  # max stores its goals
-    for plain in (Config(dim=1), Config(dim=2), Config(env="PointMaze_UMaze-v3", strategy="future")):
-        p = plain.resolved()
-        assert (p.normalise, p.action_noise, p.action_l2, p.updates, p.replay_k, p.eps_start) == (False, 0, 0, 0, 0, 1)
-    for bad, message in ((dict(env="FetchReach-v4", strategy="max", replay_k=4), "needs strategy 'future'"),
-                         (dict(strategy="future", replay_k=4), "replay_k needs updates > 0"),
-                         (dict(strategy="future", replay_k=-1, updates=1), "replay_k must be non-negative")):
-        with pytest.raises(ValueError, match=re.escape(message)):
-            Config(**bad)
-
-
-def test_the_recipe_fields_are_checked():
-    """Catches a recipe option that accepts a value training cannot use."""
-    for bad, message in ((dict(action_noise=-0.1), "action_noise must lie in [0, 10]"),
-                         (dict(action_noise=1e308), "action_noise must lie in [0, 10]"),  # it overflowed
-                         (dict(action_l2=-1.0), "action_l2 must lie in [0, 1000]"),
-                         (dict(norm_clip=0.0), "norm_clip must be positive"),
-                         (dict(updates=-1), "updates must lie in [0, 10,000]"),
-                         (dict(updates=10 ** 11), "updates must lie in [0, 10,000]"),  # a typo: 95 years
-                         (dict(target_update="cycle"), "target_update must be 'step' or 'episode'")):
-        with pytest.raises(ValueError, match=re.escape(message)):
-            Config(**bad)
-    Config(updates=maxher.MAX_UPDATES, action_noise=10.0, action_l2=1e3)  # the bounds themselves are allowed
 
 
 # ----------------------------------------------------------------------------
@@ -1207,12 +868,22 @@ def test_notebook_executes_cleanly_and_its_saved_outputs_are_current():
                                      resources={"metadata": {"path": str(HERE)}})
     client.execute()  # raises CellExecutionError on the first failing cell (the notebook's own asserts)
     made, here = printed(saved.cells[-1]), printed(nb.cells[-1])  # its last cell: where the outputs were made
-    if made != here:
-        pytest.skip(f"the notebook's checks pass here; its saved outputs were made on another machine ({made.strip()}; "
-                    f"this one: {here.strip()}), whose BLAS rounds differently, so they are not compared")
-    for i, (old, new) in enumerate(zip(saved.cells, nb.cells)):
-        if new.cell_type == "code":
-            assert printed(new) == printed(old), f"cell {i} prints something else now: re-run the notebook"
+    differ = [i for i, (old, new) in enumerate(zip(saved.cells[:-1], nb.cells)) if new.cell_type == "code"
+              and printed(new) != printed(old)]
+    if made != here and differ:  # the cells that differ, named, and why they may: another NumPy/BLAS or processor
+        pytest.skip(f"the notebook's checks pass here, but cells {differ} print other numbers than the saved outputs, "
+                    f"made with {made.strip()} (here: {here.strip()}), whose floating-point rounding may differ")
+    assert not differ, f"cells {differ} print something else now: re-run the notebook"
+
+
+def test_notebook_imports_only_the_standard_library_numpy_matplotlib_and_the_core():
+    """Catches a walk-through that numpy, matplotlib and a Jupyter kernel alone cannot run: a cell that imports
+    pytest, a test file, or the repository's tooling/ or studies/."""
+    import nbformat
+
+    cells = [c.source for c in nbformat.read(HERE / "experiments.ipynb", as_version=4).cells if c.cell_type == "code"]
+    imported = {m.split(".")[0] for s in cells for m in re.findall(r"^\s*(?:from|import)\s+([\w.]+)", s, re.M)}
+    assert imported and not imported - set(sys.stdlib_module_names) - {"numpy", "matplotlib", "maxher", "nets", "envs"}
 
 
 def test_committed_notebook_carries_its_outputs_and_is_small():
@@ -1236,171 +907,44 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
 
 
 # ----------------------------------------------------------------------------
-# Algorithm 1's lines and order: what experiments.ipynb shows (section 4), checked here too
+# Algorithm 1's lines and order: the checks that experiments.ipynb defines in its "Notebook helpers" (section 4)
 # ----------------------------------------------------------------------------
-ALGORITHM_1 = [  # (the paper's line, a fragment of the train() line that implements it)
-    ("Randomly initialize critic Q and actor mu; Q' <- Q, mu' <- mu", "agent = Agent("),
-    ("Initialize replay buffer R", "buffer = ReplayBuffer("),
-    ("for episode = 1, M do", "for m in range(first, cfg.episodes + 1)"),
-    ("  Initialize E = []; reset env, get s_t and goal g", "E = EpisodeRecorder(env.reset("),
-    ("  for t = 1, T do", "while not E.over"),
-    ("    Select a_t by exploration factor and actor", "a = explore.action(agent, o, g)"),
-    ("    Execute a_t, observe r_t and s_{t+1}", "env.step(a)"),
-    ("    Store (s_t, a_t, r_t, s_{t+1}, g) in R", "buffer.add(Batch.one("),
-    ("    Add (s_t, a_t, s_{t+1}) to E", "E.add(a, obs"),
-    ("    Perform one step of optimization (Eq. 4-7)", "E.losses += schedule.after_step()"),
-    ("  For each g^ in E: delta(g^); g_new = arg max", "t, goals = relabel(episode, ctx)"),
-    ("  Compute r^_t for all transitions in E using g_new", "new = relabelled_transitions("),
-    ("  Store (s_t, a_t, r^_t, s_{t+1}, g_new) in R", "schedule.store(episode, new)"),
-    ("  Decay exploration factor", 'explore.decay("episode")'),
-]
+def notebook_helpers():
+    """The namespace of experiments.ipynb after its setup cell and its "Notebook helpers" section's code cells."""
+    import nbformat
 
-
-def algorithm_beside_train():
-    """[(Alg. 1's line, the line of train() that implements it)], each found exactly once, in the paper's order
-    (AssertionError otherwise)."""
-    source = inspect.getsource(maxher.train).splitlines()
-    found = []
-    for step, fragment in ALGORITHM_1:
-        lines = [i for i, line in enumerate(source) if fragment in line]
-        assert len(lines) == 1, f"{fragment!r} is on {len(lines)} lines of train(), not one"
-        found.append(lines[0])
-    assert found == sorted(found), "train() does not follow Alg. 1's order"
-    return [(step, source[i].split("#")[0].strip()) for (step, _), i in zip(ALGORITHM_1, found)]
-
-
-@contextlib.contextmanager
-def spies(events):
-    """Within the block, the functions train() updates through append one event each to ``events``."""
-    spied = []
-
-    def spy(owner, name, log):
-        original = getattr(owner, name)
-        spied.append((owner, name, original))
-
-        def wrapper(*args, **kwargs):
-            out = original(*args, **kwargs)
-            events.append(log(*args, **kwargs))
-            return out
-
-        setattr(owner, name, wrapper)
-
-    spy(maxher, "compute_loss_q", lambda agent, *a, **k: ("critic loss", agent.critic.params.flat.copy()))
-    spy(maxher, "compute_loss_pi", lambda agent, *a, **k: ("actor loss", agent.critic.params.flat.copy()))
-    spy(nets.Adam, "step", lambda opt, grads: ("adam", opt.params, opt.params.flat.copy()))
-    spy(maxher, "soft_update", lambda target, source, tau: ("soft update", target))
-    spy(maxher.ReplayBuffer, "add", lambda buf, batch: ("store", len(batch.r)))
-    entry = STRATEGIES["max"]
-    STRATEGIES["max"] = dataclasses.replace(
-        entry, relabel=lambda ep, ctx: (events.append(("relabel", ep.T)), entry.relabel(ep, ctx))[1])
-    try:
-        yield
-    finally:
-        STRATEGIES["max"] = entry
-        for owner, attr, original in reversed(spied):
-            setattr(owner, attr, original)
-
-
-def watch_update_order(cfg=None):
-    """Train Max HER for a few 1D episodes with every update watched, and check Alg. 1's order: in each
-    optimisation step the critic, then the actor on the *updated* critic, then both targets; every real
-    transition stored as it happens; the relabelling after the episode, its transitions stored after it.
-    Returns {"events", "steps", "lengths"}; AssertionError where the order is wrong."""
-    cfg = cfg or Config(dim=1, strategy="max", episodes=3, batch_size=16, n_eval=0, seed=0)
-    events = []
-    with spies(events):
-        run = train(cfg)
-    agent = run["agent"]
-    who = {id(agent.critic.params): "critic", id(agent.actor.params): "actor",
-           id(agent.critic_targ): "critic'", id(agent.actor_targ): "actor'"}
-    steps, k = 0, 0
-    while k < len(events):
-        if events[k][0] in ("critic loss", "actor loss"):  # one optimisation step: six events
-            assert [e[0] for e in events[k:k + 6]] == ["critic loss", "adam", "actor loss", "adam", "soft update",
-                                                       "soft update"], "not Alg. 1's order of updates"
-            (_, _), (_, p1, after), (_, critic_seen), (_, p2, _), (_, t1), (_, t2) = events[k:k + 6]
-            assert (who[id(p1)], who[id(p2)], who[id(t1)], who[id(t2)]) == ("critic", "actor", "critic'", "actor'")
-            assert np.array_equal(critic_seen, after), "the actor must use the critic after its update"
-            steps, k = steps + 1, k + 6
-        else:
-            k += 1
-    order = [e[0] if e[0] != "store" else f"store {e[1]}" for e in events if e[0] in ("store", "relabel")]
-    lengths = run["train_length"].astype(int).tolist()
-    expected = []
-    for T in lengths:
-        expected += ["store 1"] * T + ["relabel", f"store {T}"]  # Max HER relabels the whole episode
-    assert order == expected, "transitions are not stored as Alg. 1 stores them"
-    stored, expected_steps = 0, 0
-    for e in order:  # one optimisation per env step once R holds N transitions
-        if e.startswith("store"):
-            stored += int(e.split()[1])
-            expected_steps += e == "store 1" and stored >= cfg.resolved().batch_size
-    assert steps == expected_steps, "not one optimisation step per environment step"
-    return {"events": len(events), "steps": steps, "lengths": lengths}
+    cells = nbformat.read(HERE / "experiments.ipynb", as_version=4).cells
+    start = next(i for i, c in enumerate(cells) if c.cell_type == "markdown" and c.source.startswith("## Notebook helpers"))
+    end = next(i for i, c in enumerate(cells) if i > start and c.cell_type == "markdown" and c.source.startswith("## "))
+    namespace = {}
+    for cell in [next(c for c in cells if c.cell_type == "code"), *cells[start:end]]:
+        if cell.cell_type == "code":
+            exec(cell.source, namespace)
+    return namespace
 
 
 def test_algorithm_beside_train_finds_every_line_in_order_and_fails_out_of_order(monkeypatch):
     """Catches a listing that passes whatever train() does: reorder two of its lines and it must fail."""
-    pairs = algorithm_beside_train()
-    assert len(pairs) == len(ALGORITHM_1) and pairs[0][1].startswith("agent = Agent(")
+    helpers = notebook_helpers()
+    pairs = helpers["algorithm_beside_train"]()
+    assert len(pairs) == len(helpers["ALGORITHM_1"]) and pairs[0][1].startswith("agent = Agent(")
     source = inspect.getsource(maxher.train).splitlines()
-    store = next(i for i, line in enumerate(source) if "schedule.store(episode, new)" in line)
+    store = next(i for i, line in enumerate(source) if line.strip().startswith("buffer.add(new)"))
     relabel = next(i for i, line in enumerate(source) if "t, goals = relabel(episode, ctx)" in line)
     source[store], source[relabel] = source[relabel], source[store]
     monkeypatch.setattr(inspect, "getsource", lambda obj: "\n".join(source))
     with pytest.raises(AssertionError, match="does not follow Alg. 1's order"):
-        algorithm_beside_train()
-
-
-def test_train_is_algorithm_1_in_at_most_60_lines():
-    """Catches train() growing plumbing again: at most 60 lines without its docstring and blank lines, and every
-    line of its episode loop one of Alg. 1's or a call at its end (metrics, the callback)."""
-    tree = __import__("ast").parse(inspect.getsource(maxher.train))
-    fn = tree.body[0]
-    doc = set(range(fn.body[0].lineno, fn.body[0].end_lineno + 1))
-    lines = inspect.getsource(maxher.train).splitlines()
-    assert sum(1 for i, line in enumerate(lines, 1) if line.strip() and i not in doc) <= 60
-
-
-def code_lines(source):
-    """Line numbers (1-based) of ``source`` that hold code: not blank, not a comment, not part of a docstring."""
-    import ast
-
-    prose = set()
-    for node in ast.walk(ast.parse(source)):
-        body = getattr(node, "body", None)
-        if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef)) and body and isinstance(body[0], ast.Expr)
-                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
-            prose.update(range(body[0].lineno, body[0].end_lineno + 1))
-    return {i for i, line in enumerate(source.splitlines(), 1)
-            if line.strip() and not line.strip().startswith("#") and i not in prose}
-
-
-def test_maxher_py_holds_at_most_900_lines_of_code_650_of_them_the_algorithm_and_250_the_command_line():
-    """Catches the core growing again: counted as code lines (docstrings, comments and blank lines aside), at most
-    900 in maxher.py, 650 above the command-line section (Config through train() and what train() records, the
-    imports too), 250 in the command-line section; and code_lines itself miscounting a docstring, a comment or a
-    blank line as code."""
-    assert code_lines('"""Doc.\n\nMore."""\n\n# a comment\nx = 1  # code\n\n\ndef f():\n    """Doc."""\n    return x\n') \
-        == {6, 9, 11}
-    source = (HERE / "maxher.py").read_text()
-    lines, code = source.splitlines(), code_lines(source)
-    start = lambda banner: next(i for i, line in enumerate(lines, 1) if line.startswith(banner))  # noqa: E731
-    cli = start("# ---- The command line")
-    above, command_line = range(1, cli), range(cli, len(lines) + 1)
-    assert start("# ---- Config") < start("def train(") < start("class Recorder") < cli  # the recorder is above
-    assert len(code) <= 900
-    assert len(code & set(above)) <= 650
-    assert len(code & set(command_line)) <= 250
+        helpers["algorithm_beside_train"]()
 
 
 def test_watch_update_order_passes_alg_1_and_catches_the_actor_updated_first(monkeypatch):
     """Catches a watcher that cannot fail: an optimisation step that updates the actor before the critic."""
+    watch_update_order = notebook_helpers()["watch_update_order"]
     seen = watch_update_order()
     assert seen["steps"] > 0 and len(seen["lengths"]) == 3
     assert maxher.compute_loss_q.__name__ == "compute_loss_q"  # the spies were taken off again
 
-    def actor_first(agent, batch, cfg, bounds):
+    def actor_first(agent, batch, cfg, bounds, loss_pi=None, targets=None):
         loss_pi, grads_pi = maxher.compute_loss_pi(agent, batch.o, batch.g)
         agent.actor_opt.step(grads_pi)
         loss_q, grads_q = maxher.compute_loss_q(agent, batch, cfg.gamma, bounds)
@@ -1412,6 +956,22 @@ def test_watch_update_order_passes_alg_1_and_catches_the_actor_updated_first(mon
     monkeypatch.setattr(maxher, "optimise", actor_first)
     with pytest.raises(AssertionError):
         watch_update_order()
+
+
+def test_the_six_files_keep_their_budgets_and_maxher_s_map_gives_each_part_s_line():
+    """Catches the core growing past its budgets, physical lines as `wc -l` counts them (maxher.py 1,200, of them 650
+    from its top to the end of train(); nets.py 300; envs.py 260; this file 1,200), the module docstring's map
+    pointing to the wrong line, and a reading order in which the recorder or the command line comes before train()."""
+    lines = {name: (HERE / name).read_text().splitlines() for name in ("maxher.py", "nets.py", "envs.py", "test_maxher.py")}
+    assert [len(lines[n]) <= most for n, most in (("maxher.py", 1200), ("nets.py", 300), ("envs.py", 260),
+                                                  ("test_maxher.py", 1200))] == [True] * 4, {n: len(v) for n, v in lines.items()}
+    assert maxher.train.__code__.co_firstlineno + len(inspect.getsource(maxher.train).splitlines()) - 1 <= 650
+    parts = re.findall(r"^ +(\d+)  (\w+) \.", maxher.__doc__, flags=re.M)  # "      66  Config ...."
+    assert len(parts) >= 10, "the module docstring lost its map"
+    for number, name in parts:
+        assert re.match(rf"(class |def ){name}\b|{name} = ", lines["maxher.py"][int(number) - 1]), (number, name)
+    assert [int(n) for n, _ in parts] == sorted(int(n) for n, _ in parts)  # in reading order: train() before main
+    assert [name for _, name in parts].index("train") < [name for _, name in parts].index("Recorder")
 
 
 def test_a_stop_reaches_max_her_scoring_and_the_evaluation_episodes():
@@ -1448,8 +1008,12 @@ def test_a_stop_reaches_max_her_scoring_and_the_evaluation_episodes():
             seen.append(self.poll)
             return super().record(*args)
 
-    train(Config(dim=1, episodes=1, n_eval=1), recorder=Watching, should_stop=lambda: False)
-    assert seen and seen[0].__func__ is maxher.Schedule.poll  # train() handed its stop to the recorder
+    stop = []
+    train(Config(dim=1, episodes=1, n_eval=1), recorder=Watching, should_stop=lambda: bool(stop))
+    seen[0]()  # no stop asked: the recorder's poll goes on
+    stop.append(1)
+    with pytest.raises(maxher.Interrupted):  # train() handed its stop to the recorder
+        seen[0]()
 
 
 def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure(tmp_path):
@@ -1478,15 +1042,19 @@ def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure
 @pytest.mark.parametrize("argv, fragment", [
     (["--episodes", "0"], "--episodes: expected a positive integer, got '0'"),
     (["--strategy", "bogus"], "--strategy: invalid choice"),
-    (["--env", "PointMaze_UMaze-v3"], "--env any env but 'point' needs the repository's tooling/"),
-    (["--ground-truth"], "--ground-truth on needs the repository's tooling/"),
-    (["--updates", "5"], "--updates above 0 needs the repository's tooling/"),
-    (["--strategy", "future", "--replay-k", "4", "--updates", "9"], "--updates above 0 needs the repository's tooling/"),
-    (["--normalise"], "--normalise on needs the repository's tooling/"),
-    (["--target-update", "episode"], "--target-update episode needs the repository's tooling/"),
-    (["--target-update", "bogus"], "target_update must be 'step' or 'episode'"),
+    (["--env", "PointMaze_UMaze-v3"], "--env needs the repository's tooling/ (only the six files are here)"),
+    (["--ground-truth"], "--ground-truth needs the repository's tooling/"),
+    (["--updates", "5"], "--updates needs the repository's tooling/"),
+    (["--strategy", "future", "--replay-k=4", "--updates", "9"], "--replay-k needs the repository's tooling/"),
+    (["--normalise"], "--normalise needs the repository's tooling/"),
+    (["--no-normalise"], "--no-normalise needs the repository's tooling/"),
+    (["--target-update", "episode"], "--target-update needs the repository's tooling/"),
+    (["--dtype", "float32"], "--dtype needs the repository's tooling/"),
+    (["--alpha", "2"], "--alpha needs the repository's tooling/"),
+    (["--strategy", "max-soft"], "--strategy: invalid choice: 'max-soft'"),
     (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
-    (["--dask", "local"], "unrecognized arguments: --dask local"),
+    (["--dask", "local"], "--dask needs the repository's tooling/"),
+    (["--bogus"], "unrecognized arguments: --bogus"),
 ])
 def test_the_standalone_command_line_refuses_a_bad_flag_in_one_line_with_status_2(argv, fragment, tmp_path, capsys):
     """Catches a bad flag that trains anyway, prints a traceback, or exits with another status."""

@@ -29,7 +29,6 @@ import contextlib
 import copy
 import functools
 import os
-import shutil
 import signal
 import sys
 import tempfile
@@ -298,11 +297,21 @@ def handout_files(folder=HANDOUT):
                   and ".ipynb_checkpoints" not in d)
 
 
+def copy_whole(source, target):
+    """Copy the file ``source`` to ``target`` atomically: a full disk leaves no half-written ``target``, and the
+    OSError names ``target``, the file being written."""
+    from nets import atomic_write
+
+    with open(source, "rb") as f:
+        data = f.read()
+    atomic_write(target, lambda f: f.write(data))
+
+
 def copy_handout(folder, out):
     """Copy handout_files(folder) into ``out``, laid out the same way: the files the links point at."""
     for rel in handout_files(folder):
         os.makedirs(os.path.dirname(os.path.join(out, rel)), exist_ok=True)
-        shutil.copyfile(os.path.join(folder, rel), os.path.join(out, rel))
+        copy_whole(os.path.join(folder, rel), os.path.join(out, rel))
 
 
 def release(source, out):
@@ -312,9 +321,12 @@ def release(source, out):
 
     from nets import atomic_write_text
 
-    nb = student_version(nbformat.read(source, as_version=4))
+    try:
+        nb = student_version(nbformat.read(source, as_version=4))
+    except (ValueError, TypeError, KeyError, AttributeError) as err:  # JSON, but not a notebook (nbformat's errors)
+        raise ValueError(f"--source {source} is not a notebook ({type(err).__name__}: {str(err)[:120]})") from None
     copy_handout(os.path.dirname(os.path.abspath(source)), out)
-    shutil.copyfile(os.path.join(ROOT, "experiments.ipynb"), os.path.join(out, "experiments.ipynb"))
+    copy_whole(os.path.join(ROOT, "experiments.ipynb"), os.path.join(out, "experiments.ipynb"))
     atomic_write_text(os.path.join(out, os.path.basename(source)), nbformat.writes(nb))
     return out
 
@@ -427,7 +439,7 @@ def parse_size(text):
     t = str(text).strip().upper().removesuffix("B")
     try:
         size = int(float(t[:-1]) * units[t[-1]]) if t and t[-1] in units else int(t)
-    except (ValueError, KeyError):
+    except (ValueError, KeyError, OverflowError):  # OverflowError: infG
         raise ValueError(f"--memory {text!r} is not a size such as 4G or 1500M") from None
     if size < 256 << 20:
         raise ValueError(f"--memory {text} is too small for a Python kernel with NumPy (at least 256M)")

@@ -37,6 +37,7 @@ import multiprocessing
 import os
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -55,19 +56,44 @@ PASSED = "these checks pass"
 # ----------------------------------------------------------------------------
 # Reading a class: every submission in memory before anything runs
 # ----------------------------------------------------------------------------
+SUBMISSION_LIMIT = 20 << 20  # bytes of a submitted notebook the grader reads at most
+
+
+def read_submission(path):
+    """(the notebook's bytes, None), or (None, why not) for one the grader does not read: a link (never followed),
+    a FIFO or a device (never opened to block), a file larger than SUBMISSION_LIMIT (never read past it)."""
+    name = os.path.basename(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as err:  # ELOOP: a link, whatever it points at
+        return None, f"{name} is not a regular file (a link?), so it was not read ({err.strerror})"
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            return None, f"{name} is not a regular file (a FIFO or a device), so it was not read"
+        data = f.read(SUBMISSION_LIMIT + 1)
+    if len(data) > SUBMISSION_LIMIT:
+        return None, f"{name} is larger than {SUBMISSION_LIMIT >> 20} MB, so it was not read"
+    return data, None
+
+
 def read_class(folder, assignment=ASSIGNMENT):
-    """{student: (notebook path, its bytes, [warnings])} for every student folder holding a notebook.
+    """{student: (notebook path, its bytes or None, [warnings])} for every student folder: one whose notebook the
+    grader does not read (none there, a link, a FIFO, too large; read_submission) has None and says why last.
 
     With several notebooks, the one named like the assignment is graded and the others are named in a
     warning; without one so named, the first in sorted order is, with a warning saying so."""
     out = {}
     for student in sorted(os.listdir(folder)):
         root = os.path.join(folder, student)
+        if os.path.islink(root):  # a student folder that is a link: never followed (another's folder, the teacher's)
+            out[student] = (None, None, [f"the folder {student} is a link, so it was not read"])
+            continue
         if not os.path.isdir(root):
             continue
         found = sorted(os.path.relpath(os.path.join(d, f), root) for d, _, files in os.walk(root) for f in files
                        if f.endswith(".ipynb") and ".ipynb_checkpoints" not in d)
         if not found:
+            out[student] = (None, None, ["the folder holds no notebook"])
             continue
         named = [f for f in found if os.path.basename(f) == f"{assignment}.ipynb"]
         chosen = min(named, key=lambda f: (f.count(os.sep), f)) if named else found[0]
@@ -76,8 +102,8 @@ def read_class(folder, assignment=ASSIGNMENT):
             others = ", ".join(f for f in found if f != chosen)
             why = "" if named else f" (none is named {assignment}.ipynb)"
             warnings.append(f"graded {chosen}{why}; also in the folder: {others}")
-        with open(os.path.join(root, chosen), "rb") as f:
-            out[student] = (chosen, f.read(), warnings)
+        raw, why = read_submission(os.path.join(root, chosen))
+        out[student] = (chosen, raw, warnings + ([why] if why else []))
     return out
 
 
@@ -232,8 +258,12 @@ def sandbox_problem():
 
 
 def interpreter_folders():
-    """The folders the kernel's interpreter lives in: they stay visible in the sandbox wherever they are."""
-    folders = [sys.prefix, sys.base_prefix, os.path.dirname(os.path.realpath(sys.executable))]
+    """The folders the kernel's interpreter and its packages live in: they stay visible in the sandbox wherever
+    they are (its prefixes, and every site-packages on its path: a venv's packages may live in another venv, named
+    by a .pth file). Only folders named site-packages or dist-packages: never the project, which holds solutions."""
+    packages = [p for p in sys.path if os.path.basename(os.path.normpath(p)) in ("site-packages", "dist-packages")
+                and os.path.isdir(p)]
+    folders = [sys.prefix, sys.base_prefix, os.path.dirname(os.path.realpath(sys.executable)), *packages]
     return sorted({f for p in folders for f in (os.path.abspath(p), os.path.realpath(p))})
 
 
@@ -585,6 +615,10 @@ def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
     import nbformat
 
     cells = graded_cells(teacher)
+    if raw is None:  # not read (read_class says why, last): every check 0, the reason in each row and the notes
+        message = one_line(f"not gradable: {warnings[-1]}")
+        return {"rows": [(student, g, 0 if kind == "auto" else "", pts, kind, message) for g, pts, kind in cells],
+                "written": {}, "notes": warnings}
     try:
         nb, notes = rebuild(nbformat.reads(raw.decode("utf-8"), as_version=4), teacher)
     except Exception as err:  # noqa: BLE001  (not a notebook)
@@ -682,7 +716,7 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
                 limit=limit, memory=memory)
     students = read_class(submitted)
     if not students:
-        raise ValueError(f"{submitted} holds no student folder with a notebook")
+        raise ValueError(f"{submitted} holds no student folder")
     results, workers = {}, workers_for(jobs, len(students))
     # Every notebook runs in a worker, the teacher's too: nbclient takes SIGINT and SIGTERM over while it runs, and
     # the grader's stop must stay the grader's.  spawn, not fork: a worker starts clean of the grader's threads.
@@ -777,18 +811,31 @@ def read_marks(out, rows):
     return marks
 
 
+def read_table(path, header):
+    """The rows of a CSV file the grader wrote, as dicts; ValueError naming the file if it is missing or its header
+    lacks a column of ``header`` (edited by hand?), never a KeyError later."""
+    try:
+        with open(path, newline="", encoding="utf-8", errors="replace") as f:
+            reader = csv.DictReader(f)
+            missing = [name for name in header if name not in (reader.fieldnames or ())]
+            if missing:
+                raise ValueError(f"{path}: its header has no {', '.join(missing)} column (edited?): grade the class "
+                                 "again, or put back its first line, " + ",".join(header))
+            return list(reader)
+    except FileNotFoundError:
+        raise ValueError(f"{path} is missing: grade the class again (the grader writes it)") from None
+
+
 def write_totals(out):
     """totals.csv (automatic points, written points entered and pending, total) and feedback/<student>.txt,
     from grades.csv and marks.csv."""
     from nets import atomic_write_text
 
-    with open(os.path.join(out, "grades.csv"), newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = read_table(os.path.join(out, "grades.csv"), GRADE_HEADER)
     marks = read_marks(out, rows)
-    with open(os.path.join(out, "notes.csv"), newline="") as f:
-        notes = {}
-        for r in csv.DictReader(f):
-            notes.setdefault(r["student"], []).append(r["note"])
+    notes = {}
+    for r in read_table(os.path.join(out, "notes.csv"), ("student", "note")):
+        notes.setdefault(r["student"], []).append(r["note"])
     os.makedirs(os.path.join(out, "feedback"), exist_ok=True)
     totals = []
     for student in sorted({r["student"] for r in rows}):

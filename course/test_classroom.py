@@ -229,7 +229,7 @@ def test_the_hand_out_is_the_core_and_runs_the_walk_through_there(tmp_path):
     it with MAXHER_SIX_FILES_IN_FULL=1)."""
     classroom.release(classroom.SOURCE, tmp_path)
     assert {p.name for p in tmp_path.iterdir()} == {"exercises.ipynb", "experiments.ipynb", "maxher.py", "nets.py",
-                                                    "envs.py", "test_maxher.py", "classroom.py", "grading.py"}
+                                                    "envs.py", "classroom.py", "grading.py"}
     nb = nbformat.read(tmp_path / "experiments.ipynb", as_version=4)
     if os.environ.get("MAXHER_SIX_FILES_IN_FULL") != "1":
         nb.cells = nb.cells[:next(i for i, c in enumerate(nb.cells) if c.source.startswith("## 5."))]
@@ -658,7 +658,7 @@ def test_the_nbgrader_route_as_the_readme_says(tmp_path):
     import sqlite3
     import subprocess
 
-    for rel in ["maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py", "course"]:
+    for rel in ["maxher.py", "nets.py", "envs.py", "experiments.ipynb", "course"]:
         if (ROOT / rel).is_dir():
             shutil.copytree(ROOT / rel, tmp_path / rel, symlinks=True)
         else:
@@ -707,8 +707,16 @@ def test_grading_works_with_an_interpreter_under_tmp(tmp_path):
     with the packages of this one, runs a graded notebook."""
     import subprocess
 
+    import site
+    import sysconfig
+
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    # this interpreter's packages, by a .pth file: --system-site-packages would reach the base interpreter's instead
+    # when the tests run in a venv themselves (as the README's set-up does), where nbformat is not installed
+    inner = sysconfig.get_path("purelib", vars={"base": str(venv), "platbase": str(venv)})
+    with open(os.path.join(inner, "outer.pth"), "w") as f:
+        f.write("\n".join(site.getsitepackages()) + "\n")
     (tmp_path / "box").mkdir()
     script = ("import sys, nbformat\nsys.path.insert(0, sys.argv[1])\nimport grading\n"
               "nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell('import sys, numpy; print(sys.prefix)')])\n"
@@ -741,3 +749,70 @@ def test_exercise_9s_check_trains_two_runs_of_each_strategy_again_whatever_the_s
         namespace["judge_sweep_hidden"].judge(everything)
     with pytest.raises(AssertionError, match="4 to 20 runs per strategy"):
         namespace["judge_sweep_hidden"].judge(dict(seen, runs=runs + runs[:1], auc={k: v + v[:1] for k, v in auc.items()}))
+
+
+def test_the_classroom_s_damaged_inputs_and_flags_are_one_line_each(tmp_path, capsys, monkeypatch):
+    """Catches a grades.csv whose header was edited ending in KeyError: 'kind', a missing notes.csv reported as
+    "cannot write", --memory infG as an OverflowError, a --source that is JSON but not a notebook as nbformat's
+    TypeError, and a release on a full disk that leaves a half-written experiments.ipynb (or names the source)."""
+    def one_line(*argv):
+        with pytest.raises(SystemExit) as info:
+            classroom.main(list(argv))
+        err = capsys.readouterr().err.strip().splitlines()
+        assert info.value.code == 2 and len(err) == 1, err
+        return err[0]
+
+    out = tmp_path / "grades"
+    out.mkdir()
+    (out / "grades.csv").write_text(",".join(grading.GRADE_HEADER) + "\nann,ex1_tests,2,2,auto,these checks pass\n")
+    (out / "notes.csv").write_text("student,note\n")
+    assert classroom.main(["grade", "unused", "--out", str(out), "--marks-only"]) == 0  # as the grader wrote them
+    capsys.readouterr()
+    (out / "grades.csv").write_text("student,exercise,points,max,type,message\nann,ex1_tests,2,2,auto,ok\n")
+    assert "grades.csv: its header has no kind column (edited?)" in one_line("grade", "x", "--out", str(out),
+                                                                                "--marks-only")
+    (out / "grades.csv").write_text(",".join(grading.GRADE_HEADER) + "\nann,ex1_tests,2,2,auto,ok\n")
+    (out / "notes.csv").unlink()
+    assert "notes.csv is missing: grade the class again" in one_line("grade", "x", "--out", str(out), "--marks-only")
+    assert "--memory 'infG' is not a size such as 4G" in one_line("grade", str(tmp_path), "--out", str(tmp_path / "g"),
+                                                                  "--memory", "infG")
+    (tmp_path / "other.ipynb").write_text('{"cells": 3}')
+    assert "is not a notebook" in one_line("release", "--source", str(tmp_path / "other.ipynb"), "--out",
+                                           str(tmp_path / "h1"))
+    real = nets.atomic_write
+
+    def full_at_the_walk_through(path, write):
+        if os.path.basename(path) == "experiments.ipynb":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), os.fspath(path))
+        return real(path, write)
+
+    monkeypatch.setattr(nets, "atomic_write", full_at_the_walk_through)
+    line = one_line("release", "--out", str(tmp_path / "h2"))
+    assert line.endswith(f"cannot write {tmp_path / 'h2' / 'experiments.ipynb'}: No space left on device (see --help)")
+    assert not (tmp_path / "h2" / "experiments.ipynb").exists()  # never half-written
+
+
+def test_a_submission_the_grader_does_not_read_is_that_student_s_0_with_the_reason(tmp_path):
+    """Catches a FIFO named exercises.ipynb hanging the grading, a link to /dev/zero filling memory, a link to another
+    notebook taking its score, a dangling link or an empty folder stopping the class or missing from it: each is that
+    student's row of zeros with the reason, read without following a link and never past 20 MB."""
+    submitted = tmp_path / "submitted"
+    for student in ("fifo", "zero", "copycat", "dangling", "empty", "huge", "linked", "ok"):
+        (submitted / student).mkdir(parents=True) if student != "linked" else None
+    os.mkfifo(submitted / "fifo" / "exercises.ipynb")
+    (submitted / "zero" / "exercises.ipynb").symlink_to("/dev/zero")
+    (submitted / "copycat" / "exercises.ipynb").symlink_to(classroom.SOURCE)  # the teacher's: 19 of 19 before
+    (submitted / "dangling" / "exercises.ipynb").symlink_to(tmp_path / "nowhere.ipynb")
+    with open(submitted / "huge" / "exercises.ipynb", "wb") as f:
+        f.truncate(grading.SUBMISSION_LIMIT + 1)  # sparse: no disk
+    (submitted / "linked").symlink_to(submitted / "ok")  # a student folder that is another's
+    (submitted / "ok" / "exercises.ipynb").write_text('{"cells": []}')
+    students = grading.read_class(submitted)
+    assert set(students) == {"fifo", "zero", "copycat", "dangling", "empty", "huge", "linked", "ok"}  # every folder
+    why = {s: w[-1] for s, (_, raw, w) in students.items() if raw is None}
+    assert set(why) == {"fifo", "zero", "copycat", "dangling", "empty", "huge", "linked"}
+    assert "a FIFO or a device" in why["fifo"] and "a link?" in why["zero"] and "a link?" in why["copycat"]
+    assert "larger than 20 MB" in why["huge"] and "holds no notebook" in why["empty"] and "is a link" in why["linked"]
+    result = grading.grade_one("zero", *students["zero"], TEACHER, {}, {}, {})
+    auto = [r for r in result["rows"] if r[4] == "auto"]
+    assert auto and all(r[2] == 0 and "not gradable: exercises.ipynb is not a regular file" in r[5] for r in auto)

@@ -23,12 +23,13 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import PAPER, Config
+from maxher import PAPER
 from studies.sweep import (bootstrap_ci, open_study, progress_path, study_configs, study_parser, train_groups,
                            write_results)
+from tooling.config import RunConfig
 
 STRATEGIES = ("none", "final", "future", "max")
-DEFAULTS = {k: getattr(Config(), k) for k in PAPER}
+DEFAULTS = {k: getattr(RunConfig(), k) for k in PAPER}
 SETTINGS = {"defaults": {}, **{f"{k} = {v}": {k: v} for k, v in PAPER.items()}, "paper (all of them)": dict(PAPER),
             # the other way round: the preset with one printed choice undone, and with Sec. III's "an additional
             # time" read as k = 1 (added later with --add: the earlier rows keep their bootstrap draws)
@@ -117,13 +118,13 @@ def main(argv=None):
     if args.source:
         runs, seeds, seed0 = saved["runs"], saved["seeds"], saved.get("seed0", 5000)
         if args.add:
-            groups = {setting: study_configs(Config(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,
+            groups = {setting: study_configs(RunConfig(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,
                                              range(seed0, seed0 + seeds)) for setting in args.add}
             runs.update(train_groups(groups, args.jobs, run_numbers, progress_path(out)))
             runs = {k: runs[k] for k in SETTINGS if k in runs}
     else:
         seeds, seed0 = args.seeds, args.seed0
-        groups = {setting: study_configs(Config(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,
+        groups = {setting: study_configs(RunConfig(dim=2, episodes=args.episodes, **SETTINGS[setting]), STRATEGIES,
                                          range(seed0, seed0 + seeds)) for setting in args.settings}
         runs = train_groups(groups, args.jobs, run_numbers, progress_path(out))
     table = analyse(runs, np.random.default_rng(0))

@@ -49,10 +49,12 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import Agent, Config, Episode, Parser, evaluate, max_her_scores, q_value, train
+from maxher import Agent, Episode, Parser, max_her_scores, policy, q_value, train
 from nets import atomic_write_text
-from tooling import json_text
+from studies.sweep import probe_writable
+from tooling import gymgoal, json_text, recipe
 from tooling.checks import checked_train, make_env
+from tooling.config import RunConfig
 from tooling.runs import run_many
 
 
@@ -103,7 +105,7 @@ def max_her_double_loop(ep, agent, env, gamma, bounds):
 
 
 def max_her_rows(lengths, repeats):
-    cfg = Config(dim=2).resolved()
+    cfg = RunConfig(dim=2).resolved()
     env = make_env(cfg)
     agent = Agent(2, 2, 2, cfg, np.random.default_rng(0))
     bounds = maxher.target_bounds(cfg, env.reward_range)
@@ -212,13 +214,13 @@ def fetch_step_batch(rng, n):
 def numpy_fetch_step(dtype, rng):
     """step(): one critic update, one actor update and the target update (Eq. 4-7) on one minibatch, with the Fetch
     recipe's agent (3 x 256, batch 256, normalised inputs, action_l2) in ``dtype``."""
-    cfg = Config(env="FetchReach-v4", strategy="future", dtype=dtype).resolved()
-    agent = Agent(*FETCH_DIMS, cfg, np.random.default_rng(0))
-    agent.observe(rng.normal(size=(1000, FETCH_DIMS[0])), rng.normal(size=(1000, FETCH_DIMS[2])))
+    cfg = RunConfig(env="FetchReach-v4", strategy="future", dtype=dtype).resolved()
+    agent = recipe.agent_of(cfg, FETCH_DIMS, np.random.default_rng(0))
+    recipe.observe(agent, rng.normal(size=(1000, FETCH_DIMS[0])), rng.normal(size=(1000, FETCH_DIMS[2])))
     batch, bounds = fetch_step_batch(rng, cfg.batch_size), maxher.target_bounds(cfg, (-1.0, 0.0))
 
     def step():
-        maxher.optimise(agent, batch, cfg, bounds)
+        maxher.optimise(agent, batch, cfg, bounds, loss_pi=recipe.actor_loss(cfg.action_l2), targets=recipe.skip_targets)
         maxher.update_targets(agent, cfg)
     return step
 
@@ -230,7 +232,7 @@ def torch_fetch_step(dtype, rng):
     except ImportError:
         return None
     torch.set_num_threads(1)
-    cfg = Config(env="FetchReach-v4", strategy="future").resolved()
+    cfg = RunConfig(env="FetchReach-v4", strategy="future").resolved()
     o_dim, a_dim, g_dim = FETCH_DIMS
     tdtype = {"float32": torch.float32, "float64": torch.float64}[dtype]
 
@@ -353,14 +355,14 @@ def in_place_forward_gain(repeats):
     episode (T = 300, the maze's networks) and a 2D optimisation step, in ms; and whether they agree bit for bit."""
     import nets
 
-    cfg = Config(env="PointMaze_UMaze-v3").resolved()
+    cfg = RunConfig(env="PointMaze_UMaze-v3").resolved()
     rng = np.random.default_rng(0)
     T = 300
     ep = Episode(rng.uniform(-1.5, 1.5, (T + 1, 4)), rng.uniform(-1.5, 1.5, (T + 1, 2)), rng.uniform(-1, 1, (T, 2)),
                  rng.uniform(-1.5, 1.5, 2))
     agent, env = Agent(4, 2, 2, cfg, rng), MazeRewards()
-    bounds = maxher.target_bounds(cfg, (0.0, 1.0), continuing=True)
-    point = Config(dim=2).resolved()
+    bounds = maxher.target_bounds(cfg, gymgoal.continuing_range((0.0, 1.0), cfg.gamma))
+    point = RunConfig(dim=2).resolved()
     step_agent = Agent(2, 2, 2, point, np.random.default_rng(0))
     batch = maxher.Batch(*(rng.uniform(-1, 1, (point.batch_size, 2)) for _ in range(2)), np.full(point.batch_size, -1.0),
                          *(rng.uniform(-1, 1, (point.batch_size, 2)) for _ in range(2)), np.zeros(point.batch_size))
@@ -413,7 +415,7 @@ class MazeRewards:
 
 def maze_scoring(repeats):
     """Max HER's scoring of one T = 300 episode with the maze's networks, in batches and whole."""
-    cfg = Config(env="PointMaze_UMaze-v3").resolved()
+    cfg = RunConfig(env="PointMaze_UMaze-v3").resolved()
     try:
         env, rewards = make_env(cfg), "PointMaze_UMaze-v3"
     except ValueError:  # no extras: the same rewards in NumPy
@@ -423,7 +425,7 @@ def maze_scoring(repeats):
     ep = Episode(rng.uniform(-1.5, 1.5, (T + 1, 4)), rng.uniform(-1.5, 1.5, (T + 1, 2)), rng.uniform(-1, 1, (T, 2)),
                  rng.uniform(-1.5, 1.5, 2))
     agent = Agent(4, 2, 2, cfg, rng)
-    bounds = maxher.target_bounds(cfg, (0.0, 1.0), continuing=True)  # PointMaze's sparse reward
+    bounds = maxher.target_bounds(cfg, gymgoal.continuing_range((0.0, 1.0), cfg.gamma))  # PointMaze's sparse reward
     out = {"T": T, "rewards": rewards, "rows_per_batch": maxher.MAX_HER_ROWS}
     for name, rows in (("batches", maxher.MAX_HER_ROWS), ("whole", T * T)):
         score = lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds, rows=rows)  # noqa: E731
@@ -438,24 +440,25 @@ def maze_scoring(repeats):
 def maze_costs(repeats):
     """The maze defaults' costs (README, "Maze defaults"), or None without the extras."""
     try:
-        make_env(Config(env="PointMaze_UMaze-v3"))
+        make_env(RunConfig(env="PointMaze_UMaze-v3"))
     except ValueError:
         return None
 
     def step_s(hidden, depth, batch):
-        cfg = Config(env="PointMaze_UMaze-v3", hidden=hidden, depth=depth, batch_size=batch).resolved()
+        cfg = RunConfig(env="PointMaze_UMaze-v3", hidden=hidden, depth=depth, batch_size=batch).resolved()
         rng = np.random.default_rng(0)
         agent = Agent(4, 2, 2, cfg, rng)
         b = maxher.Batch(rng.normal(size=(batch, 4)), rng.uniform(-1, 1, (batch, 2)), np.zeros(batch),
                          rng.normal(size=(batch, 4)), rng.normal(size=(batch, 2)), np.zeros(batch))
-        bounds = maxher.target_bounds(cfg, (0.0, 1.0), continuing=True)
+        bounds = maxher.target_bounds(cfg, gymgoal.continuing_range((0.0, 1.0), cfg.gamma))
         return median_time(lambda: [maxher.optimise(agent, b, cfg, bounds) for _ in range(50)], repeats) / 50
 
-    cfg = Config(env="PointMaze_UMaze-v3").resolved()
+    cfg = RunConfig(env="PointMaze_UMaze-v3").resolved()
     envs = [make_env(cfg) for _ in range(cfg.n_eval)]
     actor = Agent(4, 2, 2, cfg, np.random.default_rng(0)).actor
-    evaluation = median_time(lambda: evaluate(actor, envs, np.arange(cfg.n_eval)), repeats)
-    run = checked_train(Config(env="PointMaze_UMaze-v3", strategy="future", episodes=10, n_eval=0, seed=100))
+    evaluation = median_time(lambda: gymgoal.rollouts(lambda o, g: policy(actor, o, g)[0], envs, np.arange(cfg.n_eval)),
+                             repeats)
+    run = checked_train(RunConfig(env="PointMaze_UMaze-v3", strategy="future", episodes=10, n_eval=0, seed=100))
     episode = run["wall_time"][-1] / 10
     return {"step_ms_2x64_batch128": 1e3 * step_s(64, 2, 128), "step_ms_3x256_batch256": 1e3 * step_s(256, 3, 256),
             "evaluation_s": evaluation, "future_episode_s": episode,
@@ -465,18 +468,19 @@ def maze_costs(repeats):
 def fetch_costs(repeats):
     """At Fetch's scale (T = 50, 3 x 256 networks, batch 256, FetchReach's dimensions and reward, no MuJoCo): Max HER's
     scoring of one episode against the 20 optimisation steps every strategy takes after it (issue 20)."""
-    cfg = Config(env="FetchReach-v4", strategy="max").resolved()
+    cfg = RunConfig(env="FetchReach-v4", strategy="max").resolved()
     rng = np.random.default_rng(0)
     T, obs, act, goal = 50, 10, 4, 3
     ep = Episode(rng.normal(size=(T + 1, obs)), rng.normal(size=(T + 1, goal)), rng.uniform(-1, 1, (T, act)),
                  rng.normal(size=goal))
-    agent = Agent(obs, act, goal, cfg, rng)
+    agent = recipe.agent_of(cfg, (obs, act, goal), rng)
     env = FetchRewards()
     bounds = maxher.target_bounds(cfg, (-1.0, 0.0))
     batch = maxher.Batch(rng.normal(size=(256, obs)), rng.uniform(-1, 1, (256, act)), -np.ones(256),
                          rng.normal(size=(256, obs)), rng.normal(size=(256, goal)), np.zeros(256))
     scoring = median_time(lambda: max_her_scores(ep, agent, env, cfg.gamma, bounds), repeats * 4)
-    step = median_time(lambda: maxher.optimise(agent, batch, cfg, bounds), repeats * 4)
+    step = median_time(lambda: maxher.optimise(agent, batch, cfg, bounds, loss_pi=recipe.actor_loss(cfg.action_l2),
+                                               targets=recipe.skip_targets), repeats * 4)
     return {"T": T, "scoring_ms": 1e3 * scoring, "step_ms": 1e3 * step, "updates_per_episode": cfg.updates,
             "scoring_over_updates": scoring / (cfg.updates * step)}
 
@@ -569,7 +573,7 @@ def maze_max_against_future(then, now, tmp, episodes=100, target=1.3, repeats=3)
     of ``repeats`` runs made in turn; None without the extras.  Per episode the costs do not change along a run (300
     steps each), so 100 episodes stand for 300."""
     try:
-        make_env(Config(env="PointMaze_UMaze-v3"))
+        make_env(RunConfig(env="PointMaze_UMaze-v3"))
     except ValueError:
         return None
     flags = ["--env", "PointMaze_UMaze-v3", "--episodes", str(episodes), "--seed", "100", "--no-plot"]
@@ -627,10 +631,7 @@ def main(argv=None):
     p.add_argument("--dask", action="store_true", help="only time a sweep on a Dask LocalCluster against the local "
                    "pool, 1 and 2 workers (needs distributed); written to studies/results/dask.json")
     args = p.parse_args(argv)
-    try:  # the results' folder, before minutes of timing
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    except OSError as err:
-        p.error(f"--out {args.out}: {err.strerror}")
+    probe_writable(p, "--out", args.out)  # the results' folder, before minutes of timing
     reps = 2 if args.quick else 5
     if args.fetch_step:
         result = fetch_step_against_torch(rounds=3 if args.quick else 9)
@@ -652,8 +653,18 @@ def main(argv=None):
         atomic_write_text(out, json_text(result))
         print(f"written: {out}")
         return
+    if args.maze_only and not args.against:
+        p.error("--maze-only times only the maze's row of --against: give --against too")
     if args.against:
+        import subprocess
+
         out = os.path.join(os.path.dirname(args.out), "against.json")
+        known = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{args.against}^{{commit}}"],
+                               cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), capture_output=True)
+        if known.returncode:
+            p.error(f"--against {args.against}: not a commit of this repository")
+        if args.maze_only and not os.path.exists(out):
+            p.error(f"--maze-only keeps the other rows of {out}, which does not exist: run --against alone first")
         if args.maze_only:
             with open(out) as f:
                 result = json.load(f)
@@ -672,38 +683,38 @@ def main(argv=None):
     rows = {}
     for dim in (1, 2):
         for strategy in ("future", "max"):
-            cfg = Config(dim=dim, strategy=strategy, episodes=episodes, n_eval=0, snapshot_every=0)
+            cfg = RunConfig(dim=dim, strategy=strategy, episodes=episodes, n_eval=0, snapshot_every=0)
             rows[f"{dim}D {strategy}"] = throughput(cfg, reps)
     result["throughput_steps_per_s"] = rows
     torch_rows = {}
     for dim in (1, 2):
-        sps = torch_throughput(Config(dim=dim, strategy="future", episodes=episodes), max(1, reps // 2))
+        sps = torch_throughput(RunConfig(dim=dim, strategy="future", episodes=episodes), max(1, reps // 2))
         torch_rows[f"{dim}D future"] = sps
     result["torch_steps_per_s"] = torch_rows
 
     result["max_her_scoring"] = max_her_rows((25, 50, 100, 200), reps * 4)
     result["gradient_buffers"] = {}
     for d in (1, 2):
-        gain = gradient_buffer_gain(Config(dim=d), reps)
+        gain = gradient_buffer_gain(RunConfig(dim=d), reps)
         gain["share_of_step"] = (gain["fresh_us"] - gain["reused_us"]) * 1e-6 * rows[f"{d}D future"]
         result["gradient_buffers"][f"{d}D"] = gain
 
     # Max HER against future on runs of the same length: time per environment step.
     result["max_vs_future_slowdown"] = {f"{d}D": rows[f"{d}D future"] / rows[f"{d}D max"] - 1 for d in (1, 2)}
-    cfg = Config(dim=2, strategy="max", episodes=episodes, n_eval=0, snapshot_every=0)
+    cfg = RunConfig(dim=2, strategy="max", episodes=episodes, n_eval=0, snapshot_every=0)
     result["max_her_scoring_share_2d"] = scoring_share(cfg)
 
-    sweep = [Config(dim=2, strategy="future", episodes=episodes, seed=s, n_eval=0) for s in range(8)]
+    sweep = [RunConfig(dim=2, strategy="future", episodes=episodes, seed=s, n_eval=0) for s in range(8)]
     one = median_time(lambda: run_many(sweep, jobs=1), max(1, reps // 2))
     two = median_time(lambda: run_many(sweep, jobs=2), max(1, reps // 2))
     result["sweep_seconds"] = {"jobs=1": one, "jobs=2": two, "speedup": one / two}
 
     result["peak_memory_mb"] = {
-        "default 1D max run": peak_memory_mb(lambda: train(Config(dim=1, strategy="max"))),
+        "default 1D max run": peak_memory_mb(lambda: train(RunConfig(dim=1, strategy="max"))),
         "Max HER scoring, T=200": peak_memory_mb(lambda: max_her_scores(
-            random_episode(200, np.random.default_rng(0)), Agent(2, 2, 2, Config(dim=2).resolved(),
+            random_episode(200, np.random.default_rng(0)), Agent(2, 2, 2, RunConfig(dim=2).resolved(),
                                                                  np.random.default_rng(0)),
-            make_env(Config(dim=2)), 0.98, (-50.0, 100.0))),
+            make_env(RunConfig(dim=2)), 0.98, (-50.0, 100.0))),
     }
     result["max_her_at_maze_T"] = maze_scoring(reps)
     result["in_place_forward"] = in_place_forward_gain(reps)

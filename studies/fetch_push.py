@@ -16,15 +16,17 @@ X%" the training steps at the first evaluation where the mean of the last 5 reac
 evaluations.  Wall time is training time, summed over a stopped run's parts (maxher.Recorder.load_state).
 """
 
-import json
 import os
 import sys
 
 import numpy as np
 
-from maxher import COLOURS, DASHES, Parser, evaluation_due, save_figure
+from maxher import COLOURS, Parser, evaluation_due, save_figure
 from nets import atomic_write_text
 from tooling import json_text
+from studies.sweep import probe_writable
+from tooling.cli import UsageError, load_plan
+from tooling.config import RunConfig
 from tooling.runs import load_saved
 
 HELD_OUT = (4000, 4001, 4002)  # the report's seeds; tuning ran on seed 0
@@ -143,20 +145,30 @@ def main(argv=None):
     p.add_argument("--out", default="studies/results/fetch_push_runs", help="writes OUT.json and OUT.md")
     p.add_argument("--figure", default="docs/fetch_push_curves.png")
     args = p.parse_args(argv)
+    probe_writable(p, "--out", args.out)
+    if args.figure:
+        probe_writable(p, "--figure", args.figure)
     rows = []
     for folder in args.folders:
-        try:
-            with open(os.path.join(folder, "plan.json")) as f:
-                plan = json.load(f)
-        except (OSError, ValueError) as err:
-            p.exit(2, f"{p.prog}: error: {folder} is not a run folder of maxher.py ({err})\n")
+        try:  # a plan of maxher.py: a dict listing each run once, each a valid RunConfig
+            plan, configs = load_plan(folder, prefix=folder)
+        except UsageError as err:
+            p.error(str(err))
         if not str(plan.get("env", "")).startswith("Fetch"):
-            p.exit(2, f"{p.prog}: error: {folder} holds runs of {plan.get('env')!r}, not of a Fetch env (50 steps an "
-                   "episode)\n")
-        for cfg in plan["configs"]:
-            hist = load_saved(os.path.join(folder, cfg["strategy"], f"seed{cfg['seed']}"))
-            if hist is not None and len(hist["episode"]):
-                rows.append(run_row(hist))
+            p.error(f"{folder} holds runs of {plan.get('env')!r}, not of a Fetch env (50 steps an episode)")
+        for cfg in configs:
+            where = os.path.join(folder, cfg.strategy, f"seed{cfg.seed}")
+            hist = load_saved(where)
+            if hist is None or not len(hist["episode"]):  # not run yet, or its files missing or cut short
+                continue
+            try:
+                RunConfig(**hist["config"])  # a run's config.json edited by hand (eval_every 0, say)
+            except (TypeError, ValueError) as err:
+                p.error(f"{os.path.join(where, 'config.json')}: {err}")
+            rows.append(run_row(hist))
+    if not rows:
+        p.error("no run in " + ", ".join(args.folders) + " has a readable history (history.npz, config.json, "
+                "summary.json) with an episode")
     rows.sort(key=lambda r: (r["role"] != "tuning", r["strategy"], r["seed"]))
     summary = strategies(rows)
     table = markdown(rows) + ("\n" + strategies_markdown(summary) if len(summary) > 1 else "")

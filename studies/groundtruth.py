@@ -5,7 +5,7 @@
     python -m studies.groundtruth --collapse RUN_DIR   # why 1D runs collapse: their final networks
     python -m studies.groundtruth --remedies       # the field's remedies, on the tuning seeds 100-105
 
-Each run turns on Config.ground_truth, the opt-in measurement of the critic against Q*.
+Each run turns on RunConfig.ground_truth (tooling/config.py), the opt-in measurement of the critic against Q*.
 
 For every strategy, on the 1D and 2D tasks, over seeds 2000, 2001, ... (never used for
 tuning), every run records at its Q-snapshot episodes (every 10 and the first and last):
@@ -30,11 +30,12 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import COLOURS, STRATEGIES, Config, legend_below
+from maxher import COLOURS, STRATEGIES, legend_below
 from nets import atomic_write
-from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, open_study, progress_path, study_configs, study_parser,
-                           train_groups, write_results)
+from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, open_study, probe_writable, progress_path, study_configs,
+                           study_parser, train_groups, write_results)
 from tooling.runs import run_many
+from tooling.config import RunConfig
 
 MEASURES = (("critic_rms_grid", "RMS of Q - Q* over a fixed (s, a, g) grid"),
             ("critic_rms_visited", "RMS of Q - Q* over the states the policy visits"),
@@ -208,6 +209,8 @@ def collapse_report(folder):
                      float(np.mean(np.abs(z) > 2.5)), float(np.mean(np.sign(a[:, 0]) == toward_goal)),
                      float(np.mean(np.sign(dq_da) == toward_goal)),
                      float(np.sqrt(np.mean((q - q_star(env, S, a, G, hist["config"]["gamma"])) ** 2)))))
+    if not rows:
+        raise ValueError(f"no finished 1D run in {folder} (a run folder holds STRATEGY/seedN/summary.json)")
     lines = ["strategy    seed  final eval  saturated  actor towards goal  critic's dQ/da towards goal  RMS Q - Q*"]
     lines += [f"{r[0]:10s} {r[1]:5d}  {r[2]:10.2f}  {r[3]:9.2f}  {r[4]:18.2f}  {r[5]:27.2f}  {r[6]:10.1f}" for r in rows]
     for name, group in (("healthy (final eval >= 0.9)", [r for r in rows if r[2] >= 0.9]),
@@ -232,7 +235,7 @@ def remedies_report(seeds, jobs):
     strategies = ("none", "final", "future", "max")
     lines = ["| setting | " + " | ".join(strategies) + " |", "|---|" + "---|" * len(strategies)]
     for name, change in REMEDIES.items():
-        configs = study_configs(Config(dim=1, snapshot_every=0, **change), strategies, seeds)
+        configs = study_configs(RunConfig(dim=1, snapshot_every=0, **change), strategies, seeds)
         hists = run_many(configs, jobs)
         cells = []
         for s in strategies:
@@ -254,7 +257,10 @@ def main(argv=None):
                    "100-105 unless --seed0)")
     args = p.parse_args(argv)
     if args.collapse:
-        print(collapse_report(args.collapse))
+        try:
+            print(collapse_report(args.collapse))
+        except (OSError, ValueError) as err:  # no such folder, no 1D run in it, or a run's files unreadable
+            p.error(f"--collapse {args.collapse}: {getattr(err, 'strerror', None) or err}")
         return
     if args.remedies:
         first = 100 if args.seed0 is None else args.seed0
@@ -262,12 +268,14 @@ def main(argv=None):
         remedies_report(range(first, first + 6), args.jobs)
         return
     saved = open_study(p, args)
+    if args.figure:
+        probe_writable(p, "--figure", args.figure)
     if args.source:
         runs, seeds, first = saved["runs"], saved["seeds"], saved.get("seed0", 2000)
     else:
         seeds = args.seeds
         first = 2000 if args.seed0 is None else args.seed0
-        base = {task: Config(dim=1 if task == "1D" else 2, episodes=args.episodes, ground_truth=True) for task in args.tasks}
+        base = {task: RunConfig(dim=1 if task == "1D" else 2, episodes=args.episodes, ground_truth=True) for task in args.tasks}
         groups = {task: study_configs(base[task], args.strategies, range(first, first + seeds)) for task in args.tasks}
         runs = train_groups(groups, args.jobs, run_numbers, progress_path(args.out))
     at = {task: [e for e in AT[task] if e in runs[task][0]["episode"]] for task in runs}

@@ -29,12 +29,13 @@ if __name__ == "__main__":
 import numpy as np
 
 import maxher
-from maxher import COLOURS, DASHES, Config, save_figure
+from maxher import COLOURS, DASHES, save_figure
 from nets import atomic_write
-from studies.sweep import (analyse, bootstrap_ci, load_saved, markdown, open_study, progress_path, run_numbers, study_configs,
-                           study_parser, train_groups, write_results)
-from tooling.checks import checked_train, make_env
+from studies.sweep import (analyse, bootstrap_ci, load_saved, markdown, open_study, probe_writable, progress_path,
+                           run_numbers, study_configs, study_parser, train_groups, write_results)
+from tooling.checks import check_env, checked_train, make_env
 from tooling.plots import draw_walls
+from tooling.config import RunConfig
 
 STRATEGIES = ("none", "final", "future", "max", "max-soft")
 FIRST_SEED = 3000
@@ -61,7 +62,7 @@ def measure_line(env_id, runs):
     """Which success the tables and curves report for ``env_id``'s ``runs``: a Fetch env's success_at is "last"
     (tooling/gymgoal.py, maxher.METRICS), every other's "any"; runs saved before the last-step measure was
     recorded (they have no eval_success_any) measured any step.  Read from the id: --from builds no env."""
-    if Config(env=env_id).task == "fetch" and all("eval_success_any" in r for r in runs):
+    if RunConfig(env=env_id).task == "fetch" and all("eval_success_any" in r for r in runs):
         return ("Success is `info[\"is_success\"]` at the last step of each of the 10 noise-free evaluation "
                 "episodes, the field's measure (OpenAI baselines, Stable-Baselines3).")
     return "Success is the goal reached at some step of each of the 10 noise-free evaluation episodes."
@@ -238,10 +239,11 @@ def main(argv=None):
     if (args.add or args.against) and not args.source:
         p.error(("--add" if args.add else "--against") + " needs --from")
     out = os.path.splitext(args.source)[0] if args.source else args.out
-    saved = open_study(p, args)
+    saved = open_study(p, args, needs=("env",))
+    probe_writable(p, "--figures", (args.figures or os.path.join("docs", os.path.basename(out))) + "_curves.png")
     if args.source:
         runs, seeds, env_id, seed0 = saved["runs"], saved["seeds"], saved["env"], saved.get("seed0", FIRST_SEED)
-        base = Config(env=env_id, episodes=max(r["episodes"] for r in runs))  # the saved study's episodes
+        base = RunConfig(env=env_id, episodes=max(r["episodes"] for r in runs))  # the saved study's episodes
         new = [s for s in args.add if s not in {r["strategy"] for r in runs}]  # trained here: the rest is rebuilt
         if new:  # the same seeds and episodes as the saved runs; listed in registry order
             configs = study_configs(base, new, range(seed0, seed0 + seeds))
@@ -249,11 +251,11 @@ def main(argv=None):
             runs.sort(key=lambda r: list(maxher.STRATEGIES).index(r["strategy"]))
     else:
         seeds, env_id, seed0 = args.seeds, args.env, args.seed0
-        base = Config(env=env_id, episodes=args.episodes)
+        base = RunConfig(env=env_id, episodes=args.episodes)
         try:
-            make_env(base)
-        except ValueError as err:  # the extras are missing, or the id is unknown
-            p.error(str(err))
+            check_env(make_env(base))  # a goal env of Gymnasium's API, before five runs fail one by one
+        except ValueError as err:  # the extras are missing, the id is unknown, or it is not a goal env
+            p.error(f"--env {env_id}: {err}" if not str(err).startswith(env_id) else str(err))
         configs = study_configs(base, args.strategies, range(seed0, seed0 + seeds))
         runs = train_groups({env_id: configs}, args.jobs, numbers, progress_path(out))[env_id]
     table = analyse({env_id: runs}, np.random.default_rng(0))
@@ -287,7 +289,7 @@ def main(argv=None):
         records, _ = record_max_her_goals(dataclasses.replace(base, strategy="max", seed=seed0))
         save_goals(records, goals)
     if os.path.exists(goals) and not args.no_goals:
-        records, walls = load_goals(goals), make_env(Config(env=env_id)).walls()
+        records, walls = load_goals(goals), make_env(RunConfig(env=env_id)).walls()
         save_figure(plot_max_her_goals(records, walls, env_id), figures + "_goals.png")
         write_results(out, saved, text + "\n" + goal_summary(records) + "\n", trained)
 

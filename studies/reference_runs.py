@@ -7,7 +7,7 @@
 The runs are ``train(Config(dim=d, strategy=s))`` for d = 1, 2 and s = max, future: every default.
 A digest is the SHA-256 of each metric's float64 bytes (wall time aside: it is the clock), of the
 Q snapshots and of the final actor's parameters, so a change of one bit in any of them shows.  The
-ground-truth columns are not included: they are opt-in (``Config.ground_truth``).
+ground-truth columns are not included: they are opt-in (``RunConfig.ground_truth``, tooling/config.py).
 
 Floating-point results depend on the NumPy and BLAS build and on the processor (a BLAS kernel may
 sum in another order), so the file keeps one entry per platform, each saying where and from which code its
@@ -18,17 +18,20 @@ import hashlib
 import json
 import os
 import platform
+import signal
 import sys
 
 import tooling
 
 if __name__ == "__main__":
     tooling.one_blas_thread()  # before NumPy is imported
+    tooling.quiet_interrupts("reference_runs.py")  # Ctrl-C during the imports: one line
 
 import numpy as np
 
 import nets
-from maxher import Config, Parser, train
+from maxher import Config, Parser, never, train
+from tooling.runs import stop_on_signals
 
 RUNS = [(1, "max"), (1, "future"), (2, "max"), (2, "future")]
 SKIP = ("wall_time", "agent", "config", "q_snapshots")
@@ -64,8 +67,15 @@ def platform_id():
             "model": info.get("model")}
 
 
-def current():
-    return {f"{dim}D {strategy}": digest(train(Config(dim=dim, strategy=strategy))) for dim, strategy in RUNS}
+def current(should_stop=never):
+    """{run: digest} of the four runs; None if ``should_stop()`` cut one short."""
+    out = {}
+    for dim, strategy in RUNS:
+        hist = train(Config(dim=dim, strategy=strategy), should_stop=should_stop)
+        if hist["interrupted"]:
+            return None
+        out[f"{dim}D {strategy}"] = digest(hist)
+    return out
 
 
 def differences(saved, now):
@@ -85,7 +95,14 @@ def main(argv=None):
     p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--write", action="store_true", help="save the digests instead of comparing with them")
     args = p.parse_args(argv)
-    now = current()
+    if args.write and not os.access(os.path.dirname(PATH), os.W_OK):  # found before 40 s of training, not after
+        p.error(f"cannot write {PATH}: its folder is not writable")
+    with stop_on_signals() as stop:  # Ctrl-C, SIGTERM, SIGHUP: the run in progress stops, one line, nothing written
+        now = current(stop.is_set)
+    if now is None:
+        print(f"reference_runs.py: stopped by {signal.Signals(stop.signum).name} before the {len(RUNS)} runs were "
+              "done: nothing was compared or written", file=sys.stderr)
+        return 128 + stop.signum
     here, entries = saved_here()
     if args.write:
         commit = os.popen("git rev-parse --short HEAD 2>/dev/null").read().strip() or "unknown"

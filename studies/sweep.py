@@ -36,12 +36,14 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import STRATEGIES, Config, Parser, bootstrap_ci, bootstrap_diff_ci, count_type  # noqa: F401
+from maxher import STRATEGIES, Parser, bootstrap_ci, bootstrap_diff_ci, count_type  # noqa: F401
 from tooling.checkpoint import Checkpoint
+from tooling.checks import available_memory, gib, history_bytes
 # (bootstrap_ci and bootstrap_diff_ci: the core's, which the other studies import from here too)
 from nets import atomic_write_text
 from tooling import finite_or_none
 from tooling.runs import code_digest, run_many, stop_on_signals
+from tooling.config import RunConfig
 
 VARIANTS = ("future", "episode", "max", "max-soft", "max-future", "future+max")  # episode: max-soft at alpha = 0
 CHECKPOINT_EVERY = 50  # episodes between an unfinished run's checkpoints (OUT.partial.jsonl.checkpoints/)
@@ -121,7 +123,7 @@ def train_groups(groups, jobs, numbers, progress=None):
             def keep(_, hist, name=name):
                 if hist["interrupted"]:
                     return
-                cfg = Config(**hist["config"])
+                cfg = RunConfig(**hist["config"])
                 key, row = progress_key(name, cfg, digest), numbers(hist)
                 done[key] = row
                 if progress:
@@ -169,8 +171,8 @@ def read_progress(path):
     older format -- is dropped with one line saying so, and its run is trained again.  The digest catches an
     edit, not a forgery: whoever recomputes it can change a line unseen (it is a checksum, not a signature)."""
     try:
-        with open(path) as f:
-            lines = f.read().splitlines()
+        with open(path, "rb") as f:  # bytes that are not UTF-8 spoil their line only, which is then dropped below
+            lines = f.read().decode("utf-8", errors="replace").splitlines()
     except FileNotFoundError:
         return {}
     done = {}
@@ -196,10 +198,21 @@ def append_line(path, line):
         os.fsync(f.fileno())
 
 
-def load_saved(path):
-    """A study's saved OUT.json, to recompute its tables without training."""
-    with open(path) as f:
-        return json.load(f)
+def load_saved(path, needs=()):
+    """A study's saved OUT.json, to recompute its tables without training; ValueError naming what is missing if it is
+    not one (its "runs", each run's numbers, its "seeds", and the study's own keys ``needs``)."""
+    with open(path) as f:  # bytes that are not UTF-8: a UnicodeDecodeError, a ValueError as a bad JSON is
+        saved = json.load(f)
+    if not isinstance(saved, dict):
+        raise ValueError(f"not a saved study (a JSON {type(saved).__name__}, not an object)")
+    missing = [key for key in ("runs", "seeds", *needs) if key not in saved]
+    if missing:
+        raise ValueError(f"not a saved study: it has no {', '.join(map(repr, missing))}")
+    runs = saved["runs"]  # each run's numbers: a list, or (a study of several tasks) a list per task
+    groups = runs.values() if isinstance(runs, dict) else [runs]
+    if not all(isinstance(g, list) and all(isinstance(r, dict) for r in g) for g in groups):
+        raise ValueError("not a saved study: its 'runs' is not each run's numbers (a list, or a list per task)")
+    return saved
 
 
 def write_results(out, saved, text, trained=True):
@@ -221,7 +234,7 @@ def write_results(out, saved, text, trained=True):
 # ----------------------------------------------------------------------------
 def task_configs(args):
     """{task name: base Config}."""
-    return {"1D": Config(dim=1), "2D": Config(dim=2), "2D-hard": Config(dim=2, tolerance=args.hard_tolerance)}
+    return {"1D": RunConfig(dim=1), "2D": RunConfig(dim=2), "2D-hard": RunConfig(dim=2, tolerance=args.hard_tolerance)}
 
 
 def run_numbers(hist):
@@ -331,21 +344,31 @@ def study_parser(prog, description, seeds, seed0, out):
     return p
 
 
-def open_study(p, args):
-    """The saved study of --from, or None; before any training, one line and exit 2 if --from cannot be read or
-    --out's files (its progress file among them) cannot be written."""
+def open_study(p, args, needs=()):
+    """The saved study of --from, or None; before any training, one line and exit 2 if --from cannot be read,
+    --seeds asks for more runs than memory holds, or --out's files (its progress file among them) cannot be written."""
     if args.source:
         try:
-            return load_saved(args.source)
+            return load_saved(args.source, needs)
         except (OSError, ValueError) as err:
             p.error(f"--from {args.source}: {getattr(err, 'strerror', None) or err}")
-    try:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        atomic_write_text(args.out + ".probe", "")
-        os.remove(args.out + ".probe")
-    except OSError as err:
-        p.error(f"--out {args.out}: its files cannot be written there ({err.strerror or err})")
+    need, have = args.seeds * history_bytes(RunConfig(episodes=args.episodes)), available_memory()
+    if have is not None and need > have:  # before a config is built: a billion of them would take minutes
+        p.error(f"--seeds {args.seeds:,}: the runs' histories alone need at least {gib(need)} of memory (one run "
+                f"per seed), but {gib(have)} are available")
+    probe_writable(p, "--out", args.out)
     return None
+
+
+def probe_writable(p, flag, path):
+    """One line and exit 2, before any work, unless a file can be written at ``path`` (its folder made if need be):
+    an unwritable --out or --figure is found before the runs, not after them."""
+    try:
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        atomic_write_text(path + ".probe", "")
+        os.remove(path + ".probe")
+    except OSError as err:
+        p.error(f"{flag} {path}: its files cannot be written there ({err.strerror or err})")
 
 
 def main(argv=None):
@@ -358,7 +381,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     if "future" not in args.strategies:
         p.error("--strategies must include future, the baseline")
-    saved = open_study(p, args)
+    try:
+        RunConfig(dim=2, tolerance=args.hard_tolerance).make_env()  # the task 2D-hard: its config and its env
+    except ValueError as err:
+        p.error(f"--hard-tolerance {args.hard_tolerance}: {err}")
+    saved = open_study(p, args, needs=("hard_tolerance",))
     if args.source:
         runs, seeds, args.hard_tolerance = saved["runs"], saved["seeds"], saved["hard_tolerance"]
         args.seed0 = saved.get("seed0", 1000)

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -19,12 +20,13 @@ import pytest
 
 import maxher
 from envs import PointGoalEnv
-from maxher import Config, train
+from maxher import train
 from studies import probe, sweep
 from tooling import optimal
 from tooling.checks import checked_train
 from test_maxher import TINY, TinyGoalEnv
 from tooling.test_checks import adapted_stand_in
+from tooling.config import RunConfig as Config
 
 HERE = Path(__file__).resolve().parent.parent  # the repository
 
@@ -107,9 +109,11 @@ def test_training_records_the_critic_against_q_star_and_the_optimality_gap():
     assert snaps["critic_rms_grid"][-1] < snaps["critic_rms_grid"][0]  # the critic learns towards Q*
     gap = snaps["optimality_gap"][np.isfinite(snaps["optimality_gap"])]
     assert len(gap) and np.all(gap >= 0)  # never fewer steps than the minimum
+    direct = train(Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3, ground_truth=True))
+    assert np.array_equal(direct["q_snapshots"]["critic_rms_grid"], snaps["critic_rms_grid"])  # RunConfig's recorder
+    core = train(maxher.Config(dim=1, strategy="max", episodes=21, snapshot_every=10, seed=3))  # the paper's alone
+    assert "critic_rms_grid" not in core["q_snapshots"] and np.array_equal(core["eval_success"], hist["eval_success"])
     tiny = checked_train(Config(strategy="max", ground_truth=True, **TINY), env_factory=TinyGoalEnv)  # no Q* there
-    with pytest.raises(ValueError, match="ground_truth needs the repository's tooling.record.GroundTruthRecorder"):
-        train(Config(strategy="max", ground_truth=True, **TINY), env_factory=TinyGoalEnv)  # the core alone cannot
     assert np.all(np.isnan(tiny["q_snapshots"]["critic_rms_grid"]))
 
 
@@ -187,7 +191,7 @@ def test_maze_add_trains_only_the_missing_strategy_on_the_saved_seeds_and_merges
         return {k: [fake_run(c.strategy, c.seed, 0.5) for c in configs] for k in groups}
 
     monkeypatch.setattr(maze, "train_groups", fake_train_groups)
-    monkeypatch.setattr(maze.maxher, "make_env", lambda cfg: None)
+    monkeypatch.setattr(maze, "make_env", lambda cfg: None)
     runs = [fake_run(s, maze.FIRST_SEED + k, 0.2 + 0.1 * k) for s in ("future", "max-soft") for k in range(2)]
     saved = tmp_path / "m.json"
     saved.write_text(json.dumps({"env": "stand-in", "seeds": 2, "runs": runs, "table": {}}))
@@ -319,6 +323,9 @@ def test_a_tampered_progress_line_is_trained_again_and_said(tmp_path, monkeypatc
     (["--strategies", "max"], "--strategies must include future"),
     (["--from", "/nonexistent.json"], "--from /nonexistent.json: No such file or directory"),
     (["--out", "/proc/nope/x"], "--out /proc/nope/x: its files cannot be written there"),
+    (["--hard-tolerance", "0"], "--hard-tolerance 0.0: tolerance must lie in [1e-06, 1.5)"),
+    (["--hard-tolerance", "nan"], "--hard-tolerance nan: tolerance must be a finite number"),
+    (["--seeds", "1000000000"], "--seeds 1,000,000,000: the runs' histories alone need at least"),
 ])
 def test_a_study_refuses_bad_input_in_one_line_before_any_training(flags, fragment, tmp_path):
     """Catches a study that trains on bad input, ends in a traceback (KeyError: 'future'), or writes its progress
@@ -329,6 +336,82 @@ def test_a_study_refuses_bad_input_in_one_line_before_any_training(flags, fragme
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and fragment in proc.stderr, proc.stderr
     assert not any(tmp_path.iterdir())  # nothing trained, nothing written
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("[]", "not a saved study (a JSON list, not an object)"),
+    ('{"configs": []}', "not a saved study: it has no 'runs', 'seeds', 'hard_tolerance'"),
+    ('{"runs": 3, "seeds": 2, "hard_tolerance": 0.02}', "its 'runs' is not each run's numbers"),
+    ('{"runs": {"1D": [3]}, "seeds": 2, "hard_tolerance": 0.02}', "its 'runs' is not each run's numbers"),
+    ('{"runs": [], "seeds": 2', "Expecting"),  # cut short
+])
+def test_a_study_from_a_file_that_is_not_one_is_one_line(text, fragment, tmp_path):
+    """Catches --from a JSON file that is not a saved study ending in KeyError: 'runs' (or TypeError)."""
+    (tmp_path / "other.json").write_text(text)
+    proc = subprocess.run([sys.executable, "-m", "studies.sweep", "--from", str(tmp_path / "other.json")], cwd=HERE,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and fragment in proc.stderr, proc.stderr
+
+
+def test_a_progress_line_that_is_not_utf8_is_dropped_and_its_run_trained_again(tmp_path, capsys):
+    """Catches a progress file with bytes that are not UTF-8 (a disk error, an editor) stopping the study for ever
+    with a UnicodeDecodeError."""
+    path = tmp_path / "s.partial.jsonl"
+    line = sweep.progress_line("1D", {"auc": 0.5})
+    path.write_bytes(line.encode() + b'{"key": "\xff\xfe"}\n' + line.encode())
+    assert sweep.read_progress(path) == {"1D": {"auc": 0.5}}
+    assert "line 2: not a whole line" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["groundtruth", "--collapse", "/nonexistent"], "--collapse /nonexistent: no finished 1D run in /nonexistent"),
+    (["benchmark", "--against", "nosuchrev"], "--against nosuchrev: not a commit of this repository"),
+    (["benchmark", "--maze-only"], "--maze-only times only the maze's row of --against: give --against too"),
+    (["maze", "--env", "CartPole-v1", "--seeds", "2"], "--env CartPole-v1: observation_space must map"),
+])
+def test_a_study_s_bad_flag_is_one_line_before_any_work(argv, fragment, tmp_path):
+    """Catches an empty table and status 0 for a folder that does not exist, a CalledProcessError from git, minutes of
+    timing the help says need --against, and five runs that each fail on an env that is not a goal env."""
+    if argv[0] == "maze":
+        pytest.importorskip("gymnasium", reason="gymnasium is an optional extra (pip install -r requirements-test.txt)")
+    proc = subprocess.run([sys.executable, "-m", f"studies.{argv[0]}", *argv[1:], "--out", str(tmp_path / "s")],
+                          cwd=HERE, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and fragment in proc.stderr, proc.stderr
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["groundtruth", "--from", "COPY/groundtruth.json", "--figure", "/proc/nope/g.png"], "--figure /proc/nope/g.png:"),
+    (["maze", "--from", "COPY/maze.json", "--figures", "/proc/nope/m"], "--figures /proc/nope/m_curves.png:"),
+    (["fetch_push", "COPY", "--out", "/proc/nope/t"], "--out /proc/nope/t:"),
+    (["fetch_push", "COPY", "--out", "COPY/t", "--figure", "/proc/nope/f.png"], "--figure /proc/nope/f.png:"),
+    (["benchmark", "--quick", "--out", "/proc/nope/b.json"], "--out /proc/nope/b.json:"),
+])
+def test_a_study_s_unwritable_output_is_found_before_any_work(argv, fragment, tmp_path):
+    """Catches an --out or --figure that cannot be written ending in a traceback from nets.atomic_write after the
+    work (a rebuild, the timings), and a half-written result."""
+    for name in ("groundtruth.json", "maze.json"):
+        shutil.copy(HERE / "studies" / "results" / name, tmp_path / name)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    argv = [a.replace("COPY", str(tmp_path)) for a in argv]
+    proc = subprocess.run([sys.executable, "-m", f"studies.{argv[0]}", *argv[1:]], cwd=HERE, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and fragment in proc.stderr, proc.stderr
+    assert "its files cannot be written there" in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("study", ["ablation", "groundtruth", "maze"])
+def test_every_study_refuses_more_seeds_than_memory_holds_before_building_a_config(study, tmp_path):
+    """Catches a study that builds a billion configs (minutes, no output) where maxher.py refuses in a second."""
+    proc = subprocess.run([sys.executable, "-m", f"studies.{study}", "--seeds", "1000000000", "--out",
+                           str(tmp_path / "s")], cwd=HERE, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "histories alone need at least" in proc.stderr, proc.stderr
+    assert not any(tmp_path.iterdir())
 
 
 def test_ctrl_c_stops_a_study_with_one_line_and_the_same_command_finishes_it_bit_for_bit(tmp_path):
@@ -496,7 +579,7 @@ def test_fetch_push_refuses_a_folder_that_is_no_run_folder_in_one_line(tmp_path)
     out = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(tmp_path), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, cwd=HERE, timeout=120)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not a run folder" in out.stderr
-    (tmp_path / "plan.json").write_text(json.dumps({"env": "point", "dim": 1, "configs": []}))
+    (tmp_path / "plan.json").write_text(json.dumps({"env": "point", "dim": 1, "configs": [dataclasses.asdict(Config())]}))
     out = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(tmp_path), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, cwd=HERE, timeout=120)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "not of a Fetch env" in out.stderr
@@ -521,3 +604,52 @@ def test_benchmark_refuses_an_out_it_cannot_write_before_timing_anything(tmp_pat
                          cwd=HERE, capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and run.stdout == ""
     assert run.stderr.count("\n") == 1 and "--out" in run.stderr and "Traceback" not in run.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_reference_runs_stopped_is_one_line_and_writes_nothing(sig):
+    """Catches python -m studies.reference_runs ending a Ctrl-C in a KeyboardInterrupt traceback, or a SIGTERM
+    without a word."""
+    proc = subprocess.Popen([sys.executable, "-m", "studies.reference_runs"], cwd=HERE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    ticks = os.sysconf("SC_CLK_TCK")
+    while proc.poll() is None and sum(map(int, Path(f"/proc/{proc.pid}/stat").read_text().split()[13:15])) < 2 * ticks:
+        time.sleep(0.05)  # until it has used 2 s of CPU: its imports done, its first of four runs training
+    os.killpg(proc.pid, sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig and "Traceback" not in err, err
+    (line,) = err.strip().splitlines()
+    assert line.startswith(f"reference_runs.py: stopped by {signal.Signals(sig).name} before"), line
+
+
+def test_fetch_push_says_a_damaged_run_folder_in_one_line(tmp_path):
+    """Catches a plan.json that is [] or lacks its configs, a run's config.json edited to eval_every 0, and folders
+    whose only history is cut short ending in a KeyError, a ZeroDivisionError or matplotlib's ValueError."""
+    from tooling.runs import save_run
+
+    cfg = Config(env="FetchPush-v4", strategy="future", seed=4001, episodes=3)
+    hist = train(maxher.Config(dim=1, strategy="future", episodes=3, seed=1))  # its numbers, under Push's config
+    hist["config"] = dataclasses.asdict(cfg.resolved())
+    run = tmp_path / "push"
+    save_run(hist, run / "future" / "seed4001")
+
+    def fetch_push(*plans):
+        (run / "plan.json").write_text(plans[0])
+        proc = subprocess.run([sys.executable, "-m", "studies.fetch_push", str(run), "--out", str(tmp_path / "t"),
+                               "--figure", str(tmp_path / "t.png")], cwd=HERE, capture_output=True, text=True,
+                              timeout=120)
+        assert "Traceback" not in proc.stderr, proc.stderr
+        return proc
+
+    plan = json.dumps({"env": "FetchPush-v4", "configs": [dataclasses.asdict(cfg)]})
+    assert fetch_push(plan).returncode == 0  # the folder as saved
+    for text, fragment in (("[]", "plan.json is not a readable plan"), ('{"env": "FetchPush-v4"}', "configs")):
+        proc = fetch_push(text)
+        assert proc.returncode == 2 and fragment in proc.stderr and len(proc.stderr.splitlines()) == 1, proc.stderr
+    config = run / "future" / "seed4001" / "config.json"
+    config.write_text(config.read_text().replace('"eval_every": 5', '"eval_every": 0'))
+    proc = fetch_push(plan)
+    assert proc.returncode == 2 and "config.json: eval_every must be" in proc.stderr, proc.stderr
+    (run / "future" / "seed4001" / "history.npz").write_bytes(b"PK\x03\x04cut")
+    proc = fetch_push(plan)
+    assert proc.returncode == 2 and "has a readable history" in proc.stderr, proc.stderr

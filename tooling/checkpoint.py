@@ -4,6 +4,7 @@ between two episodes (maxher.RunState) every ``every`` episodes and, if the file
 import dataclasses
 import os
 import pickle
+import sys
 import time
 
 import numpy as np
@@ -25,6 +26,7 @@ class Checkpoint:
     def __init__(self, path, every=50, key=None):
         require((is_integer(every) and every >= 1, f"every must be a positive integer, got {every!r}"))
         self.path, self.every, self.key = os.fspath(path), every, key
+        self.unwritten = False  # a save failed (said once)
 
     def save(self, state, episode):
         """After episode ``episode``: write the checkpoint if it is due."""
@@ -34,12 +36,18 @@ class Checkpoint:
         log, n = state.log, state.buffer.n
         blob = {"agent": state.agent, "buffer": filled(vars(state.buffer), n),
                 "archive": filled(vars(state.archive), state.archive.n), "eps": state.explore.eps,
-                "schedule": filled({k: v for k, v in vars(state.schedule).items() if isinstance(v, np.ndarray)}, n),
+                "recipe": filled(recipe_arrays(state.recipe), n),
                 "rng": [g.bit_generator.state for g in state.rng], "env_rng": state.env.np_random.bit_generator.state,
                 "log": {"rows": log.rows, "snapshots": log.snapshots, "diverged": log.diverged, "above": log.above,
                         "elapsed": time.perf_counter() - log.start}}
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        atomic_write(self.path, lambda f: [pickle.dump(x, f, protocol=pickle.HIGHEST_PROTOCOL) for x in (head, blob)])
+        try:
+            os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+            atomic_write(self.path, lambda f: [pickle.dump(x, f, protocol=pickle.HIGHEST_PROTOCOL) for x in (head, blob)])
+        except OSError as err:  # a full disk: the previous checkpoint stays whole (atomic_write) and the run goes on
+            if not self.unwritten:
+                print(f"maxher.py: warning: cannot write the checkpoint {self.path} after episode {episode} "
+                      f"({err.strerror or err}): the previous one stays, and the run goes on", file=sys.stderr)
+            self.unwritten = True
 
     def read(self, whole=False):
         """The file's head, {"episode", "key", "config"} (read alone: cheap), or (head, state) if ``whole``; None if
@@ -55,23 +63,41 @@ class Checkpoint:
             raise ValueError(f"{self.path} is not a readable checkpoint ({type(err).__name__}: {err})") from None
 
     def current(self, cfg):
-        """The episode the checkpoint of ``cfg`` would go on after (0: none, or made by other code)."""
-        head = self.read()
+        """The episode the checkpoint of ``cfg`` would go on after (0: none, made by other code, or its state cut
+        short or damaged, which ``self.damaged`` then says: the run starts afresh)."""
+        return self.usable(cfg)[0]
+
+    def usable(self, cfg):
+        """(current(cfg), the saved state it would go on from, or None): the file is read once for both."""
+        self.damaged = None
+        try:
+            head = self.read()
+        except ValueError as err:  # cut short or damaged from its first byte: the run starts afresh, every time
+            self.damaged = str(err)
+            return 0, None
         if head is None:
-            return 0
+            return 0, None
         require((head["config"] == dataclasses.asdict(cfg.resolved()), f"{self.path} is the checkpoint of another run (its "
                  "config differs)"))
-        return head["episode"] if head["key"] == self.key else 0  # other code: the run starts afresh
+        if head["key"] != self.key:  # other code: the run starts afresh
+            return 0, None
+        try:
+            _, blob = self.read(whole=True)
+        except ValueError as err:  # a head that reads, a state that does not: not a way to fail for ever
+            self.damaged = str(err)
+            return 0, None
+        return head["episode"], blob
 
     def restore(self, state):
         """Put the saved state into ``state`` (in place); returns the last episode saved, 0 if there is none."""
-        if not self.current(state.cfg):
+        episode, blob = self.usable(state.cfg)
+        if not episode:
             return 0
-        head, blob = self.read(whole=True)
-        vars(state.agent).update(vars(blob["agent"]))  # in place: the schedule and the strategies hold these objects
+        vars(state.agent).update(vars(blob["agent"]))  # in place: the recipe and the strategies hold these objects
         vars(state.buffer).update(unfilled(blob["buffer"], state.buffer.size))
         vars(state.archive).update(unfilled(blob["archive"], state.archive.size))
-        vars(state.schedule).update(unfilled(blob["schedule"], state.buffer.size))  # the recipe's arrays beside R
+        if state.recipe is not None:  # the recipe's arrays beside R
+            vars(state.recipe).update(unfilled(blob["recipe"], state.buffer.size))
         state.explore.eps = blob["eps"]
         for g, saved in zip(state.rng, blob["rng"]):
             g.bit_generator.state = saved
@@ -80,7 +106,12 @@ class Checkpoint:
         state.log.rows, state.log.snapshots, state.log.diverged, state.log.above = (
             saved[k] for k in ("rows", "snapshots", "diverged", "above"))
         state.log.start = time.perf_counter() - saved["elapsed"]
-        return head["episode"]
+        return episode
+
+
+def recipe_arrays(recipe):
+    """The arrays a recipe (tooling/recipe.py) keeps beside R, slot for slot: {name: array}; none without one."""
+    return {k: v for k, v in vars(recipe).items() if isinstance(v, np.ndarray)} if recipe is not None else {}
 
 
 def filled(attributes, n):

@@ -9,41 +9,33 @@
     check_memory(parts, copies, extra)   ValueError unless that fits in the memory available
 """
 
-import functools
+import signal
 
 import numpy as np
 
 import maxher
 from envs import PointGoalEnv
 from maxher import METRICS, STRATEGIES
-from tooling.recipe import Baselines
+from tooling.gymgoal import as_terminated
 
 
 def make_env(cfg):
-    """The env of a config: the paper's task (maxher.make_env), or a Gymnasium env by name (the optional extra)."""
-    if cfg.env == "point":
-        return maxher.make_env(cfg)
-    from tooling import gymgoal  # imports Gymnasium-Robotics only now
-
-    cfg = cfg.resolved()
-    return gymgoal.make(cfg.env, cfg.max_steps, cfg.continuing)
+    """The env of a config: the paper's task, or (a RunConfig's env) a Gymnasium env by name (the optional extra)."""
+    return cfg.make_env()
 
 
-def checked_train(cfg, env_factory=None, recorder=None, schedule=Baselines, **kwargs):
+def checked_train(cfg, env_factory=None, recorder=None, **kwargs):
     """maxher.train() as the command line and the studies run it: the env built by make_env (or
     ``env_factory``), every reset, step and reward computation checked (Guard), its contract and the run's
-    memory checked before anything is allocated (preflight), OpenAI baselines' recipe (tooling/recipe.py) for
-    the Config fields that ask for it, and the ground truth's recorder with Config.ground_truth.  A broken env
-    is a ValueError naming the method; ``kwargs`` go to train()."""
+    memory checked before anything is allocated (preflight), and what the config names besides Alg. 1 (a
+    RunConfig: OpenAI baselines' recipe where it asks for it, the repository's recorder).  A broken env is a
+    ValueError naming the method; ``kwargs`` go to train()."""
     if not isinstance(cfg, maxher.Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
-    make = guarded(env_factory or functools.partial(make_env, cfg), cfg)
+    make = guarded(env_factory or cfg.make_env, cfg)
     probed = [make()]  # the env preflight probes is train()'s first, its training env: built once, not twice
     preflight(cfg, probed[0])
-    if recorder is None and cfg.ground_truth:
-        from tooling.record import GroundTruthRecorder as recorder
-    return maxher.train(cfg, env_factory=lambda: probed.pop() if probed else make(), recorder=recorder,
-                        schedule=schedule, **kwargs)
+    return maxher.train(cfg, env_factory=lambda: probed.pop() if probed else make(), recorder=recorder, **kwargs)
 
 
 def preflight(cfg, env):
@@ -119,16 +111,16 @@ def memory_estimate(cfg, dims, max_steps):
     strategy = STRATEGIES[cfg.strategy]
     per_transition = strategy.goals(cfg.k)  # relabelled goals per transition, from the registry
     parts = {
-        "replay buffer": cfg.buffer_size * (row + goal + (goal + 1 if cfg.replay_k else 0)) * f,  # R, archive,
-        # and with replay_k each transition's achieved goal and count of later steps (tooling.recipe.Baselines)
+        "replay buffer": cfg.buffer_size * (row + goal + (goal + 1 if getattr(cfg, "replay_k", 0) else 0)) * f,  # R,
+        # the archive, and with replay_k each transition's achieved goal and count of later steps (tooling/recipe.py)
         "networks": 8 * params * f,  # online and target, Adam's m and v, gradients, temporaries
         "minibatch": 12 * cfg.batch_size * (row + 2 * cfg.depth * h) * f,
         "relabelled transitions": 4 * max_steps * per_transition * (row + goal + 2) * f,
         "evaluation envs": cfg.n_eval * 4096 + 8 * cfg.n_eval * (obs + goal) * f
-                           + (recorded_paths(cfg.n_eval, max_steps, goal) if cfg.ground_truth else 0),
+                           + (recorded_paths(cfg.n_eval, max_steps, goal) if getattr(cfg, "ground_truth", 0) else 0),
         "history": history_bytes(cfg),
     }
-    if strategy.reads_critic:  # (transition, goal) pairs through the networks at once
+    if strategy.scored_pairs is not None:  # (transition, goal) pairs through the networks at once
         pairs = strategy.scored_pairs(max_steps, cfg.k)
         parts["scored (transition, goal) pairs"] = 6 * pairs * (row + goal + 2 * cfg.depth * h) * f
     return parts
@@ -228,10 +220,14 @@ class Guard:
         return getattr(self.env, name)
 
     def _call(self, method, *args, **kwargs):
-        """The env's own ``method``; any exception it raises becomes a ValueError naming it as the env's fault."""
+        """The env's own ``method``; any exception it raises becomes a ValueError naming it as the env's fault: a
+        sys.exit() inside it too, and a KeyboardInterrupt that no Ctrl-C raised (a command's own SIGINT handler, or a
+        worker's SIG_IGN, is in place, so only the env can have raised it)."""
         try:
             return getattr(self.env, method)(*args, **kwargs)
-        except Exception as err:
+        except (Exception, SystemExit, KeyboardInterrupt) as err:
+            if isinstance(err, KeyboardInterrupt) and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                raise  # Python's own handler: a real Ctrl-C, a stop and not the env's fault
             if isinstance(err, ValueError) and str(err).startswith("the env's"):
                 raise  # the adapter's own check (tooling/gymgoal.py), which says what is wrong already
             raise ValueError(f"the env's {method}() raised {type(err).__name__}: {err}") from err
@@ -298,4 +294,4 @@ class Guard:
         return self._vectorised("compute_reward", achieved_goal, desired_goal, info)
 
     def compute_terminated(self, achieved_goal, desired_goal, info):
-        return self._vectorised("compute_terminated", achieved_goal, desired_goal, info)
+        return as_terminated(self._vectorised("compute_terminated", achieved_goal, desired_goal, info))

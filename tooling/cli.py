@@ -1,4 +1,4 @@
-"""The command line of maxher.py: flags generated from Config, run folders, --eval and --resume.
+"""The command line of maxher.py: flags generated from RunConfig (tooling/config.py), run folders, --eval, --resume.
 
     python maxher.py --dim 1 --strategy max            one run, saved under runs/
     python maxher.py --dim 2 --strategy all --seeds 10 a sweep, in parallel
@@ -19,10 +19,12 @@ import time
 
 import numpy as np
 
-from maxher import (PAPER, STRATEGIES, Agent, Config, Parser, by_strategy, config_flags, count_type, evaluate,
-                    plot_curves, save_figure, summary_table, workers_for)
+from maxher import (PAPER, STRATEGIES, Parser, by_strategy, config_flags, count_type, plot_curves, policy,
+                    save_figure, summary_table, workers_for)
 from nets import atomic_write_text
-from tooling import cluster, gymgoal, json_text
+from tooling import cluster, gymgoal, json_text, variants
+from tooling.config import OFF_AT_ZERO, RunConfig, task_help
+from tooling.recipe import agent_of
 from tooling.checks import (check_env, check_memory, episode_limit, history_bytes, make_env,
                             memory_estimate, recorded_paths)
 from tooling.plots import plot_trajectories, task_label
@@ -35,11 +37,11 @@ class UsageError(Exception):
 
 
 def build_parser():
-    """Flags: one per Config field (generated from it), plus how to run and report."""
+    """Flags: one per RunConfig field (generated from it), plus how to run and report."""
     p = Parser(prog="maxher.py", description="DDPG + HER with Max HER goal selection on the paper's "
                "1D and 2D point-robot tasks, or on a Gymnasium goal env such as PointMaze (--env).",
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    config_flags(p)
+    config_flags(p, RunConfig, task_help(), OFF_AT_ZERO)
     p.add_argument("--preset", choices=["paper"], help="the paper's algorithm as printed: " + ", ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in PAPER.items()) + " (flags given explicitly still win)")
     p.add_argument("--seeds", type=count_type(1), default=1, help="repeat over seeds seed, seed+1, ...")
@@ -103,7 +105,7 @@ def check_modes(args, given):
         if "eval_episodes" in given:
             raise UsageError("--eval-episodes does nothing without --eval")
         uses_k = [name for name, s in STRATEGIES.items() if s.uses_k]
-        uses_alpha = [name for name, s in STRATEGIES.items() if s.uses_alpha]
+        uses_alpha = list(variants.USES_ALPHA)
         if "k" in given and not set(strategies) & set(uses_k):
             raise UsageError(f"--k does nothing with --strategy {args.strategy} (only {', '.join(uses_k)} use it)")
         if "alpha" in given and not set(strategies) & set(uses_alpha):
@@ -139,12 +141,12 @@ def folder_problem(path, err):
 
 def plan_sweep(args, given):
     """The configs a training command asks for, checked (values, env, memory) before any is built."""
-    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(RunConfig)}
     if args.preset == "paper":
         fields.update({k: v for k, v in PAPER.items() if k not in given})
     strategies = list(STRATEGIES) if args.strategy == "all" else [args.strategy]
     try:
-        firsts = [Config(**{**fields, "strategy": s}) for s in strategies]
+        firsts = [RunConfig(**{**fields, "strategy": s}) for s in strategies]
     except ValueError as err:
         raise UsageError(str(err)) from None
     if "norm_clip" in given and not firsts[0].resolved().normalise:
@@ -186,23 +188,25 @@ def check_sweep(configs, n_runs, jobs):
     return dims
 
 
-def load_plan(folder):
-    """--resume: the configs that a sweep's plan.json lists (at least one, each a valid Config)."""
+def load_plan(folder, prefix=None):
+    """--resume: the configs that a sweep's plan.json lists (at least one, each a valid RunConfig); a UsageError
+    begins with ``prefix`` (default: --resume FOLDER)."""
+    prefix = prefix or f"--resume {folder}"
     path = os.path.join(folder, "plan.json")
     try:
         with open(path) as f:
             plan = json.load(f)
-        configs = [Config(**c) for c in plan["configs"]]
+        configs = [RunConfig(**c) for c in plan["configs"]]
     except FileNotFoundError:
-        raise UsageError(f"--resume {folder}: no plan.json there (not a run folder of maxher.py)") from None
+        raise UsageError(f"{prefix}: no plan.json there (not a run folder of maxher.py)") from None
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise UsageError(f"--resume {folder}: {path} is not a readable plan ({err})") from None
+        raise UsageError(f"{prefix}: {path} is not a readable plan ({err})") from None
     if not configs:
-        raise UsageError(f"--resume {folder}: {path} lists no runs")
+        raise UsageError(f"{prefix}: {path} lists no runs")
     seen = set()
     for cfg in configs:  # each run has one folder, <strategy>/seed<n>: a second entry would be averaged in twice
         if (cfg.strategy, cfg.seed) in seen:
-            raise UsageError(f"--resume {folder}: {path} lists {run_name(cfg)} more than once (an edited plan?)")
+            raise UsageError(f"{prefix}: {path} lists {run_name(cfg)} more than once (an edited plan?)")
         seen.add((cfg.strategy, cfg.seed))
     return plan, configs
 
@@ -267,23 +271,24 @@ def evaluate_run(folder, episodes, seed):
     path = os.path.join(folder, "config.json")
     with open(path) as f:
         try:
-            cfg = Config(**json.load(f)).resolved()
+            cfg = RunConfig(**json.load(f)).resolved()
         except json.JSONDecodeError as err:
             raise ValueError(f"{path} is not JSON ({err})") from None
     env = make_env(cfg)
     dims = check_env(env)  # (obs_dim, act_dim, goal_dim)
     check_memory({"recorded evaluation episodes": recorded_paths(episodes, episode_limit(env, cfg), dims[2])})
-    agent = Agent(*dims, cfg, np.random.default_rng(0))
+    agent = agent_of(cfg, dims, np.random.default_rng(0))
     agent.actor.load(os.path.join(folder, "actor.npz"))
-    from_actor = {k: v.copy() for k, v in (agent.actor.inputs.state() if agent.actor.inputs else {}).items()}
+    from_actor = {k: v.copy() for k, v in (agent.actor.inputs.state() if cfg.normalise else {}).items()}
     agent.critic.load(os.path.join(folder, "critic.npz"))  # the same RunningNorms: they must hold what the actor's did
-    from_critic = agent.critic.inputs.state() if agent.critic.inputs else {}
+    from_critic = agent.critic.inputs.state() if cfg.normalise else {}
     for (a, x), (c, y) in zip(from_actor.items(), from_critic.items()):  # (s, g) of the actor, (s, a, g) of the critic
         if not np.array_equal(x, y):
             raise ValueError(f"actor.npz ({a}) and critic.npz ({c}) hold different input statistics, though both are "
                              "saved from the one normaliser the agent has")
     seeds = np.random.default_rng(seed).integers(2 ** 63, size=episodes)
-    result = evaluate(agent.actor, [make_env(cfg) for _ in range(episodes)], seeds, record=True)
+    act = lambda o, g: policy(agent.actor, o, g)[0]  # noqa: E731
+    result = gymgoal.rollouts(act, [make_env(cfg) for _ in range(episodes)], seeds, record=True)
     result["walls"] = env.walls() if hasattr(env, "walls") else None
     return folder, cfg, result
 
@@ -367,12 +372,14 @@ def train_locked(args, folder, configs, dims, remote=None):
                 print(f"maxher.py: {run_name(cfg)} in {where}: {why}; training it again", file=sys.stderr)
             elif args.checkpoint_every and os.path.exists(os.path.join(where, CHECKPOINT)):
                 try:
-                    after = checkpoint_in(where, args.checkpoint_every).current(cfg)
+                    saved = checkpoint_in(where, args.checkpoint_every)
+                    after = saved.current(cfg)
                 except ValueError as err:
                     raise UsageError(str(err)) from None
+                why = f"its checkpoint is damaged ({saved.damaged})" if saved.damaged else "its checkpoint was made by other " \
+                    "code (maxher.py, nets.py, envs.py or what in tooling/ trains a run has changed since)"
                 print(f"maxher.py: {run_name(cfg)}: " + (f"going on from its checkpoint, after episode {after:,} "
-                      if after else "its checkpoint was made by other code (maxher.py, nets.py, envs.py or "
-                      "tooling/recipe.py has changed since): training it from the start ") + f"({os.path.join(where, CHECKPOINT)})",
+                      if after else f"{why}: training it from the start ") + f"({os.path.join(where, CHECKPOINT)})",
                       file=sys.stderr)
             probe_writable(where)
             todo.append(cfg)

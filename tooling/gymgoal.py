@@ -31,6 +31,8 @@ import traceback
 
 import numpy as np
 
+import envs as envs_module
+
 EXTRA = "pip install -r requirements-extra.txt  (gymnasium-robotics and mujoco)"
 # Sparse rewards from the envs' documentation: PointMaze pays 1 within 0.45 of the goal, else 0 (its
 # "Dense" ids pay exp(-distance) on every step: no clip is derived for those); Fetch pays -1 until the goal is
@@ -58,9 +60,10 @@ def is_maze(env_id):
     return "Maze" in env_id
 
 
-def make(env_id, max_steps=None, continuing=True):
+def make(env_id, max_steps=None, continuing=True, gamma=None):
     """The Gymnasium env ``env_id``, adapted: ``max_steps`` replaces its time limit (None: its own);
-    ``continuing`` is PointMaze's ``continuing_task`` (maze ids only).  ValueError for an unknown id."""
+    ``continuing`` is PointMaze's ``continuing_task`` (maze ids only); ``gamma``, the run's discount, bounds a
+    continuing task's Q (GoalEnvAdapter).  ValueError for an unknown id."""
     gymnasium = _import_robotics(env_id)
     kwargs = {"continuing_task": continuing} if is_maze(env_id) else {}
     if max_steps is not None:
@@ -75,7 +78,15 @@ def make(env_id, max_steps=None, continuing=True):
     family = next((name for name in SPARSE_REWARDS if env_id.startswith(name)), None)
     sparse = getattr(env.unwrapped, "reward_type", None) == "sparse"
     return GoalEnvAdapter(env, SPARSE_REWARDS[family] if family and sparse else None, maze=is_maze(env_id),
-                          robot=is_robot(env))
+                          robot=is_robot(env), gamma=gamma)
+
+
+def continuing_range(reward_range, gamma):
+    """The reward range by which maxher.target_bounds clips a continuing task's Bellman target: target_bounds takes r_max
+    as paid once, on the terminal step, but a continuing task pays it at every step, so its Q reaches r_max / (1 - gamma)
+    (README, choices)."""
+    r_min, r_max = reward_range
+    return r_min, max(r_max, r_max / (1 - gamma))
 
 
 def failure(err):
@@ -99,14 +110,26 @@ def is_robot(env):
     return getattr(type(env.unwrapped), "compute_terminated", None) is BaseRobotEnv.compute_terminated
 
 
+def as_terminated(out):
+    """An env's compute_terminated answer as booleans; ValueError if it is not booleans or 0/1 (a NaN cast to bool
+    would make every relabelled transition terminal, silently): an env fault, named as the Guard names others."""
+    out = np.asarray(out)
+    if not (out.dtype == bool or np.issubdtype(out.dtype, np.number) and np.all((out == 0) | (out == 1))):
+        raise ValueError(f"the env's compute_terminated() returned {np.array2string(out, threshold=6)}, not booleans "
+                         "(an env fault, not the algorithm's)")
+    return out.astype(bool)
+
+
 class GoalEnvAdapter:
     """A Gymnasium goal env as train() reads it (see the module docstring)."""
 
-    def __init__(self, env, reward_range=None, maze=False, robot=False):
+    def __init__(self, env, reward_range=None, maze=False, robot=False, gamma=None):
         self.env = env
         self.observation_space, self.action_space, self.spec = env.observation_space, env.action_space, env.spec
-        self.reward_range = reward_range  # (r_min, r_max), or None: the target is not clipped
         self.continuing = bool(getattr(env.unwrapped, "continuing_task", False))
+        if reward_range is not None and self.continuing and gamma is not None:
+            reward_range = continuing_range(reward_range, gamma)
+        self.reward_range = reward_range  # (r_min, r_max) as the target's clip reads it, or None: not clipped
         self.max_steps = env.spec.max_episode_steps if env.spec is not None else None
         # True for a continuing maze task, whose compute_terminated is False whatever the goals (gymnasium_robotics/
         # envs/maze/maze_v4.py), and for a robot env (Fetch), whose is always False (envs/robot_env.py); both answer
@@ -145,10 +168,10 @@ class GoalEnvAdapter:
             return np.zeros(achieved_goal.shape[:-1], dtype=bool)
         out = np.asarray(self.env.unwrapped.compute_terminated(achieved_goal, desired_goal, info))
         if out.shape == achieved_goal.shape[:-1]:
-            return out.astype(bool)
+            return as_terminated(out)
         flat = [self.env.unwrapped.compute_terminated(a, d, info) for a, d in
                 zip(achieved_goal.reshape(-1, achieved_goal.shape[-1]), desired_goal.reshape(-1, desired_goal.shape[-1]))]
-        return np.array(flat, dtype=bool).reshape(achieved_goal.shape[:-1])
+        return as_terminated(np.array(flat)).reshape(achieved_goal.shape[:-1])
 
     def walls(self):
         """(x, y) centres of the maze's wall cells and the cell size, for figures; None if not a maze."""
@@ -161,3 +184,42 @@ class GoalEnvAdapter:
 
     def close(self):
         self.env.close()
+
+
+def rollouts(act, envs, seeds, record=False, poll=lambda: None):
+    """envs.rollouts in any goal env: one noise-free episode of the policy ``act(o, g) -> a`` (batched) in each env
+    (reset with its seed), in lockstep, the evaluation of Sec. VI-A (the paper's tasks: envs.rollouts itself).
+
+    Returns success (n,): the goal was reached at some step; final (n,): ``info["is_success"]`` of the last step,
+    the field's measure on Fetch (OpenAI baselines, Stable-Baselines3); return (n,); and, if ``record``, each
+    episode's achieved goals (list of (T_i+1, goal_dim)) and desired goal.
+    """
+    if envs_module.one_point_task(envs):
+        return envs_module.rollouts(act, envs, seeds, record, poll)
+    obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
+    n = len(envs)
+    success, final, ret = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n)
+    paths = [[o["achieved_goal"]] for o in obs]
+    goals = [o["desired_goal"] for o in obs]
+    active = list(range(n))
+    while active:
+        poll()  # the caller's stop (raises), once a lockstep step
+        o = np.stack([obs[i]["observation"] for i in active])
+        g = np.stack([obs[i]["desired_goal"] for i in active])
+        a = act(o, g)  # (n_active, act_dim)
+        still = []
+        for row, i in enumerate(active):
+            obs[i], r, terminated, truncated, info = envs[i].step(a[row])
+            ret[i] += r
+            final[i] = bool(info.get("is_success", terminated))  # the last step's, once the episode is over
+            success[i] |= final[i]
+            if record:
+                paths[i].append(obs[i]["achieved_goal"])
+            if not (terminated or truncated):
+                still.append(i)
+        active = still
+    out = {"success": success, "final": final, "return": ret}
+    if record:
+        out["paths"] = [np.array(p) for p in paths]
+        out["goals"] = np.array(goals)
+    return out

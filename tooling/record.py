@@ -1,8 +1,8 @@
-"""The ground truth of the paper's tasks as a recording hook: the critic against the closed-form Q*.
+"""The repository's recording hook: maxher.Recorder on any goal env, and the ground truth of the paper's tasks.
 
-    GroundTruthRecorder    maxher.Recorder that, at each Q snapshot, also measures the critic against Q*
-                           (tooling/optimal.py) and the policy's steps beyond the fewest (Config.ground_truth;
-                           checked_train picks it, studies/groundtruth.py uses it)
+    RunRecorder    maxher.Recorder that evaluates in any goal env (gymgoal.rollouts) and, with RunConfig.ground_truth,
+                   at each Q snapshot also measures the critic against Q* (tooling/optimal.py) and the policy's steps
+                   beyond the fewest (checked_train passes it; studies/groundtruth.py reads what it measures)
 
 Everything else train() records -- metrics, the paper's evaluation, Q snapshots -- is maxher.Recorder's.
 """
@@ -11,22 +11,44 @@ import numpy as np
 
 from envs import PointGoalEnv
 from maxher import Recorder, policy, q_value
-from tooling import optimal
+from tooling import gymgoal, optimal
+
+TRUTH = ("critic_rms_grid", "critic_rms_visited", "optimality_gap")  # what against_q_star measures, at each snapshot
 
 
-class GroundTruthRecorder(Recorder):
-    """maxher.Recorder plus, at every snapshot, the critic against Q* (NaN on an env other than the paper's)."""
-
-    measures_q_star = True  # evaluation episodes record their paths at snapshots, for against_q_star
+class RunRecorder(Recorder):
+    """maxher.Recorder on any goal env, plus, at every snapshot, the critic against Q* (NaN unless
+    RunConfig.ground_truth, and on an env other than the paper's)."""
 
     def __init__(self, cfg, env, eval_envs, eval_rng):
         super().__init__(cfg, env, eval_envs, eval_rng)
+        self.record_paths = bool(getattr(cfg, "ground_truth", False))  # at snapshots, for against_q_star
+        self.snapshots["truth"] = []  # at each snapshot (RMS on the grid, RMS on the states visited, steps beyond the
+        # fewest): beside the Q snapshots, which a checkpoint saves (tooling/checkpoint.py)
         self.grid = None  # the fixed (s, a, g) points of against_q_star, made on first use
+
+    def evaluate(self, agent, seeds, record):
+        """The evaluation in any goal env: gymgoal.rollouts (the paper's tasks: envs.rollouts, the same numbers)."""
+        return gymgoal.rollouts(lambda o, g: policy(agent.actor, o, g)[0], self.eval_envs, seeds, record, self.poll)
+
+    def snapshot(self, episode, agent, ev):
+        """maxher.Recorder's snapshot, and the critic against Q* beside it."""
+        kept = super().snapshot(episode, agent, ev)
+        if kept:
+            self.snapshots["truth"].append(self.against_q_star(agent, ev) if self.record_paths else (np.nan,) * 3)
+        return kept
+
+    def history(self, agent):
+        """maxher.Recorder's history, with the ground truth's measures in its q_snapshots."""
+        out = super().history(agent)
+        truth = np.array(self.snapshots["truth"], dtype=np.float64).reshape(-1, 3)
+        out["q_snapshots"].update({key: truth[:, i] for i, key in enumerate(TRUTH)})
+        return out
 
     def against_q_star(self, agent, ev):
         """(RMS of Q - Q* over a fixed (s, a, g) grid, RMS over the (s, mu(s), g) the evaluation
         episodes visited, mean steps beyond the fewest possible in the successful ones), NaN where
-        not defined (ground_truth off, an env other than the paper's, no evaluation, no success)."""
+        not defined (an env other than the paper's, no evaluation, no success)."""
         if not isinstance(self.env, PointGoalEnv):
             return np.nan, np.nan, np.nan
         if self.grid is None:

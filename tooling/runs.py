@@ -20,13 +20,14 @@ import zipfile
 
 import numpy as np
 
-from maxher import (METRICS, STOP_SIGNALS, STRATEGIES, Agent, by_strategy, die_with_parent, metrics_csv, never, run_notes,
-                    sustained_from, workers_for)
+from maxher import (METRICS, STOP_SIGNALS, STRATEGIES, die_with_parent, metrics_csv, never, sustained_from, workers_for)
 from nets import atomic_write, atomic_write_text
-from tooling import json_text
+from tooling import json_text, variants  # noqa: F401  (variants: the registry below holds the repository's strategies)
 from tooling.checks import checked_train
+from tooling.recipe import agent_of
+from tooling.record import TRUTH
 
-# The registry as importing maxher makes it, which is all that a worker started by "spawn" or "forkserver"
+# The registry as importing maxher and tooling makes it, which is all that a worker started by "spawn" or "forkserver"
 # (macOS, Windows, Linux from Python 3.14) sees: a strategy registered later reaches only forked workers.
 AS_IMPORTED = dict(STRATEGIES)
 
@@ -195,17 +196,19 @@ class Outcomes:
         return [self.out[i] for i in sorted(self.out)]
 
 
-CODE = ("maxher.py", "nets.py", "envs.py", os.path.join("tooling", "recipe.py"))  # what code_digest reads
+CODE = ("maxher.py", "nets.py", "envs.py", *(os.path.join("tooling", name) for name in  # what code_digest reads
+                                               ("config.py", "variants.py", "recipe.py", "record.py", "gymgoal.py")))
 
 
 def code_digest(folder=None):
-    """A digest of the algorithm's code (maxher.py, nets.py, envs.py, and tooling/recipe.py, whose schedule trains the
-    recipe's runs): a worker elsewhere must train with the same code, and a kept run (a study's progress file, a
-    checkpoint) is trained again once the code changes.
+    """A digest of the algorithm's code (maxher.py, nets.py, envs.py, and what in tooling/ trains or records a run:
+    the config's defaults, the variants, the recipe, the recorder and the Gymnasium adapter): a worker elsewhere must
+    train with the same code, and a kept run (a study's progress file, a checkpoint) is trained again once the code
+    changes.
 
     It is the code as Python parses it, without comments and docstrings (ast.unparse of the tree with every
     docstring removed): an edit to the prose, or to the layout of a line, keeps the runs; any change a run could
-    see, down to one constant, does not.  ``folder``: where the four files are (default: this repository).
+    see, down to one constant, does not.  ``folder``: where the files of CODE are (default: this repository).
     The files are read at every call; they are parsed again only when their text changed (parsing takes ~0.2 s).
     """
     here = folder or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -218,7 +221,7 @@ def code_digest(folder=None):
 
 @functools.lru_cache(maxsize=4)
 def _code_digest(sources):
-    """code_digest of the four files' texts."""
+    """code_digest of the texts of CODE's files."""
     import ast
     import hashlib
 
@@ -369,8 +372,9 @@ def save_run(hist, folder):
     atomic_write_text(os.path.join(folder, "metrics.csv"), metrics_csv(hist, columns))
     snaps = hist["q_snapshots"]
     arrays = {c: hist[c] for c in columns}
-    arrays.update(q_episode=snaps["episode"], q_grid=snaps["q"], q_critic_rms_grid=snaps["critic_rms_grid"],
-                  q_critic_rms_visited=snaps["critic_rms_visited"], q_optimality_gap=snaps["optimality_gap"])
+    arrays.update(q_episode=snaps["episode"], q_grid=snaps["q"])
+    for key in TRUTH:  # the ground truth's measures (tooling/record.py), NaN for a history that has none
+        arrays["q_" + key] = snaps.get(key, np.full(len(snaps["episode"]), np.nan))
     if snaps["axes"] is not None:
         arrays.update(q_x=snaps["axes"][0], q_y=snaps["axes"][1])
     atomic_write(os.path.join(folder, "history.npz"), lambda f: np.savez(f, **arrays))
@@ -419,7 +423,7 @@ def mismatch(folder, cfg, dims):
     episodes = len(hist["episode"])
     if episodes != cfg.episodes and not (hist["diverged"] and episodes < cfg.episodes):
         return f"it has {episodes} episodes, the plan {cfg.episodes}"
-    agent = Agent(*dims, cfg, np.random.default_rng(0))
+    agent = agent_of(cfg, dims, np.random.default_rng(0))
     try:
         agent.actor.load(os.path.join(folder, "actor.npz"))
         agent.critic.load(os.path.join(folder, "critic.npz"))
@@ -437,7 +441,7 @@ def load_history(folder):
     hist["config"] = config
     hist["q_snapshots"] = {"episode": hist.pop("q_episode"), "q": hist.pop("q_grid"),
                            "axes": (hist.pop("q_x"), hist.pop("q_y")) if "q_x" in hist else None}
-    for key in ("critic_rms_grid", "critic_rms_visited", "optimality_gap"):
+    for key in TRUTH:
         hist["q_snapshots"][key] = hist.pop("q_" + key, np.zeros(0))
     with open(os.path.join(folder, "summary.json")) as f:
         summary = json.load(f)

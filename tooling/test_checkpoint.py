@@ -2,16 +2,15 @@
 never stopped."""
 
 import dataclasses
-import functools
 import pickle
 
 import numpy as np
 import pytest
 
 import maxher
-from maxher import Config, train
+from maxher import train
 from tooling.checkpoint import Checkpoint, filled, unfilled
-from tooling.recipe import Baselines
+from tooling.config import RunConfig as Config
 
 
 @pytest.mark.parametrize("cfg", [Config(dim=1, strategy="max", episodes=12, seed=3),
@@ -25,7 +24,7 @@ def test_a_stopped_run_resumes_from_its_checkpoint_bit_for_bit(cfg, tmp_path):
     archive random draws from, Adam's moments, the recorder's rows, the recipe's arrays beside R and its input
     statistics): a run stopped after episode 7, with a checkpoint every 4 episodes, trained again from it, against
     the run never stopped."""
-    train = functools.partial(maxher.train, schedule=Baselines)  # the recipe off: Alg. 1's schedule
+    train = maxher.train  # a RunConfig names its recipe where it asks for one
     whole = train(cfg)
     checkpoint, done = Checkpoint(tmp_path / "c.pkl", every=4), []
     cut = train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 7, checkpoint=checkpoint)
@@ -42,7 +41,8 @@ def test_a_stopped_run_resumes_from_its_checkpoint_bit_for_bit(cfg, tmp_path):
 
 
 def test_a_checkpoint_of_other_code_another_run_or_no_checkpoint_at_all(tmp_path):
-    """Catches a checkpoint reused by other code (its key) or another config, and a broken file read as one."""
+    """Catches a checkpoint reused by other code (its key) or another config, and a broken file read as one (or
+    failing its run at every rerun)."""
     cfg = Config(dim=1, strategy="future", episodes=4, seed=0)
     train(cfg, checkpoint=Checkpoint(tmp_path / "c.pkl", every=2, key="code A"))
     seen = []
@@ -50,9 +50,10 @@ def test_a_checkpoint_of_other_code_another_run_or_no_checkpoint_at_all(tmp_path
     assert seen == [1, 2, 3, 4]  # stale: trained afresh
     with pytest.raises(ValueError, match="the checkpoint of another run"):
         train(dataclasses.replace(cfg, seed=1), checkpoint=Checkpoint(tmp_path / "c.pkl", 2, "code B"))
-    (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
-    with pytest.raises(ValueError, match="bad.pkl is not a readable checkpoint"):
-        train(cfg, checkpoint=Checkpoint(tmp_path / "bad.pkl"))
+    (tmp_path / "bad.pkl").write_bytes(b"not a pickle")  # named, and trained afresh (not an error at every rerun)
+    bad = Checkpoint(tmp_path / "bad.pkl")
+    assert bad.current(cfg) == 0 and "bad.pkl is not a readable checkpoint" in bad.damaged
+    assert len(train(cfg, checkpoint=bad)["episode"]) == 4
     with pytest.raises(ValueError, match="every must be a positive integer"):
         Checkpoint(tmp_path / "c.pkl", every=0)
 
@@ -79,3 +80,49 @@ def test_a_checkpoint_head_is_read_alone_and_a_ring_is_kept_as_its_filled_rows(t
     big = Config(dim=1, strategy="future", episodes=2, seed=0, n_eval=0, buffer_size=1_000_000)
     train(big, checkpoint=Checkpoint(tmp_path / "big.pkl", every=1))  # R: 6 arrays of 10^6 rows, 48 MB
     assert (tmp_path / "big.pkl").stat().st_size < 1_000_000  # its few hundred filled rows kept, not 10^6
+
+
+def test_a_full_disk_keeps_the_previous_checkpoint_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
+    """Catches a checkpoint that cannot be written ending the run (a finished run's history lost for a file that is
+    only a convenience), or one that leaves the previous checkpoint half-written."""
+    import errno
+
+    from tooling import checkpoint as module
+
+    cfg = Config(dim=1, strategy="future", episodes=9, seed=5)
+    ck = Checkpoint(tmp_path / "c.pkl", every=3)
+    writes = []
+
+    def full_after_one(path, write):  # the first checkpoint is written, then the disk is full
+        if writes:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        writes.append(path)
+        return atomic_write(path, write)
+
+    atomic_write = module.atomic_write
+    monkeypatch.setattr(module, "atomic_write", full_after_one)
+    hist = train(cfg, checkpoint=ck)
+    assert len(hist["episode"]) == 9 and not hist["failed"]
+    (line,) = capsys.readouterr().err.strip().splitlines()  # said once, not at every due checkpoint
+    assert "cannot write the checkpoint" in line and "after episode 6" in line and "the previous one stays" in line
+    assert ck.read()["episode"] == 3  # the one written before the disk filled, whole
+    assert np.array_equal(hist["eval_success"], train(cfg)["eval_success"])
+
+
+def test_a_checkpoint_whose_state_is_cut_short_is_named_and_the_run_starts_afresh(tmp_path):
+    """Catches a checkpoint whose head reads but whose state does not failing its run for ever (every --resume)."""
+    cfg = Config(dim=1, strategy="max", episodes=6, seed=2)
+    ck, done = Checkpoint(tmp_path / "c.pkl", every=2), []
+    train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 4, checkpoint=ck)
+    with open(ck.path, "rb") as f:
+        head_only = len(pickle.dumps(pickle.load(f), protocol=pickle.HIGHEST_PROTOCOL))
+    with open(ck.path, "r+b") as f:
+        f.truncate(head_only + 100)  # the head whole, the state cut
+    assert ck.read()["episode"] == 4 and ck.current(cfg) == 0 and "not a readable checkpoint" in ck.damaged
+    seen = []
+    again = train(cfg, callback=lambda m, row: seen.append(m), checkpoint=ck)
+    assert seen[0] == 1 and np.array_equal(again["eval_success"], train(cfg)["eval_success"])
+    with open(ck.path, "r+b") as f:
+        f.truncate(10)  # the head cut too (a study's checkpoint as a kill left it): afresh again, not an error
+    assert ck.current(cfg) == 0 and "not a readable checkpoint" in ck.damaged
+    assert len(train(cfg, checkpoint=ck)["episode"]) == 6

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from envs import Box
-from maxher import Config
-from test_maxher import TINY, GymLikeMaze, TinyGoalEnv
+from test_maxher import TINY, TinyGoalEnv
+from tooling.test_gymgoal import GymLikeMaze
 from tooling import checks, gymgoal
 from tooling.checkpoint import Checkpoint
 from tooling.checks import checked_train
+from tooling.config import RunConfig as Config
 
 
 class BrokenRewardEnv(TinyGoalEnv):
@@ -82,6 +83,8 @@ class Broken(TinyGoalEnv):
 
     def compute_terminated(self, ag, g, info):
         out = super().compute_terminated(ag, g, info)
+        if self.how == "compute_terminated returning 0.5" and np.ndim(out) == 1:  # a batch, as relabelling asks for
+            out = np.full(np.shape(out), 0.5)
         return out.tolist() if self.how == "compute_terminated returning a list" else out
 
     def compute_reward(self, ag, g, info):
@@ -103,6 +106,7 @@ class Broken(TinyGoalEnv):
     ("achieved_goal changing shape mid-episode", "step() returned achieved_goal of shape (2,); its observation_space "
      "says (1,)"),
     ("compute_terminated returning a list", None),  # of the right length: taken as the array it means
+    ("compute_terminated returning 0.5", "the env's compute_terminated() returned [0.5 0.5"),  # not booleans
     ("a NaN observation from reset", "the env's reset() returned a non-finite observation: [nan nan]"),
     ("an inf desired_goal from step", "the env's step() returned a non-finite desired_goal: [inf]"),
     ("a NaN reward", "the env's step() returned the reward nan (an env fault"),
@@ -128,8 +132,8 @@ def test_a_broken_env_is_a_value_error_naming_the_method_and_what_it_returned(ho
         hist = checked_train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
         assert len(hist["episode"]) == TINY["episodes"] and np.all(np.isfinite(hist["relabel_success"]))
         return
-    with pytest.raises(ValueError, match=re.escape(fragment)):
-        checked_train(Config(strategy="none", **TINY), env_factory=lambda: Declared(how, after))
+    with pytest.raises(ValueError, match=re.escape(fragment)):  # final: its relabelling asks compute_terminated
+        checked_train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
 
 
 def test_a_real_gymnasium_goal_env_trains_when_gymnasium_is_installed():
@@ -206,6 +210,13 @@ def test_adapter_vectorises_compute_terminated_and_reads_success():
     assert continuing.step(np.zeros(2))[4]["is_success"] is True
     centres, size = continuing.walls()
     assert size == 1.0 and len(centres) == 8 and [0.0, 0.0] not in centres.tolist()  # the open centre cell
+
+    class NaNMaze(StandInPointMaze):  # a NaN cast to bool is True: every relabelled transition terminal, unsaid
+        def compute_terminated(self, achieved_goal, desired_goal, info):
+            return np.full(np.shape(achieved_goal)[:-1], np.nan)
+
+    with pytest.raises(ValueError, match=re.escape("compute_terminated() returned [nan nan nan], not booleans")):
+        gymgoal.GoalEnvAdapter(NaNMaze(continuing_task=False), (0.0, 1.0)).compute_terminated(ag, g, {})
 
 
 def test_make_passes_the_maze_options_and_derives_the_reward_range(monkeypatch):
@@ -284,6 +295,10 @@ class Faulty(gym.Env):
         late = self.t == 3
         if late and self.fault == "raise":
             raise RuntimeError("the simulator's solver blew up")
+        if late and self.fault == "interrupt":
+            raise KeyboardInterrupt
+        if late and self.fault == "exit":
+            raise SystemExit(3)
         obs = self._obs(np.inf if late and self.fault == "step" else 0.0)
         reward = float("nan") if late and self.fault == "reward" else -1.0
         info = None if late and self.fault == "info" else {}
@@ -296,7 +311,7 @@ class Faulty(gym.Env):
         return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
 
 
-for fault in ("reset", "step", "reward", "info", "raise"):
+for fault in ("reset", "step", "reward", "info", "raise", "interrupt", "exit"):
     gym.register(f"Faulty{fault.capitalize()}-v0", entry_point=lambda fault=fault: Faulty(fault), max_episode_steps=5)
 """
 
@@ -307,6 +322,8 @@ for fault in ("reset", "step", "reward", "info", "raise"):
     ("Reward", "the env's step() returned the reward nan"),
     ("Info", "the env's step() returned info None (NoneType), not a dict"),
     ("Raise", "the env's step() raised RuntimeError: the simulator's solver blew up"),
+    ("Interrupt", "the env's step() raised KeyboardInterrupt"),  # no Ctrl-C: not "interrupted before any run started"
+    ("Exit", "the env's step() raised SystemExit: 3"),  # not the command's status 3 with nothing said
 ])
 def test_an_env_fault_is_named_as_the_envs_in_one_line_in_a_run_as_in_a_sweep(fault, fragment, tmp_path):
     """Catches a NaN or inf from a Gymnasium env reported as the algorithm diverging (and sent to the paper's
@@ -317,7 +334,7 @@ def test_an_env_fault_is_named_as_the_envs_in_one_line_in_a_run_as_in_a_sweep(fa
     import sys
     from pathlib import Path
 
-    seeds = "2" if fault in ("Step", "Info") else "1"  # a sweep's workers, and the single run's own process
+    seeds = "2" if fault in ("Step", "Info", "Exit") else "1"  # a sweep's workers, and the single run's own process
     (tmp_path / "faultyenvs.py").write_text(FAULTY_ENVS)
     root = Path(__file__).resolve().parent.parent
     proc = subprocess.run([sys.executable, str(root / "maxher.py"), "--env", f"faultyenvs:Faulty{fault}-v0", "--seeds",
@@ -337,7 +354,7 @@ def test_a_stopped_fetch_push_run_resumes_from_its_checkpoint_bit_for_bit(tmp_pa
                         "(pip install -r requirements-test.txt)")
     import maxher
 
-    cfg = maxher.Config(env="FetchPush-v4", strategy="future", episodes=10, seed=7, eval_every=2, n_eval=2)
+    cfg = Config(env="FetchPush-v4", strategy="future", episodes=10, seed=7, eval_every=2, n_eval=2)
     whole = checked_train(cfg)
     checkpoint, done, seen = Checkpoint(tmp_path / "c.pkl", every=3), [], []
     checked_train(cfg, callback=lambda m, row: done.append(m), should_stop=lambda: len(done) >= 5, checkpoint=checkpoint)

@@ -20,10 +20,11 @@ import pytest
 
 import maxher
 import nets
-from maxher import STRATEGIES, Agent, Batch, Config, bellman_target
+from maxher import STRATEGIES, Agent, Batch, bellman_target
 from nets import MLP
 from tooling import checks, cli, plots, runs
 from tooling.runs import run_many
+from tooling.config import RunConfig as Config
 
 HERE = Path(__file__).resolve().parent.parent  # the repository
 
@@ -66,9 +67,10 @@ def test_memory_estimate_reads_what_a_strategy_adds_from_its_registry_entry():
         STRATEGIES.pop("bare", None)
     for name, entry in STRATEGIES.items():  # the registry's own facts, against what each relabel returns
         ep = maxher.Episode(np.arange(9.0)[:, None], np.arange(9.0)[:, None], np.ones((8, 1)), np.array([20.0]))
-        agent = Agent(1, 1, 1, Config(hidden=3).resolved(), np.random.default_rng(0))
+        cfg = Config(hidden=3).resolved()
+        agent = Agent(1, 1, 1, cfg, np.random.default_rng(0))
         ctx = maxher.RelabelContext(rng=np.random.default_rng(0), k=3, agent=agent, env=maxher.PointGoalEnv(1),
-                                    gamma=0.98, seen=np.zeros((5, 1)), alpha=1.0)
+                                    gamma=0.98, seen=np.zeros((5, 1)), cfg=cfg)
         t, _ = entry.relabel(ep, ctx)
         assert len(t) == 8 * entry.goals(3), name
 
@@ -315,6 +317,7 @@ def test_cli_run_folder_and_eval(tmp_path, capsys):
     assert cli.main(["--dim", "2", "--strategy", "future", "--episodes", "3", "--out", str(tmp_path),
                         "--quiet"]) == 0
     (run,) = tmp_path.iterdir()
+    assert run.name.endswith("_2d_future_seed0")  # as the six files' command names it (tooling/test_repository.py)
     leaf = run / "future" / "seed0"
     for name in ("config.json", "metrics.csv", "history.npz", "actor.npz", "critic.npz", "summary.json"):
         assert (leaf / name).is_file(), name

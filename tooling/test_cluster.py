@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maxher import Config
 from tooling import cluster, runs
 from tooling.test_cli import interrupted_cli, metrics, run_cli
+from tooling.config import RunConfig as Config
 
 distributed = pytest.importorskip("distributed", reason="Dask's distributed is an optional extra "
                                                         "(pip install -r requirements-extra.txt)")

@@ -18,9 +18,11 @@ import numpy as np
 import pytest
 
 import maxher
-from maxher import Agent, Config
+from maxher import Agent
 from test_maxher import printed
 from tooling import runs
+from tooling import config
+from tooling.config import RunConfig as Config
 
 HERE = Path(__file__).resolve().parent.parent
 SIX = ("README.md", "maxher.py", "nets.py", "envs.py", "experiments.ipynb", "test_maxher.py")
@@ -133,12 +135,13 @@ def test_the_six_files_alone_import_train_and_run_their_command(tmp_path):
     done = run_in(folder, "maxher.py", "--dim", "1", "--strategy", "max", "--episodes", "8", "--seeds", "2")
     assert done.returncode == 0, done.stderr
     (run,) = (folder / "runs").iterdir()
+    assert re.fullmatch(r"\d{8}-\d{6}_1d_max_seed0x2", run.name), run.name  # named as the repository names it
     assert {p.name for p in run.iterdir()} == {"max_seed0.csv", "max_seed1.csv", "summary.txt", "curves.png"}
     assert "first 90% (eval)" in done.stdout
     bad = run_in(folder, "maxher.py", "--resume", "runs")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
     helped = run_in(folder, "maxher.py", "--help")
-    assert "needs the repository" in helped.stdout
+    assert "need the repository's tooling/" in " ".join(helped.stdout.split())
 
 
 def test_the_six_files_alone_pass_their_tests_and_run_their_notebook(tmp_path):
@@ -157,9 +160,9 @@ def test_maze_defaults_are_documented_and_used():
     """Catches the maze defaults drifting from the README's table, or leaking into the paper's tasks."""
     maze = Config(env="PointMaze_UMaze-v3").resolved()
     readme = (HERE / "studies" / "README.md").read_text()
-    for name, value in maxher.TASK_DEFAULTS["gym"].items():
+    for name, value in config.TASK_DEFAULTS["gym"].items():
         assert getattr(maze, name) == value
-        if value is not None and name not in maxher.PLAIN:  # the recipe's fields: off, as for the paper's tasks
+        if value is not None and name not in {**config.RECIPE_OFF, "eps_start": 1.0}:  # as for the paper's tasks
             assert f"| `--{name.replace('_', '-')}` | {value:g} |" in readme, name
     assert Config(dim=2).resolved().hidden == 20 and Config(dim=2).resolved().depth == 1
     assert Agent(4, 2, 2, maze, np.random.default_rng(0)).actor.sizes == [6, 64, 64, 2]
@@ -173,6 +176,9 @@ def test_ci_runs_the_readme_test_command():
     assert f"pip install -r requirements.txt && {command}" in readme.split("## The paper in the code")[0]  # first
     assert ci.strip().splitlines()[-1] == command
     assert "pip install" in ci and "-r requirements.txt" in ci and "-r requirements-test.txt" in ci  # nothing skipped
+    assert re.search(r"^python -m venv ", ci, re.M) and re.search(r"^source .*/bin/activate", ci, re.M)  # a fresh venv
+    ignored = subprocess.run(["git", "check-ignore", "-q", ".venv/x"], cwd=HERE)  # the README's set-up leaves no ??
+    assert ignored.returncode == 0 or not (HERE / ".git").exists(), ".gitignore does not list .venv/"
 
 
 def test_readme_points_at_the_lines_that_implement_the_paper():
@@ -312,8 +318,11 @@ def test_numbers_quoted_in_the_notebook_are_printed_by_it_or_in_the_results_it_c
 def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
     """Catches a digest of the files' bytes (a docstring edit would retrain every kept run) and a digest that misses a
     change of code (a kept run of other code would be reused): maxher.py edited three ways in a copy, and the
-    recipe's schedule, part of the algorithm though it lives in tooling/."""
-    assert runs.CODE == ("maxher.py", "nets.py", "envs.py", os.path.join("tooling", "recipe.py"))
+    recipe, part of what trains a run though it lives in tooling/, as are the config's defaults, the variants, the
+    recorder and the Gymnasium adapter."""
+    assert runs.CODE == ("maxher.py", "nets.py", "envs.py", *(os.path.join("tooling", name) for name in
+                                                             ("config.py", "variants.py", "recipe.py", "record.py",
+                                                              "gymgoal.py")))
     for name in runs.CODE:
         os.makedirs(os.path.dirname(tmp_path / name), exist_ok=True)
         shutil.copy(HERE / name, tmp_path / name)
@@ -335,6 +344,11 @@ def test_the_code_digest_ignores_prose_and_sees_every_change_of_code(tmp_path):
     (tmp_path / "tooling" / "recipe.py").write_text(recipe.replace("1 - 1 / (1 + cfg.replay_k)",
                                                                    "1 - 1 / (2 + cfg.replay_k)"))
     assert runs.code_digest(str(tmp_path)) != before  # the recipe's numbers changed: its kept runs are trained again
+    (tmp_path / "tooling" / "recipe.py").write_text(recipe)
+    config = (tmp_path / "tooling" / "config.py").read_text()
+    assert config.count("episodes=200,") == 1  # Fetch's default length
+    (tmp_path / "tooling" / "config.py").write_text(config.replace("episodes=200,", "episodes=201,"))
+    assert runs.code_digest(str(tmp_path)) != before  # a default of RunConfig's: its kept runs are trained again
 
 
 def test_the_suite_runs_on_a_worker_per_usable_cpu_only_where_xdist_is_installed(monkeypatch):
