@@ -1190,4 +1190,7 @@ if __name__ == "__main__":  # the entry point: the repository's command line (to
         if err.name != "tooling":
             raise
         cli = None  # the six files alone: this file's main()
-    raise SystemExit(cli.main() if cli else main())
+    code = cli.main() if cli else main()
+    for s in STOP_SIGNALS:  # ended: a stop now (a flood of Ctrl-C) would only kill the interpreter's exit
+        signal.signal(s, signal.SIG_IGN)
+    raise SystemExit(code)

@@ -6,9 +6,7 @@ The class is made from the class test's honest kinds (ordinary_class): complete 
 half done, blank.  This is the teacher's (it reads the catalogue of answers): never handed out.
 """
 
-import argparse
 import copy
-import json
 import os
 import sys
 import tempfile
@@ -17,9 +15,17 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.dirname(HERE)]  # classroom, grading and catalogue; the project's code
 
+import tooling  # noqa: E402
+
+if __name__ == "__main__":
+    tooling.front_door("course/benchmark.py")  # before NumPy is imported: one BLAS thread, a stop is one line
+
 import catalogue  # noqa: E402  (the teacher's answers)
 import classroom  # noqa: E402
 import grading  # noqa: E402
+from maxher import Parser, count_type  # noqa: E402
+from nets import atomic_write_text  # noqa: E402
+from studies.sweep import probe_writable  # noqa: E402
 
 
 def ordinary_class(source, size, folder):
@@ -75,24 +81,27 @@ def benchmark(source, size, jobs, out, progress=print):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="course/benchmark.py", description=__doc__.splitlines()[0])
-    p.add_argument("--size", type=int, default=100, help="submissions (default 100)")
-    p.add_argument("--jobs", type=int, default=2, help="submissions graded at once (default 2)")
+    p = Parser(prog="course/benchmark.py", description=__doc__.splitlines()[0])
+    p.add_argument("--size", type=count_type(1), default=100, help="submissions (default 100)")
+    p.add_argument("--jobs", type=count_type(1), default=2, help="submissions graded at once (default 2)")
     p.add_argument("--source", default=classroom.SOURCE, help="the teacher's notebook")
     p.add_argument("--json", help="also write the numbers to this file")
     args = p.parse_args(argv)
-    if args.size < 1 or args.jobs < 1:
-        p.error("--size and --jobs must be at least 1")
+    if args.json:
+        probe_writable(p, "--json", args.json)  # before the class is graded, not after
+    try:
+        classroom.read_notebook(args.source)
+    except ValueError as err:
+        p.error(str(err))
     problem = grading.sandbox_problem()
     if problem:
         p.error(problem)
     with tempfile.TemporaryDirectory(prefix="maxher-graded-") as out:
         report = benchmark(args.source, args.size, args.jobs, out)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=1)
+        atomic_write_text(args.json, tooling.json_text(report, indent=1))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(tooling.run_command("course/benchmark.py", main))

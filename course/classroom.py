@@ -314,6 +314,19 @@ def copy_handout(folder, out):
         copy_whole(os.path.join(folder, rel), os.path.join(out, rel))
 
 
+def read_notebook(source):
+    """The teacher's notebook at ``source`` (--source); ValueError naming it if it cannot be read or is not one."""
+    import nbformat
+
+    try:
+        with open(source, "rb") as f:
+            return nbformat.reads(f.read().decode("utf-8"), as_version=4)
+    except OSError as err:
+        raise ValueError(f"--source {source}: {err.strerror}") from None
+    except (ValueError, TypeError, KeyError, AttributeError) as err:  # not UTF-8, not JSON, JSON but not a notebook
+        raise ValueError(f"--source {source} is not a notebook ({type(err).__name__}: {str(err)[:120]})") from None
+
+
 def release(source, out):
     """Write the hand-out to the folder ``out``: the student version of ``source``, the code it imports
     (copies of handout_files()) and ``experiments.ipynb``, the walk-through the exercises cite (§N)."""
@@ -321,10 +334,7 @@ def release(source, out):
 
     from nets import atomic_write_text
 
-    try:
-        nb = student_version(nbformat.read(source, as_version=4))
-    except (ValueError, TypeError, KeyError, AttributeError) as err:  # JSON, but not a notebook (nbformat's errors)
-        raise ValueError(f"--source {source} is not a notebook ({type(err).__name__}: {str(err)[:120]})") from None
+    nb = student_version(read_notebook(source))
     copy_handout(os.path.dirname(os.path.abspath(source)), out)
     copy_whole(os.path.join(ROOT, "experiments.ipynb"), os.path.join(out, "experiments.ipynb"))
     atomic_write_text(os.path.join(out, os.path.basename(source)), nbformat.writes(nb))
@@ -344,6 +354,8 @@ def graded_cells(nb):
 def main(argv=None):
     from maxher import STOP_SIGNALS, Parser  # Parser: one line and status 2 for a mistake, as python maxher.py
 
+    previous = {s: signal.signal(s, stop) for s in STOP_SIGNALS}  # a stop, from the first line to the last, ends
+    # the command in one line (Stopped, below)
     p = Parser(prog="classroom.py", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("release", help="write the hand-out: the student version and the code it imports")
@@ -359,18 +371,19 @@ def main(argv=None):
     g.add_argument("--jobs", type=int, default=1, help="submissions graded at once (at most the usable CPUs)")
     g.add_argument("--marks-only", action="store_true",
                    help="do not run anything: merge OUT/marks.csv into OUT/totals.csv and the feedback")
-    args = p.parse_args(argv)
-    if not os.path.isfile(args.source):
-        p.error(f"no teacher's notebook at {args.source}")
-    import grading
-
+    work = "the command"
     try:
+        import grading  # first: the handlers below name its WorkerDied
+
+        args = p.parse_args(argv)
+        work = "the hand-out was written: release again" if args.command == "release" else \
+            "the grading was complete: grade again"
+        if not os.path.isfile(args.source):
+            p.error(f"no teacher's notebook at {args.source}")
         if args.command == "release":
             writable(args.out)
             print(f"hand-out: {release(args.source, args.out)}")
             return 0
-        for s in STOP_SIGNALS:  # a stop ends the grading in one line (Stopped, below)
-            signal.signal(s, stop)
         if args.marks_only:
             if not os.path.isfile(os.path.join(args.out, "grades.csv")):
                 p.error(f"{args.out} holds no grades.csv: grade the class first")
@@ -389,6 +402,10 @@ def main(argv=None):
         writable(args.out)  # before the class is graded, not after
         start = time.perf_counter()
         results = grading.grade(args.submitted, args.source, args.out, args.timeout, args.limit, memory, args.jobs)
+    except Stopped as err:  # (nbclient, which takes SIGINT and SIGTERM over, runs only in the grading workers)
+        print(f"classroom.py: stopped by {signal.Signals(err.signum).name} before {work} (no file is "
+              "half-written)", file=sys.stderr)
+        return 128 + err.signum
     except ValueError as err:
         p.error(str(err))
     except OSError as err:  # a disk that fills as the grades or the hand-out are written: each file is whole
@@ -396,10 +413,9 @@ def main(argv=None):
     except grading.WorkerDied as err:
         print(f"classroom.py: failed: {err}", file=sys.stderr)
         return 1
-    except Stopped as err:  # (nbclient, which takes SIGINT and SIGTERM over, runs only in the grading workers)
-        print(f"classroom.py: stopped by {signal.Signals(err.signum).name} before the grading was complete: grade "
-              "again (no file is half-written)", file=sys.stderr)
-        return 128 + err.signum
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     print(f"{grading.summary_line(results)}; in {time.perf_counter() - start:.0f} s: "
           f"{os.path.join(args.out, 'totals.csv')}, grades.csv, feedback/, written/ (enter marks in marks.csv, "
           f"then --marks-only)")
@@ -449,4 +465,7 @@ def parse_size(text):
 if __name__ == "__main__":
     if os.path.isfile(os.path.join(ROOT, "maxher.py")):  # python course/classroom.py: the project's code, for tooling
         sys.path.insert(1, ROOT)
-    sys.exit(main())
+    code = main()
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # ended: a stop now would only interrupt the exit
+        signal.signal(s, signal.SIG_IGN)
+    sys.exit(code)

@@ -59,18 +59,29 @@ PASSED = "these checks pass"
 SUBMISSION_LIMIT = 20 << 20  # bytes of a submitted notebook the grader reads at most
 
 
+LOG_LIMIT = 1 << 20  # bytes of the sandbox's write log the grader reads at most
+
+
+def read_regular(path, limit):
+    """(at most ``limit`` + 1 bytes of the regular file ``path``, None), or (None, why not): a link is never
+    followed, a FIFO or a device never opened to block (what a submission made, or put in the place of a file)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as err:  # ELOOP: a link, whatever it points at
+        return None, f"not a regular file (a link?) ({err.strerror})"
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            return None, "not a regular file (a FIFO, a device or a folder)"
+        return f.read(limit + 1), None
+
+
 def read_submission(path):
     """(the notebook's bytes, None), or (None, why not) for one the grader does not read: a link (never followed),
     a FIFO or a device (never opened to block), a file larger than SUBMISSION_LIMIT (never read past it)."""
     name = os.path.basename(path)
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except OSError as err:  # ELOOP: a link, whatever it points at
-        return None, f"{name} is not a regular file (a link?), so it was not read ({err.strerror})"
-    with os.fdopen(fd, "rb") as f:
-        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-            return None, f"{name} is not a regular file (a FIFO or a device), so it was not read"
-        data = f.read(SUBMISSION_LIMIT + 1)
+    data, why = read_regular(path, SUBMISSION_LIMIT)
+    if data is None:
+        return None, f"{name} is {why}, so it was not read"
     if len(data) > SUBMISSION_LIMIT:
         return None, f"{name} is larger than {SUBMISSION_LIMIT >> 20} MB, so it was not read"
     return data, None
@@ -185,11 +196,13 @@ def _kept_flags(path):
 
 
 PRIVATE = ("/tmp", "/dev/shm")  # the sandbox's own, in memory: writable scratch (multiprocessing needs /dev/shm)
+SEALED = ("/run",)  # empty in the sandbox: the host's Unix sockets live there (D-Bus, a container runtime's), and
+# connecting to a socket file needs no writable file system; nothing a notebook needs is there
 
 
 def jail(box, hide, memory, argv, keep=(), sockets=None):
     """Inside ``unshare --user --map-root-user --mount --pid --net --fork --mount-proc``: make the file system
-    read-only, hide ``hide`` under empty folders, give the kernel ``box`` in memory (a copy of the
+    read-only, empty SEALED's folders, hide ``hide`` under empty folders, give the kernel ``box`` in memory (a copy of the
     folder the grader prepared), drop the namespace's root, limit memory, and exec ``argv``.  The folders of
     ``keep`` (the interpreter's) stay visible, read-only, even under PRIVATE's folders; ``sockets``, the folder
     of the kernel's Unix sockets, stays writable: the network namespace has no interface but an unconfigured
@@ -197,7 +210,7 @@ def jail(box, hide, memory, argv, keep=(), sockets=None):
     import resource
 
     staged = os.open(box, os.O_RDONLY)
-    under_private = lambda p: any(p == d or p.startswith(d + os.sep) for d in PRIVATE)  # noqa: E731
+    under_private = lambda p: any(p == d or p.startswith(d + os.sep) for d in PRIVATE + SEALED)  # noqa: E731
     shown = [(p, os.open(p, os.O_PATH)) for p in sorted(set(keep)) if under_private(p) and os.path.isdir(p)]
     shown += [(sockets, os.open(sockets, os.O_PATH))] if sockets else []
     for line in open("/proc/self/mounts"):
@@ -206,10 +219,17 @@ def jail(box, hide, memory, argv, keep=(), sockets=None):
             continue
         with contextlib.suppress(OSError):  # a mount we may not remount stays as it was (docs: the sandbox)
             _mount(None, point, None, _MS_REMOUNT | _MS_BIND | _MS_RDONLY | _kept_flags(point))
+    for sealed in SEALED:  # first: /dev/shm may be a link into /run (made again in the empty one, below)
+        if os.path.isdir(sealed):
+            _mount("tmpfs", sealed, "tmpfs", _MS_NOSUID | _MS_NODEV | _MS_NOEXEC, "size=64k")
     size = f"size={max(64 << 20, memory // 4)}"
     for private in PRIVATE:
-        if os.path.isdir(private):
+        if os.path.isdir(private) or os.path.islink(private):
+            os.makedirs(os.path.realpath(private), exist_ok=True)
             _mount("tmpfs", private, "tmpfs", _MS_NOSUID | _MS_NODEV, size)
+    for sealed in SEALED:  # and read-only
+        if os.path.isdir(sealed):
+            _mount(None, sealed, None, _MS_REMOUNT | _MS_RDONLY | _MS_NOSUID | _MS_NODEV | _MS_NOEXEC, "size=64k")
     for path, fd in shown:  # back in sight under the private folders: an interpreter in /tmp, the kernel's sockets
         os.makedirs(path, exist_ok=True)
         _mount(f"/proc/self/fd/{fd}", path, None, _MS_BIND)  # a bind keeps the source's read-only flag:
@@ -365,9 +385,11 @@ def execute(nb, box, hide, timeout, limit, memory, log=None, timing=None):
         timer.cancel()
         with contextlib.suppress(Exception):
             run_sync(km.shutdown_kernel)(now=True)
-        if log is not None:
-            with contextlib.suppress(OSError):
-                shutil.copyfile(watched, log)
+        if log is not None and os.path.lexists(watched):  # (deleted from inside: run_notebook says so)
+            data, replaced = read_regular(watched, LOG_LIMIT)  # what the sandbox left there: never followed
+            with open(log, "wb") as f:
+                f.write(data[:LOG_LIMIT] if data is not None else
+                        f"the grader's log of writes was replaced from inside the sandbox: {replaced}\n".encode())
         shutil.rmtree(sockets, ignore_errors=True)
     for index, message in cut.items():  # a cut check did not finish as the teacher's; a cut answer cell may have
         stopped.setdefault(index, message)
@@ -582,7 +604,7 @@ def run_notebook(nb, opts):
         stopped, why = execute(nb, box, hide, opts["timeout"], opts["limit"], opts["memory"], log, opts.get("timing"))
         if not os.path.exists(log):
             return stopped, why, ["the grader's log of such writes was deleted from inside the sandbox"]
-        with open(log) as f:
+        with open(log, encoding="utf-8", errors="replace") as f:  # the sandbox's bytes: any, at most LOG_LIMIT
             return stopped, why, [one_line(line, 160) for line in f.read().splitlines()[:10]]
 
 
@@ -706,12 +728,9 @@ def stops_held():
 
 def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1, progress=print):
     """Grade every submission in ``submitted`` into the folder ``out``; returns {student: result}."""
-    import nbformat
-
     from maxher import started_since, workers_for
 
-    with open(source, "rb") as f:
-        teacher = nbformat.reads(f.read().decode("utf-8"), as_version=4)
+    teacher = classroom.read_notebook(source)
     opts = dict(submitted=os.path.abspath(submitted), out=os.path.abspath(out), source=source, timeout=timeout,
                 limit=limit, memory=memory)
     students = read_class(submitted)

@@ -15,6 +15,7 @@ from dataclasses import asdict as dataclasses_asdict
 import os
 import shutil
 import sys
+import tempfile
 import time
 import types
 from pathlib import Path
@@ -699,6 +700,69 @@ def test_the_sandbox_has_no_network(tmp_path):
     with pytest.raises(BlockingIOError):  # nothing reached it, however long the notebook took to run
         listener.accept()
     listener.close()
+
+
+@CLASS
+def test_the_sandbox_reaches_no_unix_socket_of_the_host_under_run(tmp_path):
+    """Catches a notebook that connects to the host's Unix sockets under /run (D-Bus, a container runtime's):
+    connecting to a socket file needs no writable file system, so the read-only mounts alone do not stop it.  The
+    listener is the test's own, in a folder it made under /run."""
+    import socket
+
+    if not os.access("/run", os.W_OK):
+        pytest.skip("this user cannot make a folder under /run")
+    folder = Path(tempfile.mkdtemp(prefix="maxher-test-", dir="/run"))
+    try:
+        path = folder / "listener.sock"
+        listener = socket.socket(socket.AF_UNIX)
+        listener.bind(str(path))
+        listener.listen()
+        os.chmod(folder, 0o755)
+        os.chmod(path, 0o777)  # anyone may connect: only the sandbox's walls can stop it
+        code = ("import os, socket\ns = socket.socket(socket.AF_UNIX)\ntry:\n"
+                f"    s.connect({str(path)!r})\n    print('reached')\n"
+                f"except OSError as err:\n    print('unreachable:', err, os.listdir('/run'))")
+        nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code)])
+        (tmp_path / "box").mkdir()
+        assert grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30) == ({}, None)
+        text = nb.cells[0].outputs[0]["text"]
+        assert text.startswith("unreachable:"), text
+        listener.setblocking(False)
+        with pytest.raises(BlockingIOError):  # nothing reached it, however long the notebook took to run
+            listener.accept()
+        probe = socket.socket(socket.AF_UNIX)  # outside the sandbox the listener is reachable: the test can fail
+        probe.connect(str(path))
+        probe.close()
+        listener.close()
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+PLANT = """import json, os
+log = os.path.join(os.path.dirname(json.load(open('kernel.json'))['ip']), 'writes.log')  # the grader's write log
+os.remove(log)
+os.symlink(%r, log)
+print('planted')"""
+
+
+@CLASS
+@pytest.mark.parametrize("target", ["secret", "/proc/self/cmdline", "/dev/zero"])
+def test_a_link_planted_in_the_write_log_s_place_leaks_nothing_and_copies_nothing_unbounded(target, tmp_path):
+    """Catches the grader following a link that a notebook put where its write log was: to the teacher's notebook
+    (here a secret file of the test's), its lines went into the totals and the feedback; to /proc/self/cmdline, the
+    grader's own command line; to /dev/zero, a copy until the disk was full."""
+    secret = tmp_path / "teacher.txt"
+    secret.write_text("THE TEACHER'S SOLUTION\n")
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(PLANT % str(secret if target == "secret"
+                                                                               else target))])
+    (tmp_path / "box").mkdir()
+    log = tmp_path / "writes.log"
+    assert grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30,
+                           log=str(log)) == ({}, None)
+    assert nb.cells[0].outputs[0]["text"] == "planted\n", nb.cells[0].outputs
+    text = log.read_bytes()
+    assert len(text) < 1000 and b"SOLUTION" not in text and sys.executable.encode() not in text, text[:200]
+    assert text.startswith(b"the grader's log of writes was replaced from inside the sandbox: not a regular file"), text
 
 
 @CLASS

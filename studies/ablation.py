@@ -16,10 +16,12 @@ combination of one run per strategy), which is what a comparison of single runs 
 import itertools
 import os
 
+import sys
+
 import tooling
 
 if __name__ == "__main__":
-    tooling.one_blas_thread()  # before NumPy is imported
+    tooling.front_door("python -m studies.ablation")  # before NumPy is imported: one BLAS thread, a stop is one line
 
 import numpy as np
 
@@ -134,4 +136,4 @@ def main(argv=None):
     write_results(out, saved, markdown(table, seeds, seed0, runs), trained=not args.source or bool(args.add))
 
 if __name__ == "__main__":
-    main()
+    sys.exit(tooling.run_command("python -m studies.ablation", main))

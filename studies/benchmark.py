@@ -38,13 +38,14 @@ import multiprocessing
 import os
 import platform
 import statistics
+import sys
 import time
 import tracemalloc
 
 import tooling
 
 if __name__ == "__main__":
-    tooling.one_blas_thread()  # before NumPy is imported
+    tooling.front_door("python -m studies.benchmark")  # before NumPy is imported: one BLAS thread, a stop is one line
 
 import numpy as np
 
@@ -666,8 +667,13 @@ def main(argv=None):
         if args.maze_only and not os.path.exists(out):
             p.error(f"--maze-only keeps the other rows of {out}, which does not exist: run --against alone first")
         if args.maze_only:
-            with open(out) as f:
-                result = json.load(f)
+            try:
+                with open(out, "rb") as f:
+                    result = json.loads(f.read().decode("utf-8"))
+                if not isinstance(result, dict):
+                    raise TypeError(f"a JSON {type(result).__name__}, not an object")
+            except (OSError, ValueError, TypeError) as err:  # not UTF-8, not JSON, not the rows of --against
+                p.error(f"--maze-only keeps the other rows of {out}, which cannot be read ({err})")
             result["maze"] = against(args.against, 1, commands=())["maze"]
         else:
             result = against(args.against, 1 if args.quick else 3)
@@ -775,4 +781,4 @@ def print_table(r):
 
 if __name__ == "__main__":
     multiprocessing.freeze_support()
-    main()
+    sys.exit(tooling.run_command("python -m studies.benchmark", main))

@@ -19,6 +19,11 @@ evaluations.  Wall time is training time, summed over a stopped run's parts (max
 import os
 import sys
 
+import tooling
+
+if __name__ == "__main__":
+    tooling.front_door("python -m studies.fetch_push")  # before NumPy is imported: one BLAS thread, a stop is one line
+
 import numpy as np
 
 from maxher import COLOURS, Parser, evaluation_due, save_figure
@@ -184,4 +189,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(tooling.run_command("python -m studies.fetch_push", main))

@@ -23,10 +23,12 @@ the area under each curve (its mean over the snapshots), with the difference aga
 import glob
 import os
 
+import sys
+
 import tooling
 
 if __name__ == "__main__":
-    tooling.one_blas_thread()  # before NumPy is imported
+    tooling.front_door("python -m studies.groundtruth")  # before NumPy is imported: one BLAS thread, a stop is one line
 
 import numpy as np
 
@@ -292,4 +294,4 @@ def main(argv=None):
         figure(runs, np.random.default_rng(0), args.figure)
 
 if __name__ == "__main__":
-    main()
+    sys.exit(tooling.run_command("python -m studies.groundtruth", main))

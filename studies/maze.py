@@ -21,10 +21,12 @@ study's run of that seed (the recorder only reads).
 import dataclasses
 import os
 
+import sys
+
 import tooling
 
 if __name__ == "__main__":
-    tooling.one_blas_thread()  # before NumPy is imported
+    tooling.front_door("python -m studies.maze")  # before NumPy is imported: one BLAS thread, a stop is one line
 
 import numpy as np
 
@@ -295,4 +297,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(tooling.run_command("python -m studies.maze", main))

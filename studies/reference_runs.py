@@ -24,13 +24,13 @@ import sys
 import tooling
 
 if __name__ == "__main__":
-    tooling.one_blas_thread()  # before NumPy is imported
-    tooling.quiet_interrupts("reference_runs.py")  # Ctrl-C during the imports: one line
+    tooling.front_door("python -m studies.reference_runs")  # before NumPy: one BLAS thread, a stop is one line
 
 import numpy as np
 
 import nets
 from maxher import Config, Parser, never, train
+from studies.sweep import probe_writable
 from tooling.runs import stop_on_signals
 
 RUNS = [(1, "max"), (1, "future"), (2, "max"), (2, "future")]
@@ -83,33 +83,45 @@ def differences(saved, now):
     return [f"{run}: {key} differs" for run in saved for key in saved[run] if saved[run][key] != now[run].get(key)]
 
 
-def saved_here():
-    """The saved entry made on this platform, or None; and every saved entry."""
-    with open(PATH) as f:
-        entries = json.load(f)["platforms"]
+def saved_here(path=PATH):
+    """The saved entry made on this platform, or None; and every saved entry.  ValueError naming ``path`` and what
+    is wrong if it is not a file of digests."""
+    try:
+        with open(path, "rb") as f:
+            entries = json.loads(f.read().decode("utf-8"))["platforms"]
+        if not all(isinstance(e["platform"], dict) and isinstance(e["runs"], dict) for e in entries):
+            raise TypeError("an entry without its platform and runs")
+    except OSError as err:
+        raise ValueError(f"{path}: {err.strerror}") from None
+    except (ValueError, KeyError, TypeError) as err:  # not UTF-8, not JSON, or not each platform's digests
+        raise ValueError(f"{path}: not a file of digests ({type(err).__name__}: {str(err)[:80]})") from None
     now = platform_id()  # an entry saved before the family and model were recorded matches on what it has
     return next((e for e in entries if all(now.get(k) == v for k, v in e["platform"].items())), None), entries
 
 
 def main(argv=None):
-    p = Parser(description=__doc__.splitlines()[0])
+    p = Parser(prog="python -m studies.reference_runs", description=__doc__.splitlines()[0])
     p.add_argument("--write", action="store_true", help="save the digests instead of comparing with them")
+    p.add_argument("--digests", default=os.path.relpath(PATH), help="the file of saved digests")
     args = p.parse_args(argv)
-    if args.write and not os.access(os.path.dirname(PATH), os.W_OK):  # found before 40 s of training, not after
-        p.error(f"cannot write {PATH}: its folder is not writable")
+    try:  # before 40 s of training, not after: the saved digests, and with --write whether they can be written
+        here, entries = saved_here(args.digests) if os.path.exists(args.digests) or not args.write else (None, [])
+    except ValueError as err:
+        p.error(str(err))
+    if args.write:
+        probe_writable(p, "--digests", args.digests)
     with stop_on_signals() as stop:  # Ctrl-C, SIGTERM, SIGHUP: the run in progress stops, one line, nothing written
         now = current(stop.is_set)
     if now is None:
-        print(f"reference_runs.py: stopped by {signal.Signals(stop.signum).name} before the {len(RUNS)} runs were "
+        print(f"{p.prog}: stopped by {signal.Signals(stop.signum).name} before the {len(RUNS)} runs were "
               "done: nothing was compared or written", file=sys.stderr)
         return 128 + stop.signum
-    here, entries = saved_here()
     if args.write:
         commit = os.popen("git rev-parse --short HEAD 2>/dev/null").read().strip() or "unknown"
         entry = {"platform": platform_id(), "made with": f"commit {commit}", "runs": now}
         entries = [e for e in entries if e is not here] + [entry]  # this platform's entry replaced, or added
-        nets.atomic_write_text(PATH, tooling.json_text({"platforms": entries}, indent=1))
-        print(f"written: {PATH}")
+        nets.atomic_write_text(args.digests, tooling.json_text({"platforms": entries}, indent=1))
+        print(f"written: {args.digests}")
         return 0
     if here is None:
         print(f"no digests were made on this platform ({platform_id()}); saved: "
@@ -124,4 +136,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(tooling.run_command("python -m studies.reference_runs", main))

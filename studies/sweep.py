@@ -32,7 +32,7 @@ import sys
 import tooling
 
 if __name__ == "__main__":
-    tooling.one_blas_thread()  # before NumPy is imported
+    tooling.front_door("python -m studies.sweep")  # before NumPy is imported: one BLAS thread, a stop is one line
 
 import numpy as np
 
@@ -403,4 +403,4 @@ def main(argv=None):
     write_results(out, saved, markdown(table, seeds), trained=not args.source)
 
 if __name__ == "__main__":
-    main()
+    sys.exit(tooling.run_command("python -m studies.sweep", main))

@@ -619,7 +619,7 @@ def test_reference_runs_stopped_is_one_line_and_writes_nothing(sig):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + sig and "Traceback" not in err, err
     (line,) = err.strip().splitlines()
-    assert line.startswith(f"reference_runs.py: stopped by {signal.Signals(sig).name} before"), line
+    assert line.startswith(f"python -m studies.reference_runs: stopped by {signal.Signals(sig).name} before"), line
 
 
 def test_fetch_push_says_a_damaged_run_folder_in_one_line(tmp_path):

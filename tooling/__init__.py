@@ -15,11 +15,12 @@
 
 and here, imported by all of them:
 
-    one_blas_thread()            call before NumPy is imported, in a script's __main__
-    quiet_interrupts(prog)       and this: a stop while the imports run ends with one line, not a traceback
+    front_door(prog)             first in a command's __main__, before NumPy is imported: one BLAS thread, and a
+                                 stop while the imports run ends with one line, not a traceback
+    run_command(prog, main)      last, in sys.exit(): main() behind the stop and error path of python maxher.py
     json_text(obj, indent=2)     strict JSON: a NaN or infinity is written as null, never as NaN
 
-This file imports no NumPy, so that a script can call ``one_blas_thread`` first.
+This file imports no NumPy, so that a script can call ``front_door`` first.
 """
 
 import json
@@ -39,18 +40,69 @@ def one_blas_thread():
         os.environ.setdefault(name, "1")
 
 
-def quiet_interrupts(prog):
-    """Until the program installs its own handlers, SIGINT, SIGTERM and SIGHUP end it with one line and status 128 +
-    the signal, not with a KeyboardInterrupt traceback from inside an import (nothing has been written yet)."""
+STOP_SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP")  # maxher.STOP_SIGNALS by name: this file imports no NumPy
+
+
+def front_door(prog):
+    """The first call of every command of the studies and the course, in its ``__main__`` before NumPy is imported:
+    one BLAS thread per process, and until run_command takes over, SIGINT, SIGTERM and SIGHUP end it with one line
+    and status 128 + the signal, not with a KeyboardInterrupt traceback from inside an import (nothing is written)."""
     import signal
     import sys
 
+    one_blas_thread()
+
     def leave(signum, frame):
-        sys.stderr.write(f"{prog}: stopped by {signal.Signals(signum).name} before any run started\n")
+        sys.stderr.write(f"{prog}: stopped by {signal.Signals(signum).name} before anything was written\n")
         os._exit(128 + signum)
 
-    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(s, leave)
+    for name in STOP_SIGNALS:
+        signal.signal(getattr(signal, name), leave)
+
+
+class Stopped(BaseException):
+    """A stop signal reached a command outside its runs (a BaseException, as KeyboardInterrupt is)."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def run_command(prog, main):
+    """``main()``'s exit status (for sys.exit), behind the front door that every study and course command shares with
+    python maxher.py: a bad flag or input is main's one line and status 2 (maxher.Parser); a file that cannot be
+    written or read after all (a full disk: the probes before the work find the rest) is one line naming it and
+    status 2; a stop (Ctrl-C,
+    SIGTERM, SIGHUP) is one line and 128 + the signal, every file whole.  Within a study's runs, train_groups stops
+    them and says what is kept; a second stop while the first one ends the command is absorbed.
+    """
+    import signal
+    import sys
+
+    stops = []
+
+    def stop(signum, frame):
+        if not stops:  # the first: unwind main; later ones (a flood of Ctrl-C) must not interrupt the unwinding
+            stops.append(signum)
+            raise Stopped(signum)
+
+    for name in STOP_SIGNALS:
+        signal.signal(getattr(signal, name), stop)
+    try:
+        code = main()
+    except (Stopped, KeyboardInterrupt) as err:  # KeyboardInterrupt: a library put Python's own handler back
+        signum = getattr(err, "signum", signal.SIGINT)
+        sys.stderr.write(f"{prog}: stopped by {signal.Signals(signum).name}: every file it wrote is whole, and a "
+                         "file it had not finished was not written\n")
+        code = 128 + signum
+    except OSError as err:  # found after the work: a full disk, or a file taken away meanwhile
+        sys.stderr.write(f"{prog}: error: {err.filename or 'a file'}: {err.strerror or err}\n")
+        code = 2
+    except SystemExit as err:  # main's own one line (Parser.error, a study stopped in its runs)
+        code = err.code
+    for name in STOP_SIGNALS:  # the command has ended: a stop now would only interrupt the interpreter's exit
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+    return code
 
 
 def finite_or_none(obj):

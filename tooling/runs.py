@@ -43,7 +43,8 @@ class StopFlag:
         self.signum = None
 
     def set(self, signum, frame=None):
-        self.signum = signum
+        if self.signum is None:  # the first stop is the one reported
+            self.signum = signum
 
     def is_set(self):
         return self.signum is not None
@@ -52,14 +53,16 @@ class StopFlag:
 @contextlib.contextmanager
 def stop_on_signals():
     """Within the block, SIGINT, SIGTERM and SIGHUP (a closed terminal) set the yielded StopFlag instead of killing
-    the process."""
+    the process.  After a stop the flag keeps them: the command is ending, and a second Ctrl-C (or a flood of them)
+    must not interrupt what it does to end (its one line, the pool's shut-down, the interpreter's exit)."""
     flag = StopFlag()
     previous = {s: signal.signal(s, flag.set) for s in STOP_SIGNALS}
     try:
         yield flag
     finally:
         for s, handler in previous.items():
-            signal.signal(s, handler)
+            if not flag.is_set():
+                signal.signal(s, handler)
 
 
 class RunFailed(RuntimeError):
