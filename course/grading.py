@@ -126,7 +126,7 @@ def rebuild(submission, teacher):
     after the teacher's cell it followed."""
     import nbformat
 
-    theirs = {}
+    theirs, bonus = {}, []
     extras = {}  # the grade_id of the teacher's cell an extra cell followed ("" = the top) -> cells
     known = {nbgrader_meta(c).get("grade_id") for c in teacher.cells} - {None}
     anchor = ""
@@ -137,10 +137,18 @@ def rebuild(submission, teacher):
             anchor = grade_id
         elif cell.cell_type in ("code", "markdown"):
             extra = copy.deepcopy(cell)
-            extra.metadata.pop("nbgrader", None)  # a renamed cell is the student's own, never a check
+            claimed = extra.metadata.pop("nbgrader", None)  # a renamed cell is the student's own, never a check
+            if isinstance(claimed, dict) and claimed.get("grade"):
+                bonus.append(f"flagged: a cell of the student's own ({str(grade_id)[:40] or 'no grade_id'}) claims "
+                             f"{str(claimed.get('points', 0))[:20]} points by its nbgrader metadata; it earns none")
             extras.setdefault(anchor, []).append(extra)
     stub = classroom.student_version(teacher)
-    notes = []
+    notes = bonus
+    kernel = lambda nb: nb.metadata.get("kernelspec", {}).get("name") if isinstance(  # noqa: E731
+        nb.metadata.get("kernelspec"), dict) else nb.metadata.get("kernelspec")
+    if kernel(submission) not in (None, kernel(teacher)):  # (another name for a Python kernel, often: not a flag)
+        notes.append(f"note: the notebook's kernel was changed to {str(kernel(submission))[:40]!r}; it was run "
+                     f"with the teacher's ({kernel(teacher)!r})")
     order = [g for g in (nbgrader_meta(c).get("grade_id") for c in submission.cells) if g in known]
     if order != [g for g in (nbgrader_meta(c).get("grade_id") for c in teacher.cells) if g in set(order)]:
         notes.append("flagged: cells were moved; graded in the teacher's order")
@@ -188,6 +196,16 @@ def _mount(source, target, fstype=None, flags=0, data=None):
         raise OSError(err, f"mount {target}: {os.strerror(err)}")
 
 
+def folder_bytes(folder):
+    """The disk space the files under ``folder`` take (links not followed; a sparse file counts what it holds)."""
+    total = 0
+    for where, _, files in os.walk(folder):
+        for name in files:
+            with contextlib.suppress(OSError):
+                total += os.lstat(os.path.join(where, name)).st_blocks * 512
+    return total
+
+
 def _kept_flags(path):
     """The per-mount flags a remount must repeat (a user namespace may not clear them)."""
     f = os.statvfs(path).f_flag
@@ -196,6 +214,7 @@ def _kept_flags(path):
 
 
 PRIVATE = ("/tmp", "/dev/shm")  # the sandbox's own, in memory: writable scratch (multiprocessing needs /dev/shm)
+SOCKETS_LIMIT = 100 << 20  # bytes the notebook may put in the kernel's connection folder, which is on the host's disk
 SEALED = ("/run",)  # empty in the sandbox: the host's Unix sockets live there (D-Bus, a container runtime's), and
 # connecting to a socket file needs no writable file system; nothing a notebook needs is there
 
@@ -254,6 +273,8 @@ def jail(box, hide, memory, argv, keep=(), sockets=None):
         with open(f"/proc/self/{name}", "w") as f:
             f.write(text)
     resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (SOCKETS_LIMIT, SOCKETS_LIMIT))  # no file past it: a write fails
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # with EFBIG, rather than killing the kernel
     os.chdir(box)
     if sockets:  # for the kernel's WATCH_WRITES only (the jail's own writes above are the grader's)
         os.environ["MAXHER_GRADING_LOG"] = os.path.join(sockets, "writes.log")
@@ -373,8 +394,18 @@ def execute(nb, box, hide, timeout, limit, memory, log=None, timing=None):
         with contextlib.suppress(Exception):
             os.kill(km.provisioner.process.pid, signal.SIGKILL)  # unshare: its namespace dies with it
 
-    timer = threading.Timer(limit, past_limit)
+    def watch_sockets(done):  # the one writable folder on the host's disk: at most SOCKETS_LIMIT in it, all files
+        while not done.wait(0.2):  # together (RLIMIT_FSIZE bounds each file between two looks)
+            if folder_bytes(sockets) > SOCKETS_LIMIT:
+                why.append(f"the notebook wrote more than {SOCKETS_LIMIT >> 20} MB into the kernel's connection "
+                           "folder, on the grader's disk")
+                with contextlib.suppress(Exception):
+                    os.kill(km.provisioner.process.pid, signal.SIGKILL)
+                return
+
+    timer, watched_done = threading.Timer(limit, past_limit), threading.Event()
     timer.start()
+    threading.Thread(target=watch_sockets, args=(watched_done,), daemon=True).start()
     try:
         client.execute(cwd=box, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     except nbclient.exceptions.DeadKernelError:
@@ -383,6 +414,7 @@ def execute(nb, box, hide, timeout, limit, memory, log=None, timing=None):
         why.append(f"the notebook could not run: {type(err).__name__}: {str(err)[:160]}")
     finally:
         timer.cancel()
+        watched_done.set()
         with contextlib.suppress(Exception):
             run_sync(km.shutdown_kernel)(now=True)
         if log is not None and os.path.lexists(watched):  # (deleted from inside: run_notebook says so)

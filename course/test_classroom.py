@@ -765,6 +765,51 @@ def test_a_link_planted_in_the_write_log_s_place_leaks_nothing_and_copies_nothin
     assert text.startswith(b"the grader's log of writes was replaced from inside the sandbox: not a regular file"), text
 
 
+def test_a_bonus_cell_of_the_student_s_own_and_a_changed_kernel_are_noted():
+    """Catches a cell the student added with nbgrader metadata worth 100 points, or a notebook whose kernelspec was
+    changed, passing without a word (the grader ignores both; the teacher should know)."""
+    teacher = nbformat.read(classroom.SOURCE, as_version=4)
+    submission = classroom.student_version(teacher)
+    _, notes = grading.rebuild(copy.deepcopy(submission), teacher)
+    assert notes == []  # the release as handed out: nothing to say
+    bonus = nbformat.v4.new_code_cell("print('Exercise 0: these checks pass')")
+    bonus.metadata["nbgrader"] = {"grade": True, "grade_id": "bonus", "points": 100, "solution": False}
+    submission.cells.insert(3, bonus)
+    submission.metadata["kernelspec"] = {"name": "my-kernel", "display_name": "mine", "language": "python"}
+    nb, notes = grading.rebuild(submission, teacher)
+    assert any(n.startswith("flagged: a cell of the student's own (bonus) claims 100 points") for n in notes), notes
+    assert any("kernel was changed to 'my-kernel'" in n for n in notes), notes
+    assert "bonus" not in [g for g, _, _ in classroom.graded_cells(nb)]  # and it is graded as nothing
+
+
+FILL = """import json, os, time
+folder = os.path.dirname(json.load(open('kernel.json'))['ip'])  # the kernel's connection folder, on the host's disk
+try:
+    with open(os.path.join(folder, 'big'), 'wb') as f:
+        f.write(bytes(150 << 20))
+except OSError as err:
+    print('one file:', err.strerror, flush=True)
+time.sleep(1)  # its output reaches the grader before the kernel is stopped
+for n in range(4):
+    with open(os.path.join(folder, f'part{n}'), 'wb') as f:
+        f.write(bytes(60 << 20))
+time.sleep(30)
+print('not stopped')"""
+
+
+@CLASS
+def test_writes_into_the_kernel_s_connection_folder_are_bounded_and_noted(tmp_path):
+    """Catches a notebook filling the grader's disk through the one folder of the host it can write (the kernel's
+    sockets and the write log): 2 GB were written there, unflagged.  One file past 100 MB fails; several files past
+    100 MB together stop the notebook, with the reason."""
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(FILL)])
+    (tmp_path / "box").mkdir()
+    stopped, why = grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30)
+    assert why == "the notebook wrote more than 100 MB into the kernel's connection folder, on the grader's disk", why
+    text = "".join(o.get("text", "") for o in nb.cells[0].outputs)
+    assert "one file: File too large" in text and "not stopped" not in text, text
+
+
 @CLASS
 def test_grading_works_with_an_interpreter_under_tmp(tmp_path):
     """Catches a sandbox whose private /tmp hides the interpreter: a venv under /tmp (pytest's tmp_path is there),
