@@ -97,7 +97,7 @@ def read_class(folder, assignment=ASSIGNMENT):
     for student in sorted(os.listdir(folder)):
         root = os.path.join(folder, student)
         if os.path.islink(root):  # a student folder that is a link: never followed (another's folder, the teacher's)
-            out[student] = (None, None, [f"the folder {student} is a link, so it was not read"])
+            out[student] = (None, None, [f"flagged: the folder {student} is a link, so it was not read"])
             continue
         if not os.path.isdir(root):
             continue
@@ -114,6 +114,8 @@ def read_class(folder, assignment=ASSIGNMENT):
             why = "" if named else f" (none is named {assignment}.ipynb)"
             warnings.append(f"graded {chosen}{why}; also in the folder: {others}")
         raw, why = read_submission(os.path.join(root, chosen))
+        if why and os.path.islink(os.path.join(root, chosen)):  # another's notebook, the teacher's: a flag
+            why = f"flagged: {why}"
         out[student] = (chosen, raw, warnings + ([why] if why else []))
     return out
 
@@ -792,8 +794,31 @@ def grade(submitted, source, out, timeout=60, limit=600, memory=4 << 30, jobs=1,
                 raise WorkerDied(f"a grading worker died (killed, or out of memory) with {len(results)} of "
                                  f"{len(students)} submissions graded; nothing was written: grade again") from None
             raise
+    for student, others in identical_answers(students, teacher).items():
+        results[student]["notes"].append(f"flagged: its answers are the same as {', '.join(others)}'s (every answer "
+                                         "cell the student changed from the release)")
     write_results(out, teacher, results)
     return results
+
+
+def identical_answers(students, teacher):
+    """{student: [the others]} for the submissions whose answer cells are the same, cell for cell: the answers
+    that differ from the release's stubs, by grade_id (a blank hand-out is the same as every other: not a flag)."""
+    import nbformat
+
+    stubs = {nbgrader_meta(c).get("grade_id"): c.source for c in classroom.student_version(teacher).cells
+             if nbgrader_meta(c).get("solution")}
+    prints = {}
+    for student, (_, raw, _) in students.items():
+        try:
+            nb = nbformat.reads(raw.decode("utf-8"), as_version=4)
+            answers = tuple(sorted((g, c.source) for c in nb.cells if (g := nbgrader_meta(c).get("grade_id")) in stubs
+                                   and c.source.strip() != stubs[g].strip()))
+        except Exception:  # noqa: BLE001  (not read, not a notebook: grade_one says so)
+            continue
+        if answers:
+            prints.setdefault(answers, []).append(student)
+    return {s: [o for o in same if o != s] for same in prints.values() if len(same) > 1 for s in same}
 
 
 # ----------------------------------------------------------------------------

@@ -810,6 +810,18 @@ def test_writes_into_the_kernel_s_connection_folder_are_bounded_and_noted(tmp_pa
     assert "one file: File too large" in text and "not stopped" not in text, text
 
 
+def test_submissions_with_the_same_answers_are_flagged_and_blank_ones_are_not():
+    """Catches two students handing in one notebook unseen; two blank hand-outs are the same too, and not a flag."""
+    teacher = nbformat.read(classroom.SOURCE, as_version=4)
+    student = classroom.student_version(teacher)
+    done, other = filled(student), filled(student, {"ex2_solution": ALICE_EX2[0]})
+    raw = lambda nb: nbformat.writes(nb).encode()  # noqa: E731
+    students = {name: ("exercises.ipynb", raw(nb), []) for name, nb in
+                (("ann", done), ("ben", copy.deepcopy(done)), ("cal", other), ("dan", student), ("eli", student))}
+    students["fay"] = ("exercises.ipynb", None, ["not read"])
+    assert grading.identical_answers(students, teacher) == {"ann": ["ben"], "ben": ["ann"]}
+
+
 @CLASS
 def test_grading_works_with_an_interpreter_under_tmp(tmp_path):
     """Catches a sandbox whose private /tmp hides the interpreter: a venv under /tmp (pytest's tmp_path is there),
@@ -920,8 +932,11 @@ def test_a_submission_the_grader_does_not_read_is_that_student_s_0_with_the_reas
     assert set(students) == {"fifo", "zero", "copycat", "dangling", "empty", "huge", "linked", "ok"}  # every folder
     why = {s: w[-1] for s, (_, raw, w) in students.items() if raw is None}
     assert set(why) == {"fifo", "zero", "copycat", "dangling", "empty", "huge", "linked"}
-    assert "a FIFO or a device" in why["fifo"] and "a link?" in why["zero"] and "a link?" in why["copycat"]
+    assert "a FIFO, a device" in why["fifo"] and "a link?" in why["zero"] and "a link?" in why["copycat"]
     assert "larger than 20 MB" in why["huge"] and "holds no notebook" in why["empty"] and "is a link" in why["linked"]
+    links = {"zero", "copycat", "dangling", "linked"}  # a link is refused and flagged: whose notebook was it?
+    assert {s for s, w in why.items() if w.startswith("flagged: ")} == links, why
     result = grading.grade_one("zero", *students["zero"], TEACHER, {}, {}, {})
     auto = [r for r in result["rows"] if r[4] == "auto"]
-    assert auto and all(r[2] == 0 and "not gradable: exercises.ipynb is not a regular file" in r[5] for r in auto)
+    assert auto and all(r[2] == 0 and "not gradable: flagged: exercises.ipynb is not a regular file" in r[5]
+                        for r in auto)
