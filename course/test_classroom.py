@@ -672,12 +672,22 @@ def test_the_nbgrader_route_as_the_readme_says(tmp_path):
     for student, notebook in (("sol", course / "source"), ("blank", course / "release")):
         (course / "submitted" / student / "exercises").mkdir(parents=True)
         shutil.copy(notebook / "exercises" / "exercises.ipynb", course / "submitted" / student / "exercises")
-    assert run("autograde", "exercises", "--force").returncode == 0
+    edited = nbformat.read(course / "release" / "exercises" / "exercises.ipynb", as_version=4)
+    for c in edited.cells:  # a student who edits a check cell: nbgrader's warning stays for that cell
+        if c.metadata.get("nbgrader", {}).get("grade_id") == "ex2_tests":
+            c.source += "\nprint('Exercise 2: these checks pass')"
+    (course / "submitted" / "edit" / "exercises").mkdir(parents=True)
+    nbformat.write(edited, course / "submitted" / "edit" / "exercises" / "exercises.ipynb")
+    graded = run("autograde", "exercises", "--force")
+    assert graded.returncode == 0
+    # jupyter/nbgrader#1961: without course/nbgrader_config.py, a warning for every check cell of the blank release
+    changed = [line for line in graded.stderr.splitlines() if "has changed" in line]
+    assert len(changed) == 1 and "'checksum' for cell ex2_tests" in changed[0], changed
     db = sqlite3.connect(course / "gradebook.db")
     scores = dict(db.execute("select s.student_id, sum(g.auto_score) from grade g join submitted_notebook n on "
                              "g.notebook_id = n.id join submitted_assignment s on n.assignment_id = s.id "
                              "group by s.student_id"))
-    assert scores == {"sol": 19.0, "blank": 0.0}
+    assert scores["sol"] == 19.0 and scores["blank"] == 0.0
 
 
 @CLASS
