@@ -1123,6 +1123,10 @@ def main(argv=None):
         if name.startswith("--") and name[2:].replace("-", "_").removeprefix("no_") in REPOSITORY_FLAGS:
             p.error(f"{name} needs the repository's tooling/ (only the six files are here)")
     args = p.parse_args(argv)
+    need = args.seeds * len(STRATEGIES if args.strategy == "all" else [1]) * 40 * (len(METRICS) + 4) * (  # histories,
+        args.episodes or TASK_DEFAULTS[args.dim]["episodes"])  # as tooling/checks.py's history_bytes counts them
+    if need > os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"):  # before a billion configs are made
+        p.error(f"--seeds {args.seeds:,}: the runs' histories alone need at least {need / 2 ** 30:.1f} GiB of memory")
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
     try:
         configs = [Config(**{**fields, "strategy": s, "seed": args.seed + i}) for s in

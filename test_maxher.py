@@ -1055,6 +1055,7 @@ def test_atomic_write_leaves_the_old_file_or_the_new_one_and_names_it_on_failure
     (["--gamma", "1.5"], "gamma must lie in (0, 1)"),
     (["--dask", "local"], "--dask needs the repository's tooling/"),
     (["--bogus"], "unrecognized arguments: --bogus"),
+    (["--seeds", "1000000000"], "--seeds 1,000,000,000: the runs' histories alone need at least"),  # no 1e9 configs
 ])
 def test_the_standalone_command_line_refuses_a_bad_flag_in_one_line_with_status_2(argv, fragment, tmp_path, capsys):
     """Catches a bad flag that trains anyway, prints a traceback, or exits with another status."""
