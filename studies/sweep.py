@@ -123,6 +123,9 @@ def train_groups(groups, jobs, numbers, progress=None):
             def keep(_, hist, name=name):
                 if hist["interrupted"]:
                     return
+                if hist["failed"] and not hist["diverged"]:  # an env fault ended it: not a result of the study
+                    failed.append(f"{hist['config']['strategy']} seed {hist['config']['seed']}: {hist['failed']}")
+                    return
                 cfg = RunConfig(**hist["config"])
                 key, row = progress_key(name, cfg, digest), numbers(hist)
                 done[key] = row

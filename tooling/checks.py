@@ -9,6 +9,7 @@
     check_memory(parts, copies, extra)   ValueError unless that fits in the memory available
 """
 
+import functools
 import signal
 
 import numpy as np
@@ -29,13 +30,18 @@ def checked_train(cfg, env_factory=None, recorder=None, **kwargs):
     ``env_factory``), every reset, step and reward computation checked (Guard), its contract and the run's
     memory checked before anything is allocated (preflight), and what the config names besides Alg. 1 (a
     RunConfig: OpenAI baselines' recipe where it asks for it, the repository's recorder).  A broken env is a
-    ValueError naming the method; ``kwargs`` go to train()."""
+    ValueError naming the method before training; once training began, the run ends at the fault, its finished
+    episodes kept, and its history's "failed" names the fault.  ``kwargs`` go to train()."""
     if not isinstance(cfg, maxher.Config):
         raise ValueError(f"train() takes a Config, got {cfg!r}")
-    make = guarded(env_factory or cfg.make_env, cfg)
+    faults = []  # what a Guard found wrong, once training began: the run ends there (EnvFault)
+    make = guarded(env_factory or cfg.make_env, cfg, faults)
     probed = [make()]  # the env preflight probes is train()'s first, its training env: built once, not twice
     preflight(cfg, probed[0])
-    return maxher.train(cfg, env_factory=lambda: probed.pop() if probed else make(), recorder=recorder, **kwargs)
+    hist = maxher.train(cfg, env_factory=lambda: probed.pop() if probed else make(), recorder=recorder, **kwargs)
+    if faults:  # train() kept the finished episodes, as for a stop: the run failed, and says why
+        hist["interrupted"], hist["failed"] = False, f"ValueError: {faults[0]}"
+    return hist
 
 
 def preflight(cfg, env):
@@ -188,13 +194,33 @@ def check_memory(parts, copies=1, extra=0):
 OBS_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
-def guarded(make, cfg):
+def guarded(make, cfg, faults=None):
     """A factory like ``make`` whose envs check every reset, step and reward computation (the Guard); the
-    paper's own env, PointGoalEnv, is tested and comes unwrapped."""
+    paper's own env, PointGoalEnv, is tested and comes unwrapped.  With ``faults`` (a list), a fault is appended
+    there and raised as EnvFault, which ends train() keeping the finished episodes."""
     def make_guarded():
         env = make()
-        return env if isinstance(env, PointGoalEnv) else Guard(env, cfg)
+        return env if isinstance(env, PointGoalEnv) else Guard(env, cfg, faults)
     return make_guarded
+
+
+class EnvFault(maxher.Interrupted):
+    """An env fault during training: train() ends the run there as for a stop, keeping its finished episodes, and
+    checked_train marks the history failed (its "failed" names the fault)."""
+
+
+def ends_the_run(method):
+    """A Guard method whose ValueError, when the Guard keeps a list of faults, is noted there and becomes EnvFault."""
+    @functools.wraps(method)
+    def checked(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except ValueError as err:
+            if self.faults is None:
+                raise
+            self.faults.append(str(err))
+            raise EnvFault(str(err)) from err
+    return checked
 
 
 def describe(value):
@@ -213,8 +239,8 @@ class Guard:
     method and what it returned, not a KeyError or a broadcast error deep in NumPy.  It also enforces the
     episode limit that the memory estimate assumed.  Everything else is the env's own."""
 
-    def __init__(self, env, cfg):
-        self.env, self.cfg, self.steps, self.limit = env, cfg, 0, None
+    def __init__(self, env, cfg, faults=None):
+        self.env, self.cfg, self.steps, self.limit, self.faults = env, cfg, 0, None, faults
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -248,6 +274,7 @@ class Guard:
                                  f"{np.array2string(value, threshold=6)} (an env fault, not the algorithm's)")
         return obs
 
+    @ends_the_run
     def reset(self, seed=None, **kwargs):
         out = self._call("reset", seed=seed, **kwargs)
         if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[1], dict)):
@@ -257,6 +284,7 @@ class Guard:
         self.steps = 0
         return self._observation(out[0], "reset()"), out[1]
 
+    @ends_the_run
     def step(self, action):
         out = self._call("step", action)
         if not (isinstance(out, tuple) and len(out) == 5):
@@ -290,8 +318,10 @@ class Guard:
                              f"{np.array2string(out, threshold=6)} (an env fault, not the algorithm's)")
         return out
 
+    @ends_the_run
     def compute_reward(self, achieved_goal, desired_goal, info):
         return self._vectorised("compute_reward", achieved_goal, desired_goal, info)
 
+    @ends_the_run
     def compute_terminated(self, achieved_goal, desired_goal, info):
         return as_terminated(self._vectorised("compute_terminated", achieved_goal, desired_goal, info))

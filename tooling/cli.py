@@ -463,6 +463,9 @@ def report(folder, configs, failed, stop, no_plot, strict=False):
             (problems if h.get("failed") else warnings).append(
                 f"maxher.py: {'' if h.get('failed') else 'warning: '}{run_name(h['config'])} diverged: {h['diverged']}; "
                 f"its results so far are in {where} (README, errata; studies/README.md, 'Why the paper saw no advantage')")
+        elif h.get("failed"):  # an env fault ended it: its finished episodes are saved
+            problems.append(f"maxher.py: {run_name(h['config'])} failed: {h['failed']}; its {len(h['episode'])} "
+                            f"finished episodes are in {where}")
         elif h.get("collapsed"):
             paper_1d = h["config"].get("env") == "point" and h["config"].get("dim") == 1
             why = "studies/README.md, 'Why 1D runs collapse'" if paper_1d else "it learned the task, then lost it"

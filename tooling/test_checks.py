@@ -132,8 +132,14 @@ def test_a_broken_env_is_a_value_error_naming_the_method_and_what_it_returned(ho
         hist = checked_train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
         assert len(hist["episode"]) == TINY["episodes"] and np.all(np.isfinite(hist["relabel_success"]))
         return
-    with pytest.raises(ValueError, match=re.escape(fragment)):  # final: its relabelling asks compute_terminated
-        checked_train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
+    try:  # final: its relabelling asks compute_terminated
+        hist = checked_train(Config(strategy="final", **TINY), env_factory=lambda: Declared(how, after))
+    except ValueError as err:  # found before training, by the preflight
+        message = str(err)
+    else:  # during training: the run ends at the fault, failed, keeping the episodes before it
+        assert not hist["interrupted"] and len(hist["episode"]) < TINY["episodes"], hist["failed"]
+        message = hist["failed"]
+    assert fragment in message, message
 
 
 def test_a_real_gymnasium_goal_env_trains_when_gymnasium_is_installed():
@@ -276,23 +282,23 @@ import numpy as np
 
 
 class Faulty(gym.Env):
-    def __init__(self, fault):
+    def __init__(self, fault, after=0):
         box = gym.spaces.Box(-2.0, 2.0, (1,), np.float64)
         self.observation_space = gym.spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self.fault, self.t = fault, 0
+        self.fault, self.t, self.after, self.resets = fault, 0, after, 0  # after: resets before the fault comes
 
     def _obs(self, value=0.0):
         return {"observation": np.array([value]), "achieved_goal": np.zeros(1), "desired_goal": np.ones(1)}
 
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
-        self.t = 0
+        self.t, self.resets = 0, self.resets + 1
         return self._obs(np.nan if self.fault == "reset" else 0.0), {}
 
     def step(self, action):
         self.t += 1
-        late = self.t == 3
+        late = self.t == 3 and self.resets > self.after
         if late and self.fault == "raise":
             raise RuntimeError("the simulator's solver blew up")
         if late and self.fault == "interrupt":
@@ -313,6 +319,8 @@ class Faulty(gym.Env):
 
 for fault in ("reset", "step", "reward", "info", "raise", "interrupt", "exit"):
     gym.register(f"Faulty{fault.capitalize()}-v0", entry_point=lambda fault=fault: Faulty(fault), max_episode_steps=5)
+    gym.register(f"Faulty{fault.capitalize()}Later-v0", entry_point=lambda fault=fault: Faulty(fault, after=4),
+                 max_episode_steps=5)
 """
 
 
@@ -344,6 +352,33 @@ def test_an_env_fault_is_named_as_the_envs_in_one_line_in_a_run_as_in_a_sweep(fa
     assert proc.returncode == 1 and "Traceback" not in proc.stderr and "diverged" not in proc.stderr, proc.stderr
     failed = [line for line in proc.stderr.splitlines() if " failed: ValueError: " in line]
     assert len(failed) == int(seeds) and all(fragment in line for line in failed), proc.stderr
+
+
+@pytest.mark.parametrize("fault", ["Raise", "Interrupt", "Exit", "Reward"])
+@pytest.mark.parametrize("seeds", ["1", "2"])
+def test_an_env_fault_after_some_episodes_keeps_them(fault, seeds, tmp_path):
+    """Catches an env fault mid-run losing the run's finished episodes ("nothing of it was saved"): the env here
+    faults in the fourth episode of each env it makes (evaluation envs too); the run fails in one line naming the
+    fault, its finished episodes are saved, and the command exits 1 -- in a single run as in a sweep's workers."""
+    pytest.importorskip("gymnasium", reason="gymnasium is an optional extra (pip install -r requirements-test.txt)")
+    import csv
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "faultyenvs.py").write_text(FAULTY_ENVS)
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run([sys.executable, str(root / "maxher.py"), "--env", f"faultyenvs:Faulty{fault}Later-v0",
+                           "--seeds", seeds, "--episodes", "8", "--eval-every", "100", "--quiet", "--no-plot", "--out",
+                           str(tmp_path / "runs")], capture_output=True, text=True, timeout=600,
+                          env={**__import__("os").environ, "PYTHONPATH": str(tmp_path)})
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    failed = [line for line in proc.stderr.splitlines() if " failed: ValueError: the env's" in line]
+    assert len(failed) == int(seeds) and all("finished episodes are in" in line for line in failed), proc.stderr
+    for metrics in (tmp_path / "runs").glob("*/max/seed*/metrics.csv"):
+        with open(metrics) as f:
+            assert 1 <= len(list(csv.DictReader(f))) < 8, metrics  # the episodes before the fault, not the plan's
+    assert len(list((tmp_path / "runs").glob("*/max/seed*/metrics.csv"))) == int(seeds)
 
 
 def test_a_stopped_fetch_push_run_resumes_from_its_checkpoint_bit_for_bit(tmp_path):
