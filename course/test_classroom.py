@@ -13,6 +13,7 @@ import csv
 import errno
 from dataclasses import asdict as dataclasses_asdict
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -230,12 +231,39 @@ def test_the_hand_out_is_the_core_and_runs_the_walk_through_there(tmp_path):
     it with MAXHER_SIX_FILES_IN_FULL=1)."""
     classroom.release(classroom.SOURCE, tmp_path)
     assert {p.name for p in tmp_path.iterdir()} == {"exercises.ipynb", "experiments.ipynb", "maxher.py", "nets.py",
-                                                    "envs.py", "classroom.py", "grading.py"}
+                                                    "envs.py", "classroom.py", "grading.py", "requirements.txt"}
+    needs = [line.split(">=")[0] for line in (tmp_path / "requirements.txt").read_text().splitlines()
+             if line and not line.startswith("#")]
+    assert needs == ["numpy", "matplotlib", "ipykernel"]  # what the notebooks say they need, and no test tool
+    hide = nbformat.v4.new_code_cell("import sys\nfor name in ('pytest', 'nbformat', 'nbclient', 'tooling', 'studies'):\n"
+                                     "    sys.modules[name] = None  # what the hand-out does not ship: unimportable")
     nb = nbformat.read(tmp_path / "experiments.ipynb", as_version=4)
     if os.environ.get("MAXHER_SIX_FILES_IN_FULL") != "1":
         nb.cells = nb.cells[:next(i for i, c in enumerate(nb.cells) if c.source.startswith("## 5."))]
-    nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
-                            resources={"metadata": {"path": str(tmp_path)}}).execute()  # raises on a failing cell
+    exercises = nbformat.read(tmp_path / "exercises.ipynb", as_version=4)  # its setup: the cells before the first answer
+    exercises.cells = exercises.cells[:next(i for i, c in enumerate(exercises.cells)
+                                            if c.metadata.get("nbgrader", {}).get("solution"))]
+    for notebook in (nb, exercises):
+        notebook.cells.insert(0, hide)
+        nbclient.NotebookClient(notebook, timeout=900, kernel_name="python3",
+                                resources={"metadata": {"path": str(tmp_path)}}).execute()  # raises on a failing cell
+
+
+CITED = re.compile(r"(?<![\w/.-])((?:[\w-]+/)*[\w-]+\.(?:py|ipynb|md|txt|json|csv|png))(?![\w/-])")
+
+
+def test_every_path_the_hand_out_cites_is_in_it_or_named_as_the_repository_s(tmp_path):
+    """Catches a hand-out that sends its student to a file it does not hold (studies/beyond_the_paper.ipynb,
+    studies/README.md, test_maxher.py) as if it were there: each path its notebooks cite is in a fresh release
+    folder, or the sentence citing it says it is the repository's."""
+    classroom.release(classroom.SOURCE, tmp_path)
+    missing = []
+    for name in ("experiments.ipynb", "exercises.ipynb"):
+        for i, c in enumerate(nbformat.read(tmp_path / name, as_version=4).cells):
+            for sentence in re.split(r"(?<=[.!?])\s+|\n\n", c.source):
+                missing += [f"{name}, cell {i}: {path}" for path in CITED.findall(sentence)
+                            if not (tmp_path / path).exists() and "repository" not in sentence]
+    assert not missing, missing
 
 
 def filled(student, replace=None, written="My answer."):
