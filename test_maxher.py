@@ -895,11 +895,12 @@ def test_committed_notebook_carries_its_outputs_and_is_small():
     nb = nbformat.read(path, as_version=4)
     code_cells = [c for c in nb.cells if c.cell_type == "code"]
     assert all(c.get("execution_count") for c in code_cells), "run the notebook before committing it"
-    first = next(i for i, c in enumerate(nb.cells) if c.source.startswith("## 1."))
-    appendix = next(i for i, c in enumerate(nb.cells) if c.source.startswith("## Appendix"))
-    walls = [i for i, c in enumerate(nb.cells[first:appendix], first)
-             if c.cell_type == "code" and len(c.source.splitlines()) > 15]
-    assert not walls, f"cells {walls} of the paper's sections are longer than 15 lines: move the plumbing into the code"
+    helpers = next(i for i, c in enumerate(nb.cells) if c.source.startswith("## Notebook helpers"))
+    end = next(i for i, c in enumerate(nb.cells) if i > helpers and c.source.startswith("## "))
+    walls = [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and len(c.source.splitlines()) > 15
+             and not helpers < i < end]  # every cell but the helpers', the setup and the appendix too
+    assert not walls, f"cells {walls} are longer than 15 lines: move the plumbing into the code or the helpers"
+    assert sum(len(c.source.splitlines()) for c in nb.cells[helpers + 1:end] if c.cell_type == "code") <= 200
     figures = sum(bool({"image/png", "image/jpeg"} & set(o.get("data", {}))) for c in code_cells
                   for o in c.get("outputs", []))
     assert figures >= 6  # delta landscape, Fig. 1-4 for 1D and 2D, Fig. 5, Fig. 6, goal statistics

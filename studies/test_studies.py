@@ -523,6 +523,15 @@ def test_the_beyond_the_paper_notebook_executes_and_its_saved_outputs_are_curren
             assert printed(new) == printed(old), f"cell {i} prints something else now: re-run the notebook"
 
 
+def test_the_beyond_the_paper_notebook_s_code_cells_are_at_most_15_lines():
+    """Catches a wall of plumbing in the study's notebook: each code cell shows the one thing it demonstrates."""
+    import nbformat
+
+    nb = nbformat.read(Path(__file__).resolve().parent / "beyond_the_paper.ipynb", as_version=4)
+    walls = [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and len(c.source.splitlines()) > 15]
+    assert not walls, f"cells {walls} are longer than 15 lines"
+
+
 def test_fetch_push_reads_evaluations_and_smooths_them_as_its_docstring_says():
     """Catches the Push table counting the repeated rows between evaluations as evaluations, "final" or "steps to X%"
     over another window than the last 5 evaluations, and a stopped run reported as finished: a history made by hand,
