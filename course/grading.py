@@ -120,6 +120,28 @@ def read_class(folder, assignment=ASSIGNMENT):
     return out
 
 
+HIDDEN = ("### BEGIN HIDDEN TESTS", "### END HIDDEN TESTS")  # nbgrader's markers of a check cell's hidden part
+
+
+def without_hidden_judges(source):
+    """A check cell as the student's kernel runs it: each judge defined between the hidden-test markers keeps its
+    name, so that the cell's calls hand the student's values to the grader as before, but not its body (its
+    asserts and the values they expect), which the grader runs from the teacher's notebook in its own process.
+    A hook the student installs in the kernel (IPython's pre_run_cell) sees no hidden check."""
+    lines = source.split("\n")
+    marks = [i for i, line in enumerate(lines) if line.strip() in HIDDEN]
+    if len(marks) != 2:
+        return source
+    begin, end = marks
+    cut = []
+    for node in ast.parse("\n".join(lines[begin + 1:end])).body:
+        if isinstance(node, ast.FunctionDef) and any(getattr(d, "id", None) == "judge" for d in node.decorator_list):
+            cut.append((begin + node.body[0].lineno, begin + node.end_lineno, node.body[0].col_offset))
+    for first, last, indent in reversed(cut):  # 1-based lines of the region: its lines[begin + n]
+        lines[first:last + 1] = [" " * indent + "return None  # the grader runs this judge itself, from the teacher's copy"]
+    return "\n".join(lines)
+
+
 def rebuild(submission, teacher):
     """The submission on the teacher's skeleton: (notebook, [notes]).
 
@@ -173,6 +195,8 @@ def rebuild(submission, teacher):
             cell = copy.deepcopy(mine)
             if cell.cell_type == "code":
                 cell.outputs, cell.execution_count = [], None
+                if meta.get("grade"):
+                    cell.source = without_hidden_judges(cell.source)
         given, released = nbgrader_meta(theirs[grade_id]) if grade_id in theirs else {}, nbgrader_meta(blank)
         if grade_id in theirs and given != released:
             edited = sorted(k for k in set(released) | set(given) if released.get(k) != given.get(k))

@@ -848,6 +848,30 @@ def test_writes_into_the_kernel_s_connection_folder_are_bounded_and_noted(tmp_pa
     assert "one file: File too large" in text and "not stopped" not in text, text
 
 
+def test_no_hidden_check_enters_the_student_s_kernel():
+    """Catches a submission that reads the hidden checks from inside its kernel (an IPython pre_run_cell hook sees
+    every cell's source as it runs: one got 840 characters of exercise 3's hidden test into its feedback): the
+    check cells the kernel runs hold no hidden judge's body, only the calls that hand the student's values out."""
+    import ast
+
+    teacher = nbformat.read(classroom.SOURCE, as_version=4)
+    nb, _ = grading.rebuild(classroom.student_version(teacher), teacher)
+    ran = {c.metadata["nbgrader"]["grade_id"]: c.source for c in nb.cells if c.metadata.get("nbgrader", {}).get("grade")
+           and c.cell_type == "code"}
+    hidden = 0
+    for c in teacher.cells:
+        grade_id = c.metadata.get("nbgrader", {}).get("grade_id")
+        if "### BEGIN HIDDEN TESTS" not in c.source:
+            continue
+        region = c.source.split("### BEGIN HIDDEN TESTS")[1].split("### END HIDDEN TESTS")[0]
+        for node in ast.parse(region).body:
+            if isinstance(node, ast.FunctionDef) and any(getattr(d, "id", None) == "judge" for d in node.decorator_list):
+                body = ast.get_source_segment(region, node).split("\n", 1)[1]  # after the def line
+                assert f"def {node.name}(" in ran[grade_id] and body not in ran[grade_id], (grade_id, node.name)
+                hidden += 1
+    assert hidden >= 7  # the hidden judges of exercises 1-4 and 6, 8, 9
+
+
 def test_submissions_with_the_same_answers_are_flagged_and_blank_ones_are_not():
     """Catches two students handing in one notebook unseen; two blank hand-outs are the same too, and not a flag."""
     teacher = nbformat.read(classroom.SOURCE, as_version=4)
