@@ -492,10 +492,12 @@ def test_interrupted_sweep_saves_what_ran_leaves_no_worker_and_resumes_bit_for_b
     assert (run / "curves.png").is_file()
 
 
-def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(tmp_path):
+@pytest.mark.parametrize("damaged", [False, True])
+def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(damaged, tmp_path):
     """Catches --resume training a stopped run from scratch although it has a checkpoint, a resumed run whose numbers
     differ from a run never stopped, a checkpoint left behind once the run is whole, and --resume forgetting the
-    sweep's --checkpoint-every (plan.json keeps it)."""
+    sweep's --checkpoint-every (plan.json keeps it).  A checkpoint cut short (``damaged``) is said in one line and
+    the run trained from the start, to the same numbers; before, the run failed, and so did every --resume."""
     flags = ["--dim", "1", "--strategy", "max", "--episodes", "60", "--checkpoint-every", "5", "--no-plot"]
     proc = subprocess.Popen([sys.executable, str(HERE / "maxher.py"), *flags, "--out", str(tmp_path / "cut")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -509,10 +511,17 @@ def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(tmp_path):
     (run,) = (tmp_path / "cut").iterdir()
     assert (run / "max" / "seed0" / "checkpoint.pkl").is_file()
     assert json.loads((run / "plan.json").read_text())["checkpoint_every"] == 5
+    if damaged:
+        checkpoint = run / "max" / "seed0" / "checkpoint.pkl"
+        checkpoint.write_bytes(checkpoint.read_bytes()[:200])
     resumed = run_cli("--resume", run)
     assert resumed.returncode == 0, resumed.stderr
-    after = re.search(r"going on from its checkpoint, after episode (\d+)", resumed.stderr)
-    assert after and int(after.group(1)) % 5 == 0, resumed.stderr
+    if damaged:
+        assert re.search(r"max seed 0: its checkpoint is damaged \(.*\): training it from the start", resumed.stderr), \
+            resumed.stderr
+    else:
+        after = re.search(r"going on from its checkpoint, after episode (\d+)", resumed.stderr)
+        assert after and int(after.group(1)) % 5 == 0, resumed.stderr
     assert not (run / "max" / "seed0" / "checkpoint.pkl").exists()
     whole = run_cli(*flags, "--out", tmp_path / "whole")
     (reference,) = (tmp_path / "whole").iterdir()
