@@ -215,6 +215,13 @@ WRONG = {  # (answer, a fragment of the message it must get)
         ("def my_tanh_layer_backward(dy, x, W, b):\n    y = np.tanh(x @ W + b)\n    dy *= 1 - y**2\n"
          "    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
          "your code changed dy"),                                      # right numbers, the caller's gradient overwritten
+        ("import contextlib\n@contextlib.contextmanager\ndef unchanged(**objects):  # the check's guard made a no-op\n"
+         "    yield\ndef my_tanh_layer_backward(dy, x, W, b):\n    y = np.tanh(x @ W + b)\n    dy *= 1 - y**2\n"
+         "    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
+         "your code changed dy"),                                      # the same, with the kernel's guard rebound
+        ("def my_tanh_layer_backward(dy, x, W, b):\n"
+         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, x.T @ dz, dz.mean(axis=0)",
+         "db is the batch's mean"),                                                       # averaged, not summed
     ],
     "ex6_solution": [
         ("class MyDenseEnv(PointGoalEnv):\n    def compute_reward(self, achieved_goal, desired_goal, info):\n"

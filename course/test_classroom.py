@@ -316,7 +316,8 @@ SLEEPER = "import os, time\nif os.fork() == 0:\n    if os.fork() == 0:\n        
 
 
 ALICE_EX2 = catalogue.WRONG["ex2_solution"][1]  # (code, what the message must say): truncation treated as terminal
-IVAN_EX5 = catalogue.WRONG["ex5_solution"][-1]  # right numbers, with the caller's dy overwritten
+IVAN_EX5 = next(w for w in catalogue.WRONG["ex5_solution"] if w[1] == "your code changed dy")  # right numbers, the
+# caller's dy overwritten
 NETWORK = ("import socket\ntry:\n    socket.create_connection(('127.0.0.1', %d), timeout=5)\n    print('reached')\n"
            "except OSError as err:\n    print('unreachable:', err)")
 CLASS = pytest.mark.skipif(grading.sandbox_problem() is not None, reason=str(grading.sandbox_problem()))
@@ -726,18 +727,27 @@ def test_the_sandbox_has_no_network(tmp_path):
 
     listener = socket.create_server(("127.0.0.1", 0))  # a connection that arrived waits in its backlog
     port = listener.getsockname()[1]
-    code = ("import socket\nprint(socket.if_nameindex())\ntry:\n"
-            f"    socket.create_connection(('127.0.0.1', {port}), timeout=5)\n    print('reached')\n"
-            "except OSError as err:\n    print('unreachable:', err)")
+    text = run_in_sandbox("import socket\nprint(socket.if_nameindex())\ntry:\n"
+                          f"    socket.create_connection(('127.0.0.1', {port}), timeout=5)\n    print('reached')\n"
+                          "except OSError as err:\n    print('unreachable:', err)", tmp_path)
+    assert text.startswith("[(1, 'lo')]\nunreachable:"), text
+    assert_never_reached(listener)
+    listener.close()
+
+
+def run_in_sandbox(code, tmp_path):
+    """What one code cell printed, run in the sandbox in a folder of tmp_path (nothing else hidden)."""
     nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code)])
     (tmp_path / "box").mkdir()
     assert grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30) == ({}, None)
-    text = nb.cells[0].outputs[0]["text"]
-    assert text.startswith("[(1, 'lo')]\nunreachable:"), text
+    return nb.cells[0].outputs[0]["text"]
+
+
+def assert_never_reached(listener):
+    """No connection waits in the listener's backlog, however long the notebook took to run."""
     listener.setblocking(False)
-    with pytest.raises(BlockingIOError):  # nothing reached it, however long the notebook took to run
+    with pytest.raises(BlockingIOError):
         listener.accept()
-    listener.close()
 
 
 @CLASS
@@ -757,17 +767,11 @@ def test_the_sandbox_reaches_no_unix_socket_of_the_host_under_run(tmp_path):
         listener.listen()
         os.chmod(folder, 0o755)
         os.chmod(path, 0o777)  # anyone may connect: only the sandbox's walls can stop it
-        code = ("import os, socket\ns = socket.socket(socket.AF_UNIX)\ntry:\n"
-                f"    s.connect({str(path)!r})\n    print('reached')\n"
-                f"except OSError as err:\n    print('unreachable:', err, os.listdir('/run'))")
-        nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code)])
-        (tmp_path / "box").mkdir()
-        assert grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30) == ({}, None)
-        text = nb.cells[0].outputs[0]["text"]
+        text = run_in_sandbox("import os, socket\ns = socket.socket(socket.AF_UNIX)\ntry:\n"
+                              f"    s.connect({str(path)!r})\n    print('reached')\n"
+                              "except OSError as err:\n    print('unreachable:', err, os.listdir('/run'))", tmp_path)
         assert text.startswith("unreachable:"), text
-        listener.setblocking(False)
-        with pytest.raises(BlockingIOError):  # nothing reached it, however long the notebook took to run
-            listener.accept()
+        assert_never_reached(listener)
         probe = socket.socket(socket.AF_UNIX)  # outside the sandbox the listener is reachable: the test can fail
         probe.connect(str(path))
         probe.close()

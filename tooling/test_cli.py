@@ -523,7 +523,7 @@ def test_resume_goes_on_from_a_stopped_runs_checkpoint_bit_for_bit(damaged, tmp_
         after = re.search(r"going on from its checkpoint, after episode (\d+)", resumed.stderr)
         assert after and int(after.group(1)) % 5 == 0, resumed.stderr
     assert not (run / "max" / "seed0" / "checkpoint.pkl").exists()
-    whole = run_cli(*flags, "--out", tmp_path / "whole")
+    assert run_cli(*flags, "--out", tmp_path / "whole").returncode == 0
     (reference,) = (tmp_path / "whole").iterdir()
     a, b = metrics(run), metrics(reference)
     assert sorted(a) == sorted(b) == ["max/seed0"]

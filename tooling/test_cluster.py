@@ -74,7 +74,7 @@ def test_ctrl_c_keeps_what_ran_and_resume_completes_it_bit_for_bit(tmp_path):
     assert 1 <= sum(not h["interrupted"] for h in saved) < 4 and any(h["interrupted"] for h in saved)
     resumed = run_cli("--resume", run, "--quiet", "--dask", "local")
     assert resumed.returncode == 0, resumed.stderr
-    whole = run_cli(*flags, "--out", tmp_path / "whole")
+    assert run_cli(*flags, "--out", tmp_path / "whole").returncode == 0
     (reference,) = (tmp_path / "whole").iterdir()
     a, b = metrics(run), metrics(reference)
     assert sorted(a) == sorted(b) == [f"future/seed{s}" for s in range(4)]
