@@ -174,7 +174,10 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "epsilon never leaves [0.05, 1]"),                                               # forgot the floor
         (H35 + "eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\n"
          "episodes_to_floor = np.log(0.05) / np.log(0.999)\nmeasured = history['epsilon'][-1]",
-         "episodes_to_floor is off"),                                                     # not a whole number
+         "episodes_to_floor must be the smallest whole n"),                               # not a whole number
+        (H35 + "eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\n"
+         "episodes_to_floor = int(np.log(0.05) / np.log(0.999))\nmeasured = history['epsilon'][-1]",
+         "round up, not down"),                                                           # int(), not the ceiling
         ("eps_episode_35 = 0.999 ** 35\neps_step_35 = 0.05\nepisodes_to_floor = 2995\n"
          "history = train(Config(dim=1, strategy='none', episodes=35, n_eval=0, snapshot_every=0))\n"
          "measured = history['epsilon'][-1]",
