@@ -168,8 +168,10 @@ def rebuild(submission, teacher):
             extras.setdefault(anchor, []).append(extra)
     stub = classroom.student_version(teacher)
     notes = bonus
-    kernel = lambda nb: nb.metadata.get("kernelspec", {}).get("name") if isinstance(  # noqa: E731
-        nb.metadata.get("kernelspec"), dict) else nb.metadata.get("kernelspec")
+    def kernel(nb):  # the kernelspec's name (a hand-edited one may be anything)
+        spec = nb.metadata.get("kernelspec")
+        return spec.get("name") if isinstance(spec, dict) else spec
+
     if kernel(submission) not in (None, kernel(teacher)):  # (another name for a Python kernel, often: not a flag)
         notes.append(f"note: the notebook's kernel was changed to {str(kernel(submission))[:40]!r}; it was run "
                      f"with the teacher's ({kernel(teacher)!r})")

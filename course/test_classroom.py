@@ -824,19 +824,18 @@ def test_a_bonus_cell_of_the_student_s_own_and_a_changed_kernel_are_noted():
     assert "bonus" not in [g for g, _, _ in classroom.graded_cells(nb)]  # and it is graded as nothing
 
 
-FILL = """import json, os, time
+FILL = ("""import json, os, time
 folder = os.path.dirname(json.load(open('kernel.json'))['ip'])  # the kernel's connection folder, on the host's disk
 try:
     with open(os.path.join(folder, 'big'), 'wb') as f:
         f.write(bytes(150 << 20))
 except OSError as err:
-    print('one file:', err.strerror, flush=True)
-time.sleep(1)  # its output reaches the grader before the kernel is stopped
-for n in range(4):
+    print('one file:', err.strerror)""",  # a cell of its own: its output is whole before the next cell starts
+        """for n in range(4):
     with open(os.path.join(folder, f'part{n}'), 'wb') as f:
         f.write(bytes(60 << 20))
 time.sleep(30)
-print('not stopped')"""
+print('not stopped')""")
 
 
 @CLASS
@@ -844,12 +843,12 @@ def test_writes_into_the_kernel_s_connection_folder_are_bounded_and_noted(tmp_pa
     """Catches a notebook filling the grader's disk through the one folder of the host it can write (the kernel's
     sockets and the write log): 2 GB were written there, unflagged.  One file past 100 MB fails; several files past
     100 MB together stop the notebook, with the reason."""
-    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(FILL)])
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code) for code in FILL])
     (tmp_path / "box").mkdir()
     stopped, why = grading.execute(nb, str(tmp_path / "box"), [], timeout=60, limit=120, memory=2 << 30)
     assert why == "the notebook wrote more than 100 MB into the kernel's connection folder, on the grader's disk", why
-    text = "".join(o.get("text", "") for o in nb.cells[0].outputs)
-    assert "one file: File too large" in text and "not stopped" not in text, text
+    text = ["".join(o.get("text", "") for o in cell.outputs) for cell in nb.cells]
+    assert text[0] == "one file: File too large\n" and "not stopped" not in text[1], text
 
 
 def test_no_hidden_check_enters_the_student_s_kernel():

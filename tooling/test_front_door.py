@@ -36,9 +36,9 @@ COMMANDS = {
 }
 
 
-def run(argv, tmp_path, **kw):
+def run(argv):
     return subprocess.run([sys.executable, *argv], cwd=HERE, capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "MPLBACKEND": "Agg"}, **kw)
+                          env={**os.environ, "MPLBACKEND": "Agg"})
 
 
 def one_line(proc, status, fragment):
@@ -68,7 +68,7 @@ def plain_args(name, tmp_path):
 def test_a_bad_flag_is_one_line_and_status_2(name, tmp_path):
     """Catches argparse's usage block, or a command that takes an unknown flag for something else."""
     argv = COMMANDS[name][0] + plain_args(name, tmp_path) + ["--no-such-flag"]
-    one_line(run(argv, tmp_path), 2, "--no-such-flag")
+    one_line(run(argv), 2, "--no-such-flag")
 
 
 @pytest.mark.parametrize("name", COMMANDS)
@@ -83,7 +83,7 @@ def test_an_output_that_cannot_be_written_is_found_before_any_work(name, tmp_pat
     if name == "grade":
         (tmp_path / "class" / "student").mkdir(parents=True)
     start = time.monotonic()
-    line = one_line(run(argv, tmp_path), 2, UNWRITABLE)
+    line = one_line(run(argv), 2, UNWRITABLE)
     assert time.monotonic() - start < 120, f"refused only after the work: {line}"  # (the work is minutes)
 
 
@@ -120,7 +120,7 @@ def test_a_damaged_input_file_is_one_line_naming_it(name, tmp_path):
     """Catches KeyError, JSONDecodeError, UnicodeDecodeError and TypeError tracebacks from a saved study, a plan, a
     saved against.json, the saved digests, an edited grades.csv and a teacher's notebook cut short."""
     argv, fragment = damaged(name, tmp_path)
-    one_line(run(argv, tmp_path), 2, fragment)
+    one_line(run(argv), 2, fragment)
 
 
 def cpu_seconds(pid):
