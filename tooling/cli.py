@@ -398,7 +398,7 @@ def train_locked(args, folder, configs, dims, remote=None):
             print(f"runs saved: {len(configs) - len(todo) + n}/{len(configs)}", file=sys.stderr, flush=True)
 
     def run_failed(cfg, why):
-        failed.append(f"maxher.py: {run_name(cfg)} failed: {why}; nothing of it was saved")
+        failed.append(f"maxher.py: {run_name(cfg)} failed: {why}; {kept(checkpoints(cfg))}")
 
     with stop_on_signals() as stop:
         def should_stop():
@@ -406,9 +406,14 @@ def train_locked(args, folder, configs, dims, remote=None):
 
         if todo and args.dask is not None:
             with contextlib.ExitStack() as local:  # --dask local: a LocalCluster of no more workers than runs
-                executor, stop_runs = remote or on_cluster(local, "local", workers_for(args.jobs, len(todo)))
-                run_many(todo, on_done=run_done, should_stop=should_stop, on_fail=run_failed, executor=executor,
-                         stop=stop_runs, checkpoints=checkpoints)
+                try:
+                    executor, stop_runs = remote or on_cluster(local, "local", workers_for(args.jobs, len(todo)))
+                except RuntimeError:  # "Nanny failed to start": a stop signal reached its workers as they started
+                    if not stop.is_set():
+                        raise
+                else:
+                    run_many(todo, on_done=run_done, should_stop=should_stop, on_fail=run_failed, executor=executor,
+                             stop=stop_runs, checkpoints=checkpoints)
         elif len(todo) == 1:
             try:
                 run_done(1, train_reporting(todo[0], should_stop, checkpoints(todo[0]), progress))
@@ -422,6 +427,18 @@ def train_locked(args, folder, configs, dims, remote=None):
         if write_error:
             raise write_error[0]
         return report(folder, configs, failed, stop, args.no_plot, args.strict)
+
+
+def kept(checkpoint):
+    """What a failed run leaves: its checkpoint, which --resume goes on from, or nothing.  (A Dask worker writes it
+    where the client's run folder is on the worker's machine: here only on this machine or a shared file system.)"""
+    try:
+        head = checkpoint.read() if checkpoint else None
+    except ValueError:
+        head = None
+    if not head:
+        return "nothing of it was saved"
+    return f"its checkpoint after episode {head['episode']:,} is in its folder, and --resume goes on from it"
 
 
 class Progress:

@@ -15,15 +15,23 @@ default 3), then the run fails with one line (``KilledWorker: ...``).
 """
 
 import contextlib
+import functools
+import os
 import re
-import signal
 import socket
 import struct
+import threading
 import uuid
 
+ASK_WAIT = 2.0  # seconds any other call to the scheduler may take (a frozen one never answers; runs.py gives up)
 HANDSHAKE_WAIT = 10.0  # seconds a scheduler has to open its handshake (the documented limit of --dask ADDRESS)
 ADDRESS = re.compile(r"(?:tcp://)?(?P<host>\[[0-9a-fA-F:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252}[A-Za-z0-9])?):"
                      r"(?P<port>[0-9]{1,5})")
+
+
+# A worker preload's text (distributed.preloading runs it in each worker process as it starts): a terminal's Ctrl-C
+# reaches the whole process group, and the sweep stops its runs itself (``stop``), keeping what they did.
+IGNORE_SIGINT = "import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
 
 
 def distributed():
@@ -86,6 +94,38 @@ def quiet_dask():
             logging.getLogger(name).setLevel(level)
 
 
+def bounded(call, wait=ASK_WAIT):
+    """``call()`` on a thread of its own, waited for at most ``wait`` seconds: True if it returned in time.  Its
+    errors are dropped: a scheduler that does not answer is found by the next question (runs._workers)."""
+    def quietly():
+        with contextlib.suppress(Exception):
+            call()
+
+    thread = threading.Thread(target=quietly, daemon=True)
+    thread.start()
+    thread.join(wait)
+    return not thread.is_alive()
+
+
+@contextlib.contextmanager
+def quietly_started(make):
+    """``make()``'s cluster, its worker processes started with /dev/null as their stderr: a stop signal that reaches
+    a worker before its preload (IGNORE_SIGINT) has run ends it, and its KeyboardInterrupt traceback is not this
+    command's to print.  This process never ignores a stop: the caller sees the signal, and then the failed start."""
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        try:
+            made = make()
+        finally:
+            os.dup2(saved, 2)
+    finally:
+        os.close(saved)
+    with made:
+        yield made
+
+
 @contextlib.contextmanager
 def connect(address, workers=1):
     """(executor, stop) for the scheduler at ``address``, or for a LocalCluster of ``workers`` single-threaded
@@ -95,22 +135,19 @@ def connect(address, workers=1):
     with contextlib.ExitStack() as stack:
         stack.enter_context(quiet_dask())
         if address == "local":
-            # The workers are started ignoring SIGINT, which stays so across exec: a terminal's Ctrl-C reaches
-            # the whole process group, and the sweep stops its runs itself (``stop``), keeping what they did.
-            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-            try:
-                target = stack.enter_context(dd.LocalCluster(
-                    n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None))
-            finally:
-                signal.signal(signal.SIGINT, previous)
+            target = stack.enter_context(quietly_started(lambda: dd.LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                preload=[IGNORE_SIGINT])))
         else:
             probe_scheduler(address)  # first: Dask itself would hang on a silent peer, or read HTTP as a length
             target = address
         try:
-            client = stack.enter_context(dd.Client(target, timeout="10s", set_as_default=False))
+            client = dd.Client(target, timeout="10s", set_as_default=False)
         except (OSError, TimeoutError, ValueError) as err:
             raise ValueError(f"--dask {address}: no Dask scheduler answered there ({type(err).__name__}: "
                              f"{' '.join(str(err).split())[:160]})") from None
+        stack.callback(bounded, lambda: client.close(timeout=ASK_WAIT))  # closed, even by a frozen scheduler
         stop = dd.Event(f"maxher-stop-{uuid.uuid4().hex}", client=client)
-        stop.workers = lambda: len(client.nthreads())  # how many workers the scheduler has now (run_many asks)
+        stop.set = functools.partial(bounded, stop.set)  # here only: a worker's copy is the plain Event (its name)
+        stop.workers = lambda: len(client.nthreads(callback_timeout=ASK_WAIT))  # the scheduler's workers (run_many)
         yield client.get_executor(), stop

@@ -24,6 +24,7 @@ from maxher import (METRICS, STOP_SIGNALS, STRATEGIES, die_with_parent, metrics_
 from nets import atomic_write, atomic_write_text
 from tooling import json_text, variants  # noqa: F401  (variants: the registry below holds the repository's strategies)
 from tooling.checks import checked_train
+from tooling.cluster import bounded
 from tooling.recipe import agent_of
 from tooling.record import TRUTH
 
@@ -295,11 +296,8 @@ def _run_on(executor, configs, should_stop, stop, outcomes, checkpoints=lambda c
                 deadline = now + STOP_GRACE
             if hasattr(stop, "workers") and now >= asked + (1 if stopping else 5):  # no worker: no run ever ends
                 asked, workers = now, _workers(stop)
-                alone_since = (alone_since or now) if workers == 0 else None
-            late = deadline and now >= deadline + (0 if workers <= 0 else STOP_LIMIT - STOP_GRACE)
-            why = ("no Dask worker brought it back within {:.0f} s of the stop".format(now - deadline + STOP_GRACE)
-                   if late else f"the Dask cluster has had no worker for {WORKERLESS:g} s" if alone_since and
-                   now - alone_since >= WORKERLESS else None)
+                alone_since = (alone_since or now) if workers <= 0 else None  # none, or a scheduler that is silent
+            why = _given_up(now, deadline, workers, alone_since, silent=workers < 0 and hasattr(stop, "workers"))
             if why:
                 for future in sorted(pending, key=futures.get):
                     outcomes.lost(configs[futures[future]], why)
@@ -319,10 +317,21 @@ def _run_on(executor, configs, should_stop, stop, outcomes, checkpoints=lambda c
                     outcomes.finished(i, result)
                 else:
                     outcomes.lost(configs[i], " ".join(str(result).split())[:300])
-    finally:
-        for future in pending:  # the caller is going (an exception, a stop without ``stop``): nothing left queued
-            future.cancel()
+    finally:  # the caller is going (an exception, a stop without ``stop``): nothing left queued
+        bounded(lambda: [future.cancel() for future in pending])  # a Dask future's cancel asks its scheduler
     return outcomes.histories()
+
+
+def _given_up(now, deadline, workers, alone_since, silent):
+    """Why _run_on gives up its unfinished runs now, or None; ``silent``: the scheduler did not answer its last
+    question (frozen, or its host gone without closing the connection)."""
+    if deadline and now >= deadline + (0 if workers <= 0 else STOP_LIMIT - STOP_GRACE):
+        return (f"no Dask worker brought it back within {now - deadline + STOP_GRACE:.0f} s of the stop"
+                + (" (its scheduler does not answer)" if silent else ""))
+    if alone_since and now - alone_since >= WORKERLESS:
+        return (f"the Dask scheduler has not answered for {WORKERLESS:g} s" if silent else
+                f"the Dask cluster has had no worker for {WORKERLESS:g} s")
+    return None
 
 
 def _workers(stop):

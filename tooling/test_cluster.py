@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from tooling import cluster, runs
-from tooling.test_cli import interrupted_cli, metrics, run_cli
+from tooling.test_cli import interrupted_cli, metrics, run_cli, session_processes
 from tooling.config import RunConfig as Config
 
 distributed = pytest.importorskip("distributed", reason="Dask's distributed is an optional extra "
@@ -235,6 +235,13 @@ def test_a_lost_scheduler_fails_every_unfinished_run_in_one_line_each_and_exits_
     assert "Traceback" not in err and "Failed to reconnect" not in err, err
     lost = [line for line in err.splitlines() if "its Dask task was cancelled (the scheduler was lost" in line]
     assert 1 <= len(lost) <= 4 and "to run them again: python maxher.py --resume" in err, err
+    (run,) = tmp_path.iterdir()
+    for line in lost:  # the workers share this file system: a checkpoint they wrote is said, and kept
+        seed = re.search(r"max seed (\d+) failed", line)[1]
+        checkpoint = run / "max" / f"seed{seed}" / runs.CHECKPOINT
+        said = re.search(r"its checkpoint after episode ([\d,]+) is in its folder, and --resume goes on from it", line)
+        assert (said is not None) == checkpoint.exists(), (line, checkpoint.exists())
+        assert said or line.endswith("nothing of it was saved"), line
 
 
 def test_a_stop_with_no_live_worker_returns_within_seconds(scheduler, tmp_path):
@@ -251,3 +258,41 @@ def test_a_stop_with_no_live_worker_returns_within_seconds(scheduler, tmp_path):
     assert err.count("failed: no Dask worker brought it back within 1") == 4, err  # 10 s and a poll's part
     assert "maxher.py: stopped by SIGINT: " in err and "--resume" in err
 
+
+
+@pytest.mark.parametrize("stopped", [True, False], ids=["then Ctrl-C", "no stop"])
+def test_a_frozen_scheduler_never_hangs_the_command(scheduler, tmp_path, stopped):
+    """Catches a command blocked for ever on a scheduler that stopped answering (SIGSTOP: a host gone without
+    closing its connections) in a call with no timeout, with or without a Ctrl-C."""
+    address, sched, _ = scheduler
+    proc = started_cli(tmp_path, "--seeds", "4", "--episodes", "300", "--dim", "2", "--jobs", "2", "--dask", address)
+    time.sleep(3)
+    os.killpg(sched.pid, signal.SIGSTOP)
+    if stopped:
+        time.sleep(1)
+        os.kill(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=600)  # a hang guard only: the give-ups are runs.STOP_GRACE, runs.WORKERLESS
+    assert "Traceback" not in err, err
+    if stopped:
+        assert proc.returncode == 130 and "maxher.py: stopped by SIGINT: " in err, err
+        lost = "failed: no Dask worker brought it back within 1"  # 10 s and a question's part
+        assert all("(its scheduler does not answer)" in line for line in err.splitlines() if lost in line), err
+    else:
+        assert proc.returncode == 1, err
+        lost = f"failed: the Dask scheduler has not answered for {runs.WORKERLESS:g} s"
+    assert 1 <= err.count(lost) <= 4 and "--resume" in err, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stop_while_the_local_cluster_starts_is_honoured(tmp_path, sig):
+    """Catches a Ctrl-C dropped while the LocalCluster starts (SIGINT was ignored then) and the sweep run to its
+    end, or SIGTERM then ending in Dask's "Nanny failed to start" traceback: the signal is sent to the whole
+    group as soon as plan.json is written, which is just before the cluster starts."""
+    proc = started_cli(tmp_path, "--seeds", "4", "--episodes", "300", "--dim", "2", "--jobs", "2", "--dask", "local")
+    os.killpg(proc.pid, sig)
+    out, err = proc.communicate(timeout=600)
+    time.sleep(0.2)
+    assert proc.returncode == 128 + sig, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert f"maxher.py: stopped by {signal.Signals(sig).name}: " in err, err
+    assert not session_processes(proc.pid)
