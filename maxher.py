@@ -13,7 +13,7 @@ Algorithm 1 of "Efficient Goal Selection Method for Hindsight Experience Replay"
      493  STRATEGIES ........ the one registry of goal strategies, relabel(ep, ctx) -> (t, goals)
      575  train ............. the episode loop of Algorithm 1, line by line
      667  Recorder .......... metrics by name, the paper's evaluation, Q-landscape snapshots
-    1105  main .............. python maxher.py --dim 1 --strategy max: runs over seeds, table, CSV, figure
+    1104  main .............. python maxher.py --dim 1 --strategy max: runs over seeds, table, CSV, figure
 
 This file, nets.py and envs.py stand alone (NumPy, and matplotlib for figures).  The repository's tooling/ extends
 them -- other tasks and its config (tooling/config.py), OpenAI baselines' recipe (tooling/recipe.py), strategies
@@ -667,8 +667,7 @@ EVALUATED = ("eval_success", "eval_return", "eval_success_any", "eval_success_la
 class Recorder:
     """train()'s recording hook: per-episode metrics by name (METRICS), the paper's evaluation, Q-landscape snapshots.
     A replacement (``train(cfg, recorder=...)``; the repository's is tooling/record.py's) is built the same way and has
-    the same attributes.
-    """
+    the same attributes."""
 
     record_paths = False  # whether evaluations at snapshots keep their episodes' paths (for a subclass that reads them)
 
@@ -682,12 +681,10 @@ class Recorder:
         self.poll = never  # train() sets its Schedule.poll: a stop reaches the evaluation episodes
         self.interrupted = False
         self.above = 0  # consecutive episodes with the critic loss beyond what Q's range allows
-        reward_range = getattr(env, "reward_range", None)
-        if reward_range is None:
-            self.loss_limit = np.inf  # no range to judge by
-        else:
-            lo, hi = target_bounds(dataclasses.replace(cfg, clip_target=True), reward_range)
-            self.loss_limit = (DIVERGED_SPAN * (hi - lo)) ** 2
+        reward_range = getattr(env, "reward_range", None)  # None: no range to judge by, no limit
+        lo, hi = (0, np.inf) if reward_range is None else target_bounds(dataclasses.replace(cfg, clip_target=True),
+                                                                         reward_range)
+        self.loss_limit = (DIVERGED_SPAN * (hi - lo)) ** 2
         self.start = time.perf_counter()
 
     def record(self, episode, E, ep, relabelled, agent, eps):
@@ -765,14 +762,12 @@ def evaluation_due(episode, eval_every, episodes):
 def collapse(eval_success, reached, task_episodes):
     """'reached 0.9 ... ended at 0.29' if a run that reached 0.9 evaluation success ends (its last 10 episodes) below
     COLLAPSED_BELOW, else None.  Judged only for a run of at least half its task's default length and 10 episodes
-    past its first 90%, so that the end it is judged by is not the episodes that reached it.
-    """
+    past its first 90%, so that the end it is judged by is not the episodes that reached it."""
     if reached is None or len(eval_success) < max(reached + 10, task_episodes // 2):
         return None
     final = float(np.mean(eval_success[-10:]))
-    if not final < COLLAPSED_BELOW:
-        return None
-    return f"it reached 0.9 evaluation success at episode {reached} but ended at {final:.2f}"
+    return f"it reached 0.9 evaluation success at episode {reached} but ended at {final:.2f}" \
+        if final < COLLAPSED_BELOW else None
 
 
 def first_reach(curve, level=0.9):
@@ -804,9 +799,14 @@ def bootstrap_ci(x, stat, rng, n_boot=10_000, level=0.95):
     return _percentiles(_bootstrap(x, stat, rng, n_boot), level)
 
 
-def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95):
-    """Percentile bootstrap CI of stat(x) - stat(y), each group resampled on its own (x first, then y)."""
-    return _percentiles(_bootstrap(x, stat, rng, n_boot) - _bootstrap(y, stat, rng, n_boot), level)
+def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95, paired=False):
+    """Percentile bootstrap CI of stat(x) - stat(y): each group resampled on its own (x first, then y), or, if
+    ``paired`` (x[i] and y[i] share seed i), both at the same resampled indices, so a seed's own luck cancels."""
+    if not paired:
+        return _percentiles(_bootstrap(x, stat, rng, n_boot) - _bootstrap(y, stat, rng, n_boot), level)
+    require((len(x) == len(y), f"paired groups need one run per seed in each: x has {len(x)} runs, y {len(y)}"))
+    diff = lambda runs, axis: stat(runs[..., 0], axis=axis) - stat(runs[..., 1], axis=axis)  # noqa: E731
+    return _percentiles(_bootstrap(np.stack([x, y], axis=-1), diff, rng, n_boot), level)  # rows: (x[i], y[i])
 
 
 def _bootstrap(x, stat, rng, n_boot):
@@ -1070,8 +1070,7 @@ def run_seeds(configs, jobs=2, on_done=lambda hist: None, should_stop=never):
     """Train every config in at most ``jobs`` worker processes (never more than runs or usable CPUs); the histories
     in input order, the same numbers for any ``jobs``.  Once ``should_stop()``, no run starts and the running ones
     stop at their last finished episode.  A dead worker raises BrokenProcessPool, after on_done of every run that
-    finished; the pool's other workers are killed.
-    """
+    finished; the pool's other workers are killed."""
     workers, histories = workers_for(jobs, len(configs)), {}
     if workers == 1:
         for i, cfg in enumerate(configs):

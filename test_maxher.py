@@ -1182,7 +1182,7 @@ def test_run_seeds_interrupted_in_a_notebook_stops_its_workers_at_once(tmp_path)
 
 def test_bootstrap_intervals():
     """Catches bootstrap intervals (exercise 9's and the studies') that do not approach the normal-theory interval,
-    or a difference that resamples the groups together."""
+    or a difference that resamples the groups together (unless paired by seed: then narrower with a shared seed effect)."""
     rng = np.random.default_rng(0)
     assert maxher.bootstrap_ci([4.0] * 7, np.median, rng) == (4.0, 4.0)
     x = np.random.default_rng(1).normal(10.0, 2.0, size=400)
@@ -1191,3 +1191,9 @@ def test_bootstrap_intervals():
     assert lo == pytest.approx(x.mean() - half, abs=0.1 * half) and hi == pytest.approx(x.mean() + half, abs=0.1 * half)
     lo, hi = maxher.bootstrap_diff_ci(x + 5.0, x, np.mean, rng)
     assert lo < 5.0 < hi and hi - lo == pytest.approx(math.sqrt(2) * 2 * half, rel=0.15)
+    w = lambda a, b, paired: np.ptp(maxher.bootstrap_diff_ci(a, b, np.mean, rng, paired=paired))  # noqa: E731
+    luck, (e1, e2, e3, e4) = np.random.default_rng(2).normal(size=20), np.random.default_rng(3).normal(size=(4, 20))
+    assert w(luck + 0.2 * e1, luck + 0.2 * e2, True) < 0.5 * w(luck + 0.2 * e1, luck + 0.2 * e2, False)  # seed luck
+    assert w(e3, e4, True) == pytest.approx(w(e3, e4, False), rel=0.2)  # independent pairs: about as wide
+    with pytest.raises(ValueError, match="x has 20 runs, y 19"):
+        maxher.bootstrap_diff_ci(e3, e4[:-1], np.mean, rng, paired=True)

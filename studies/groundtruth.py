@@ -34,8 +34,8 @@ import numpy as np
 
 from maxher import COLOURS, STRATEGIES, legend_below
 from nets import atomic_write
-from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, open_study, probe_writable, progress_path, study_configs,
-                           study_parser, train_groups, write_results)
+from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, open_study, paired_by_seed, probe_writable, progress_path,
+                           study_configs, study_parser, train_groups, write_results)
 from tooling.runs import run_many
 from tooling.config import RunConfig
 
@@ -55,15 +55,16 @@ def run_numbers(hist):
 
 
 def curves(runs, key):
-    """{strategy: (episodes, (seeds, episodes) array with NaN where undefined)}."""
+    """{strategy: (episodes, (seeds, episodes) array with NaN where undefined, the seed of each of its rows)}."""
     out = {}
     for r in runs:
         out.setdefault(r["strategy"], []).append(r)
     table = {}
     for strategy, rs in out.items():
         episodes = rs[0]["episode"]
-        values = np.array([[np.nan if v is None else v for v in r[key]] for r in rs if r["episode"] == episodes])
-        table[strategy] = (np.array(episodes), values)
+        rs = [r for r in rs if r["episode"] == episodes]
+        values = np.array([[np.nan if v is None else v for v in r[key]] for r in rs])
+        table[strategy] = (np.array(episodes), values, [r["seed"] for r in rs])
     return {s: table[s] for s in STRATEGIES if s in table}
 
 
@@ -76,7 +77,7 @@ def analyse(runs_by_task, at, rng):
         for key, _ in MEASURES:
             rows = {}
             table = curves(runs, key)
-            for strategy, (episodes, values) in table.items():
+            for strategy, (episodes, values, seeds) in table.items():
                 row = {"seeds": len(values)}
                 for e in at[task]:
                     col = values[:, list(episodes).index(e)] if e in episodes else np.array([])
@@ -84,15 +85,17 @@ def analyse(runs_by_task, at, rng):
                     row[f"at_{e}"] = (float(col.mean()), bootstrap_ci(col, np.mean, rng)) if len(col) > 1 else None
                 with np.errstate(invalid="ignore"):
                     area = np.nanmean(values, axis=1)
-                area = area[np.isfinite(area)]
+                areas = [{"seed": seed, "area": a} for seed, a in zip(seeds, area) if np.isfinite(a)]
+                area = np.array([a["area"] for a in areas])
                 row["area"] = (float(area.mean()), bootstrap_ci(area, np.mean, rng)) if len(area) > 1 else None
-                rows[strategy] = (row, area)
+                rows[strategy] = (row, areas)
             base = rows.get("max")
             result = {}
-            for strategy, (row, area) in rows.items():
-                if base is not None and strategy != "max" and len(area) > 1 and len(base[1]) > 1:
-                    row["area_minus_max"] = (float(area.mean() - base[1].mean()),
-                                             bootstrap_diff_ci(area, base[1], np.mean, rng))
+            for strategy, (row, areas) in rows.items():
+                pairs = paired_by_seed(areas, base[1], "area") if base is not None else ([], [])
+                if strategy != "max" and len(pairs[0]) > 1:  # the same seeds: paired by seed
+                    row["area_minus_max"] = (float(np.mean(pairs[0]) - np.mean(pairs[1])),
+                                             bootstrap_diff_ci(*pairs, np.mean, rng, paired=True))
                 result[strategy] = row
             out[task][key] = result
     return out
@@ -131,7 +134,7 @@ def figure(runs_by_task, rng, path=None):
     fig, axes = plt.subplots(len(runs_by_task), 3, figsize=(13, 3.6 * len(runs_by_task)), squeeze=False)
     for row, (task, runs) in zip(axes, runs_by_task.items()):
         for ax, (key, label) in zip(row, MEASURES):
-            for strategy, (episodes, values) in curves(runs, key).items():
+            for strategy, (episodes, values, _) in curves(runs, key).items():
                 if strategy not in ("none", "final", "future", "episode", "max", "max-soft"):
                     continue
                 mean = np.array([np.nanmean(c) if np.isfinite(c).any() else np.nan for c in values.T])

@@ -250,6 +250,14 @@ def run_numbers(hist):
             "auc": float(np.mean(hist["eval_success"])), "diverged": hist["diverged"]}
 
 
+def paired_by_seed(runs, base, key):
+    """(runs' ``key``, base's ``key``) over the seeds both groups have, in seed order: two groups run on the same
+    seeds are pairs (maxher.bootstrap_diff_ci(..., paired=True)); a seed one group lacks (a failed run) is left out."""
+    x, y = ({r["seed"]: r[key] for r in rs} for rs in (runs, base))
+    seeds = sorted(x.keys() & y.keys())
+    return [x[s] for s in seeds], [y[s] for s in seeds]
+
+
 def analyse(runs, rng):
     """Per task and strategy: medians, means and CIs, and the comparison with future."""
     table = {}
@@ -269,8 +277,8 @@ def analyse(runs, rng):
                    "auc": float(np.mean(auc)), "auc_ci": bootstrap_ci(auc, np.mean, rng)}
             if strategy != "future":
                 u, p = mann_whitney_u(e90, [r["episodes_to_90"] for r in base])
-                row.update(u_vs_future=u, p_vs_future=p,
-                           auc_diff_ci=bootstrap_diff_ci(auc, [r["auc"] for r in base], np.mean, rng))
+                row.update(u_vs_future=u, p_vs_future=p,  # the same seeds: the AUC difference is paired by seed
+                           auc_diff_ci=bootstrap_diff_ci(*paired_by_seed(rs, base, "auc"), np.mean, rng, paired=True))
             rows[strategy] = row
         table[task] = rows
     control = np.random.default_rng(1)  # a stream of its own: the comparisons above keep their draws
@@ -278,10 +286,10 @@ def analyse(runs, rng):
         soft = [r for r in task_runs if r["strategy"] == "max-soft"]
         plain = [r for r in task_runs if r["strategy"] == "episode"]
         if soft and plain:  # max-soft against its alpha = 0 control: what the Bellman error adds
-            auc_s, auc_e = [r["auc"] for r in soft], [r["auc"] for r in plain]
+            auc_s, auc_e = paired_by_seed(soft, plain, "auc")
             table[task]["max-soft"]["vs_episode"] = {
                 "auc_diff": float(np.mean(auc_s) - np.mean(auc_e)),
-                "auc_diff_ci": bootstrap_diff_ci(auc_s, auc_e, np.mean, control),
+                "auc_diff_ci": bootstrap_diff_ci(auc_s, auc_e, np.mean, control, paired=True),
                 "p": mann_whitney_u([r["episodes_to_90"] for r in soft], [r["episodes_to_90"] for r in plain])[1]}
     return table
 
