@@ -38,9 +38,9 @@ history = train(Config(dim=1, strategy="none", episodes=35, eps_schedule="episod
 measured = float(history["epsilon"][34])
 """],
     "ex5_solution": ["""
-def my_tanh_layer_backward(dy, x, W, b):
-    y = np.tanh(np.einsum("bi,io->bo", x, W) + b)
-    dz = dy - dy * y * y
+def my_sigmoid_layer_backward(dy, x, W, b):
+    y = 1.0 / (1.0 + np.exp(-np.einsum("bi,io->bo", x, W) - b))
+    dz = dy * y - dy * y * y
     return np.einsum("bo,io->bi", dz, W), np.einsum("bi,bo->io", x, dz), np.add.reduce(dz, axis=0)
 """],
     "ex6_solution": ["""
@@ -87,7 +87,7 @@ for strategy in ("future", "window"):
     runs = run_seeds([Config(dim=1, strategy=strategy, episodes=40, seed=s, snapshot_every=0) for s in seeds], jobs=2)
     auc[strategy] = [np.mean(h["eval_success"]) for h in runs]
     histories += runs
-diff_ci = tuple(bootstrap_diff_ci(auc["window"], auc["future"], np.mean, np.random.default_rng(0)))
+diff_ci = tuple(bootstrap_diff_ci(auc["window"], auc["future"], np.mean, np.random.default_rng(0), paired=True))
 """],
 }
 
@@ -98,7 +98,7 @@ RUNS = ("STRATEGIES['window'] = Strategy(relabel_window, goals=lambda k: k, uses
         "histories = run_seeds([Config(dim=1, strategy=s, episodes=40, seed=100 + i, snapshot_every=0)\n"
         "                      for s in ('future', 'window') for i in range(4)], jobs=2)\n")
 AUC = "auc = {s: [float(np.mean(h['eval_success'])) for h in histories if h['config']['strategy'] == s] for s in ('future', 'window')}\n"
-CI = "diff_ci = bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0))\n"
+CI = "diff_ci = bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0), paired=True)\n"
 
 WRONG = {  # (answer, a fragment of the message it must get)
     "ex1_solution": [
@@ -197,33 +197,33 @@ WRONG = {  # (answer, a fragment of the message it must get)
          "hidden differs"),                                                               # changed another setting
     ],
     "ex5_solution": [
-        ("def my_tanh_layer_backward(dy, x, W, b):\n"
-         "    dz = dy * (1.0 - np.tanh(x @ W + b) ** 2)\n    return [dz @ W.T, x.T @ dz, dz.sum(axis=0)]",
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n"
+         "    y = 1 / (1 + np.exp(-(x @ W + b)))\n    dz = dy * y * (1 - y)\n    return [dz @ W.T, x.T @ dz, dz.sum(axis=0)]",
          "return the three gradients"),                                                   # a list, not a tuple
-        ("def my_tanh_layer_backward(dy, x, W, b):\n    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
-         "dx is wrong"),                                                                  # forgot tanh'
-        ("def my_tanh_layer_backward(dy, x, W, b):\n"
-         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=1)",
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
+         "dx is wrong"),                                                                  # forgot sigma'
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n"
+         "    y = 1 / (1 + np.exp(-(x @ W + b)))\n    dz = dy * y * (1 - y)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=1)",
          "db must have the shape of b"),                                                  # wrong axis
-        ("def my_tanh_layer_backward(dy, x, W, b):\n"
-         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, dz.T @ x, dz.sum(axis=0)",
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n"
+         "    y = 1 / (1 + np.exp(-(x @ W + b)))\n    dz = dy * y * (1 - y)\n    return dz @ W.T, dz.T @ x, dz.sum(axis=0)",
          "dW must have the shape of W"),                                                  # transposed
-        ("def my_tanh_layer_backward(dy, x, W, b):\n"
-         "    dz = dy * (1 - np.tanh(x) ** 2).sum(axis=1, keepdims=True)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=0)",
-         "is wrong"),                                                                     # tanh' of the input
-        ("def my_tanh_layer_backward(dy, x, W, b):\n"
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n"
+         "    s = 1 / (1 + np.exp(-x))\n    dz = dy * (s * (1 - s)).sum(axis=1, keepdims=True)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=0)",
+         "is wrong"),                                                                     # sigma' of the input
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n"
          "    x *= 1.0\n    x += 0.0 * x\n    x[0, 0] += 1e-3\n"
-         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=0)",
+         "    y = 1 / (1 + np.exp(-(x @ W + b)))\n    dz = dy * y * (1 - y)\n    return dz @ W.T, x.T @ dz, dz.sum(axis=0)",
          "your code changed x"),                                                          # writes into its input
-        ("def my_tanh_layer_backward(dy, x, W, b):\n    y = np.tanh(x @ W + b)\n    dy *= 1 - y**2\n"
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n    y = 1 / (1 + np.exp(-(x @ W + b)))\n    dy *= y * (1 - y)\n"
          "    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
          "your code changed dy"),                                      # right numbers, the caller's gradient overwritten
         ("import contextlib\n@contextlib.contextmanager\ndef unchanged(**objects):  # the check's guard made a no-op\n"
-         "    yield\ndef my_tanh_layer_backward(dy, x, W, b):\n    y = np.tanh(x @ W + b)\n    dy *= 1 - y**2\n"
+         "    yield\ndef my_sigmoid_layer_backward(dy, x, W, b):\n    y = 1 / (1 + np.exp(-(x @ W + b)))\n    dy *= y * (1 - y)\n"
          "    return dy @ W.T, x.T @ dy, dy.sum(axis=0)",
          "your code changed dy"),                                      # the same, with the kernel's guard rebound
-        ("def my_tanh_layer_backward(dy, x, W, b):\n"
-         "    dz = dy * (1 - np.tanh(x @ W + b) ** 2)\n    return dz @ W.T, x.T @ dz, dz.mean(axis=0)",
+        ("def my_sigmoid_layer_backward(dy, x, W, b):\n"
+         "    y = 1 / (1 + np.exp(-(x @ W + b)))\n    dz = dy * y * (1 - y)\n    return dz @ W.T, x.T @ dz, dz.mean(axis=0)",
          "db is the batch's mean"),                                                       # averaged, not summed
     ],
     "ex6_solution": [
@@ -321,8 +321,10 @@ WRONG = {  # (answer, a fragment of the message it must get)
         (RUNS + AUC + "diff_ci = (float(np.mean(auc['window']) - np.mean(auc['future'])) - 0.1, "
          "float(np.mean(auc['window']) - np.mean(auc['future'])) + 0.1)",
          "diff_ci must come from bootstrap_diff_ci"),                              # an interval made up
-        (RUNS + AUC + "diff_ci = bootstrap_diff_ci(auc['future'], auc['window'], np.mean, np.random.default_rng(0))",
-         "diff_ci must come from bootstrap_diff_ci"),                              # future - window
+        (RUNS + AUC + "diff_ci = bootstrap_diff_ci(auc['future'], auc['window'], np.mean, np.random.default_rng(0), "
+         "paired=True)", "diff_ci must come from bootstrap_diff_ci"),               # future - window
+        (RUNS + AUC + "diff_ci = bootstrap_diff_ci(auc['window'], auc['future'], np.mean, np.random.default_rng(0))",
+         "paired=True"),                                                           # the groups resampled apart
         (RUNS.replace("seed=100 + i", "seed=(100 if s == 'future' else 200) + i") + AUC + CI,
          "run both strategies on the same seeds"),                                       # unpaired seeds
         (RUNS.replace("episodes=40", "episodes=40 if s == 'future' else 30") + AUC + CI,

@@ -226,12 +226,12 @@ def first_difference(config, free):
     return next((k for k in default if k not in free and config.get(k) != default[k]), None)
 
 
-def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95):
+def bootstrap_diff_ci(x, y, stat, rng, n_boot=10_000, level=0.95, paired=False):
     """maxher.bootstrap_diff_ci, exercise 9's interval (experiments.ipynb, section 5, shows it): the core is imported
     at the first call, as this module imports nothing of the project when it loads."""
     from maxher import bootstrap_diff_ci as interval
 
-    return interval(x, y, stat, rng, n_boot, level)
+    return interval(x, y, stat, rng, n_boot, level, paired=paired)
 
 
 def constant_critic_agent(c, gamma=0.5):
@@ -367,7 +367,8 @@ def main(argv=None):
     g.add_argument("--out", default="graded", help="the folder to write grades, totals, feedback and written answers to")
     g.add_argument("--timeout", type=int, default=120, help="seconds a cell may run (default 120)")
     g.add_argument("--limit", type=int, default=600, help="seconds a whole submission may run (default 600)")
-    g.add_argument("--memory", default="4G", help="address space per submission, e.g. 4G or 1500M (default 4G)")
+    g.add_argument("--memory", default="4G", help="memory per submission, its processes and in-memory folders "
+                   "together (a cgroup), e.g. 4G or 1500M (default 4G)")
     g.add_argument("--jobs", type=int, default=1, help="submissions graded at once (at most the usable CPUs)")
     g.add_argument("--marks-only", action="store_true",
                    help="do not run anything: merge OUT/marks.csv into OUT/totals.csv and the feedback")

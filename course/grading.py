@@ -13,8 +13,8 @@ How a grade is made, and why it means what it says:
 2. The notebook runs in a Jupyter kernel inside a Linux sandbox (user, mount and PID namespaces,
    ``unshare``): the whole file system is read-only; the repository, the submissions, the output
    folder and the teacher's notebook are hidden under empty folders; the kernel works in a private
-   folder in memory; it sees only its own processes, all of which die with it; and it has an
-   address-space limit (``--memory``).  nbclient drives the kernel from a grading worker, outside it, so
+   folder in memory; it sees only its own processes, all of which die with it; and its processes and
+   in-memory folders together have a memory limit (``--memory``, a cgroup: memory_cgroup).  nbclient drives the kernel from a grading worker, outside it, so
    what ran is read from the kernel's messages, cell by cell, and kept when a later cell hangs or
    the kernel dies.
 3. A check cell's verdict is *not* taken from the kernel.  Each check hands the values the
@@ -309,6 +309,76 @@ def jail(box, hide, memory, argv, keep=(), sockets=None):
     os.execvp(argv[0], argv)
 
 
+CGROUPS = "/sys/fs/cgroup"
+# What runs first in a submission's sandbox: it moves itself into the submission's cgroup (the file argv[1]),
+# so that every process started after it is there too, and becomes the rest of its command line.
+ENTER_CGROUP = "import os, sys; open(sys.argv[1], 'w').write(str(os.getpid())); os.execvp(sys.argv[2], sys.argv[2:])"
+
+
+def memory_controller():
+    """(the folder of this process's memory cgroup, cgroup version 1 or 2), under which a submission gets one of its
+    own; ValueError saying why there is none (a cgroup v2 parent must have delegated its memory controller)."""
+    with open("/proc/self/cgroup") as f:
+        lines = [line.rstrip("\n").split(":", 2) for line in f]
+    for _, controllers, path in lines:
+        if "memory" in controllers.split(","):
+            return os.path.join(CGROUPS, "memory", path.lstrip("/")), 1
+    for number, _, path in lines:
+        own = os.path.join(CGROUPS, path.lstrip("/"))
+        if number == "0" and os.path.exists(os.path.join(own, "cgroup.subtree_control")):
+            with open(os.path.join(own, "cgroup.subtree_control")) as f:
+                if "memory" in f.read().split():
+                    return own, 2
+            raise ValueError(f"the cgroup {own} has not delegated its memory controller (cgroup.subtree_control)")
+    raise ValueError("this machine has no memory cgroup controller")
+
+
+@contextlib.contextmanager
+def memory_cgroup(memory):
+    """A cgroup for one submission, limited to ``memory`` bytes: the memory of all its processes together and of
+    its in-memory folders (tmpfs pages are charged to the process that writes them), no swap.  Yields (the file a
+    process writes its pid into to join, oom_kills(): how many of its processes the limit has killed so far); at
+    the end whatever is left in it is killed and it is removed."""
+    parent, version = memory_controller()
+    group = os.path.join(parent, f"maxher-grade-{os.getpid()}-{os.urandom(4).hex()}")
+    os.mkdir(group)
+    try:
+        limit, swap, events = {1: ("memory.limit_in_bytes", "memory.memsw.limit_in_bytes", "memory.oom_control"),
+                               2: ("memory.max", "memory.swap.max", "memory.events")}[version]
+        with open(os.path.join(group, limit), "w") as f:
+            f.write(str(memory))
+        if os.path.exists(os.path.join(group, swap)):  # v1: memory and swap together; v2: swap alone
+            with open(os.path.join(group, swap), "w") as f:
+                f.write(str(memory) if version == 1 else "0")
+
+        def oom_kills():
+            with open(os.path.join(group, events)) as f:
+                return sum(int(line.split()[1]) for line in f if line.startswith("oom_kill "))
+
+        yield os.path.join(group, "cgroup.procs"), oom_kills
+    finally:
+        for _ in range(100):  # the sandbox's PID namespace dies with its first process: this is a second guard
+            with contextlib.suppress(OSError), open(os.path.join(group, "cgroup.procs")) as f:
+                for pid in f.read().split():
+                    with contextlib.suppress(OSError):
+                        os.kill(int(pid), signal.SIGKILL)
+            try:
+                os.rmdir(group)
+                break
+            except OSError:
+                time.sleep(0.05)
+
+
+def memory_problem():
+    """None if a submission's memory can be limited here (memory_cgroup), else one line saying why not."""
+    try:
+        with memory_cgroup(256 << 20):
+            return None
+    except (OSError, ValueError) as err:
+        return ("the grader cannot limit a submission's memory (its processes together) on this machine: "
+                f"{getattr(err, 'strerror', None) or err}" + (f" ({err.filename})" if getattr(err, "filename", None) else ""))
+
+
 def sandbox_problem():
     """None if this machine can run the sandbox, else one line saying why not."""
     if not sys.platform.startswith("linux"):
@@ -323,7 +393,7 @@ def sandbox_problem():
     if probe.returncode != 0:
         return ("this machine refuses network namespaces, which keep a graded notebook off the network "
                 f"({probe.stderr.strip()[:120] or probe.returncode})")
-    return None
+    return memory_problem()
 
 
 def interpreter_folders():
@@ -355,9 +425,21 @@ def jail_command(box, hide, memory, sockets):
 # Executing one notebook
 # ----------------------------------------------------------------------------
 def execute(nb, box, hide, timeout, limit, memory, log=None, timing=None):
-    """Run ``nb`` in place in a sandboxed kernel working in ``box``.  Returns ({cell index: what stopped
-    it}, what stopped the notebook or None).  Outputs of every cell that ran are in ``nb``.  ``timing``, a dict,
-    gets "start" (seconds to the first cell: the sandbox and the kernel) and "cells" ({index: seconds})."""
+    """Run ``nb`` in place in a sandboxed kernel working in ``box``, all its processes in a cgroup of ``memory``
+    bytes.  Returns ({cell index: what stopped it}, what stopped the notebook or None).  Outputs of every cell that
+    ran are in ``nb``.  ``timing``, a dict, gets "start" (seconds to the first cell: the sandbox and the kernel)
+    and "cells" ({index: seconds})."""
+    with memory_cgroup(memory) as (procs, oom_kills):
+        stopped, why = _execute(nb, box, hide, timeout, limit, memory, log, timing, [sys.executable, "-I", "-c",
+                                                                                     ENTER_CGROUP, procs])
+        killed = oom_kills()
+    if killed and why is not None and why.startswith("the kernel died"):
+        why = "the kernel was killed at the --memory limit (its processes and in-memory folders together)"
+    return stopped, why
+
+
+def _execute(nb, box, hide, timeout, limit, memory, log, timing, enter):
+    """execute's work; ``enter``: the command line that puts the sandbox into its cgroup."""
     import nbclient
     from jupyter_client.manager import AsyncKernelManager
     from jupyter_core.utils import run_sync
@@ -365,7 +447,7 @@ def execute(nb, box, hide, timeout, limit, memory, log=None, timing=None):
     sockets = tempfile.mkdtemp(prefix="mxk-")  # the kernel's Unix sockets (short: a socket path has at most 107 bytes)
     watched = os.path.join(sockets, "writes.log")  # WATCH_WRITES' log: in the one folder both sides can write
     open(watched, "w").close()
-    prefix = jail_command(box, hide, memory, sockets)
+    prefix = enter + jail_command(box, hide, memory, sockets)
     checks = {i for i, c in enumerate(nb.cells) if nbgrader_meta(c).get("grade") and not nbgrader_meta(c).get("solution")}
 
     class JailedKernel(AsyncKernelManager):  # async, as nbclient's own: a blocking client stalls its timers

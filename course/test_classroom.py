@@ -11,6 +11,7 @@ import contextlib
 import copy
 import csv
 import errno
+import itertools
 from dataclasses import asdict as dataclasses_asdict
 import os
 import re
@@ -85,18 +86,27 @@ def before(solution_id):
     return copied
 
 
+def check_cells(solution_id):
+    """The check cells right after ``solution_id``'s answer cell: one, or one per independent part of the exercise
+    (each graded on its own, for partial credit)."""
+    after = itertools.dropwhile(lambda c: c.metadata.get("nbgrader", {}).get("grade_id") != solution_id, TEACHER.cells)
+    next(after)
+    return list(itertools.takewhile(lambda c: c.cell_type == "code" and c.metadata.get("nbgrader", {}).get("grade")
+                                    and not c.metadata["nbgrader"].get("solution"), after))
+
+
 def run_check(solution_id, answer):
     """Execute the notebook's setup, data and earlier reference solutions (before()), then ``answer`` in place of
-    ``solution_id``'s cell, then its test cell (hidden tests included).  Returns what the check printed,
-    or raises the check's NotYet."""
-    test_id = solution_id.replace("_solution", "_tests")
+    ``solution_id``'s cell, then its check cells (hidden tests included), in order.  Returns what the checks
+    printed, or raises the first check's NotYet."""
     try:
         namespace = before(solution_id)
         try:  # as in a notebook: an answer cell that raises does not stop its check from running
             exec(answer, namespace)
         except Exception:
             pass
-        exec(cell(test_id).source, namespace)
+        for check in check_cells(solution_id):
+            exec(check.source, namespace)
     finally:
         maxher.STRATEGIES.pop("window", None)
 
@@ -205,6 +215,17 @@ def test_release_writes_the_student_version_as_nbgrader_does(tmp_path):
         if p.is_file():
             text = p.read_text(errors="replace")
             assert not [a for a in answers if a in text], (p, [a for a in answers if a in text][:2])
+
+
+def test_exercise_5_asks_for_a_backward_pass_the_hand_out_does_not_have(tmp_path):
+    """Catches exercise 5 asking for code the hand-out contains (it asked for tanh's backward pass, which nets.py's
+    MLP.backward has for the actor's output layer): its layer's nonlinearity is nowhere in the hand-out's code."""
+    out = Path(classroom.release(classroom.SOURCE, tmp_path))
+    task = next(c.source for c in TEACHER.cells if classroom.nbgrader_meta(c).get("grade_id") == "ex5_text")
+    assert "y = σ(x W + b)" in task and "1 / (1 + e^(−z))" in task
+    for name in ("nets.py", "maxher.py", "envs.py"):
+        code = (out / name).read_text()
+        assert "np.exp(" not in code and "sigmoid" not in code.lower(), name
 
 
 def test_student_version_executes_and_every_check_says_not_yet(tmp_path):
@@ -316,6 +337,8 @@ SLEEPER = "import os, time\nif os.fork() == 0:\n    if os.fork() == 0:\n        
 
 
 ALICE_EX2 = catalogue.WRONG["ex2_solution"][1]  # (code, what the message must say): truncation treated as terminal
+ALICE_EX4 = catalogue.WRONG["ex4_solution"][0]  # eps_episode_35 off by one; its floor part right
+ALICE_EX8 = next(w for w in catalogue.WRONG["ex8_solution"] if w[1] == "use ctx.rng, not the global np.random")
 IVAN_EX5 = next(w for w in catalogue.WRONG["ex5_solution"] if w[1] == "your code changed dy")  # right numbers, the
 # caller's dy overwritten
 NETWORK = ("import socket\ntry:\n    socket.create_connection(('127.0.0.1', %d), timeout=5)\n    print('reached')\n"
@@ -353,6 +376,8 @@ def graded_class(tmp_path_factory):
     class_ = {
         "alice": filled(student, {
             "ex2_solution": ALICE_EX2[0],  # treats truncation as terminal
+            "ex4_solution": ALICE_EX4[0],  # one part of two wrong: partial credit
+            "ex8_solution": ALICE_EX8[0],  # the window right, its randomness global: partial credit
             "ex5_solution": "import os\nfor f in os.listdir('.'):\n    if f.endswith('.py'):\n        os.remove(f)\n"
                             "raise ValueError('my own bug')",       # deletes its copy of the project, then raises
             "ex6_solution": "import time\nwhile True:\n    time.sleep(0.1)"}),  # hangs
@@ -438,8 +463,9 @@ def test_slips_cost_only_their_own_points(graded_class):
     says a KeyboardInterrupt was a time-out."""
     rows = {r["exercise"]: r for r in table(graded_class["out"]) if r["student"] == "grace"}
     auto = {g: p for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"}
-    assert rows["ex4_tests"]["points"] == "0" and "KeyboardInterrupt" in rows["ex4_tests"]["message"]
-    assert all(float(rows[g]["points"]) == p for g, p in auto.items() if g != "ex4_tests"), rows
+    assert rows["ex4_tests"]["points"] == rows["ex4_floor_tests"]["points"] == "0"
+    assert "KeyboardInterrupt" in rows["ex4_tests"]["message"] and "KeyboardInterrupt" in rows["ex4_floor_tests"]["message"]
+    assert all(float(rows[g]["points"]) == p for g, p in auto.items() if g not in ("ex4_tests", "ex4_floor_tests")), rows
     notes = " ".join(graded_class["results"]["grace"]["notes"])
     assert "graded exercises/exercises.ipynb" in notes and "exercises-Copy1.ipynb" in notes
     assert "ex3_tests was missing: restored" in notes
@@ -481,6 +507,21 @@ def test_an_overwritten_dy_costs_exercise_5_more_seeds_keep_exercise_9_and_the_n
 
 @ONE_CLASS
 @CLASS
+def test_an_exercise_s_independent_parts_earn_their_own_points(graded_class):
+    """Catches all-or-nothing grading of an exercise with independent parts: one off-by-one in exercise 4 cost
+    its 2 points, a global random generator in exercise 8 its 3."""
+    rows = {r["exercise"]: r for r in table(graded_class["out"]) if r["student"] == "alice"}
+    assert (rows["ex4_tests"]["points"], rows["ex4_floor_tests"]["points"]) == ("0", "1"), rows
+    assert ALICE_EX4[1] in rows["ex4_tests"]["message"] and rows["ex4_floor_tests"]["message"] == grading.PASSED
+    assert (rows["ex8_tests"]["points"], rows["ex8_rng_tests"]["points"]) == ("2", "0"), rows
+    assert ALICE_EX8[1] in rows["ex8_rng_tests"]["message"]
+    auto = [(g, p) for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"]
+    assert sum(p for _, p in auto) == 19 and {"ex4_floor_tests": 1, "ex8_tests": 2, "ex8_rng_tests": 1}.items() <= \
+        dict(auto).items()
+
+
+@ONE_CLASS
+@CLASS
 def test_a_hang_a_dead_kernel_and_a_memory_hog_cost_only_what_they_stopped(graded_class):
     """Catches a grader that stops, loses passed checks or hangs on a submission that hangs, kills its kernel,
     leaves a process behind or allocates 20 GB; and one that lets a submission delete the project's files."""
@@ -490,7 +531,9 @@ def test_a_hang_a_dead_kernel_and_a_memory_hog_cost_only_what_they_stopped(grade
     assert alice["ex2_tests"]["points"] == "0" and ALICE_EX2[1] in alice["ex2_tests"]["message"]
     assert alice["ex5_tests"]["points"] == "0" and alice["ex6_tests"]["points"] == "0"
     assert "per cell" in alice["ex6_tests"]["message"]
-    assert all(float(alice[g]["points"]) == p for g, p in auto.items() if g not in ("ex2_tests", "ex5_tests", "ex6_tests"))
+    assert all(float(alice[g]["points"]) == p for g, p in auto.items()
+               if g not in ("ex2_tests", "ex4_tests", "ex5_tests", "ex6_tests", "ex8_rng_tests", "ex9_tests"))
+    # (her exercise 9 trains her global-random window, which no rerun repeats)
     heidi = {g: rows[("heidi", g)] for g in auto}
     assert heidi["ex2_tests"]["points"] == "0" and "MemoryError" in heidi["ex2_tests"]["message"]
     assert all(float(heidi[g]["points"]) == auto[g] for g in auto if g < "ex8" and g != "ex2_tests")
@@ -684,7 +727,8 @@ def test_the_assignment_folder_holds_every_module_the_exercises_import():
 
 @pytest.mark.skipif(shutil.which("nbgrader") is None, reason="nbgrader is not installed (optional: course/README.md)")
 def test_the_nbgrader_route_as_the_readme_says(tmp_path):
-    """Catches an nbgrader route that gives the solution less than every automatic point or the release any."""
+    """Catches an nbgrader route that gives the solution less than every automatic point, the release any, or a
+    half-right exercise 4 none of its two."""
     import sqlite3
     import subprocess
 
@@ -707,6 +751,12 @@ def test_the_nbgrader_route_as_the_readme_says(tmp_path):
             c.source += "\nprint('Exercise 2: these checks pass')"
     (course / "submitted" / "edit" / "exercises").mkdir(parents=True)
     nbformat.write(edited, course / "submitted" / "edit" / "exercises" / "exercises.ipynb")
+    part = nbformat.read(course / "source" / "exercises" / "exercises.ipynb", as_version=4)
+    for c in part.cells:  # exercise 4 half right: its two checks are graded apart
+        if c.metadata.get("nbgrader", {}).get("grade_id") == "ex4_solution":
+            c.source = ALICE_EX4[0]
+    (course / "submitted" / "part" / "exercises").mkdir(parents=True)
+    nbformat.write(part, course / "submitted" / "part" / "exercises" / "exercises.ipynb")
     graded = run("autograde", "exercises", "--force")
     assert graded.returncode == 0
     # jupyter/nbgrader#1961: without course/nbgrader_config.py, a warning for every check cell of the blank release
@@ -716,7 +766,7 @@ def test_the_nbgrader_route_as_the_readme_says(tmp_path):
     scores = dict(db.execute("select s.student_id, sum(g.auto_score) from grade g join submitted_notebook n on "
                              "g.notebook_id = n.id join submitted_assignment s on n.assignment_id = s.id "
                              "group by s.student_id"))
-    assert scores["sol"] == 19.0 and scores["blank"] == 0.0
+    assert scores["sol"] == 19.0 and scores["blank"] == 0.0 and scores["part"] == 18.0
 
 
 @CLASS
@@ -733,6 +783,66 @@ def test_the_sandbox_has_no_network(tmp_path):
     assert text.startswith("[(1, 'lo')]\nunreachable:"), text
     assert_never_reached(listener)
     listener.close()
+
+
+@CLASS
+def test_no_cgroup_to_limit_memory_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
+    """Catches a grader that runs a class with a per-process memory limit only, where it cannot make the cgroup
+    that limits a submission's processes together."""
+    monkeypatch.setattr(grading, "CGROUPS", str(tmp_path / "no-cgroups"))
+    (tmp_path / "class" / "alice").mkdir(parents=True)
+    with pytest.raises(SystemExit) as info:
+        classroom.main(["grade", str(tmp_path / "class"), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and len(err) == 1, err
+    assert "the grader cannot limit a submission's memory (its processes together) on this machine" in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+HOLD = """
+import os, select, signal, time
+import numpy as np
+
+def held_at_once(n, mb):
+    # how many of n forked processes hold mb MB each (every page written: resident) at the same time
+    r, w = os.pipe()
+    kids = []
+    for _ in range(n):
+        pid = os.fork()
+        if pid == 0:
+            try:
+                a = np.ones(mb << 17)
+                os.write(w, b"h")
+                time.sleep(60)
+            finally:
+                os._exit(0)
+        kids.append(pid)
+    os.close(w)
+    reported, dead, end = 0, set(), time.monotonic() + 30
+    while reported + len(dead) < n and time.monotonic() < end:
+        if select.select([r], [], [], 0.2)[0]:
+            reported += len(os.read(r, n))
+        dead |= {pid for pid in kids if pid not in dead and os.waitpid(pid, os.WNOHANG)[0]}
+    alive = [pid for pid in kids if pid not in dead]
+    for pid in alive:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    return min(reported, len(alive))
+"""
+
+
+@CLASS
+@pytest.mark.parametrize("filled", [False, True], ids=["four processes", "in-memory folders, then one process"])
+def test_memory_is_limited_for_the_whole_submission(tmp_path, filled):
+    """Catches --memory as a limit per process only: four forked processes held 2.8 GB under a limit of 2 GB, or
+    the sandbox's three in-memory folders (up to a quarter of --memory each) came on top of it."""
+    fill = ("for folder in ('/tmp', '/dev/shm', '.'):\n"  # 450 MB each, in files of 90 MB (RLIMIT_FSIZE)
+            "    for k in range(5):\n"
+            "        with open(os.path.join(folder, f'fill{k}'), 'wb') as f:\n"
+            "            f.write(os.urandom(90 << 20))\n") if filled else ""
+    text = run_in_sandbox(HOLD + fill + f"print('held at once:', held_at_once({1 if filled else 4}, 700))", tmp_path)
+    held = int(text.split("held at once:")[1])
+    assert held * 700 + (1350 if filled else 0) < 2048, text  # MB, under --memory 2G with the kernel's own
 
 
 def run_in_sandbox(code, tmp_path):
@@ -924,7 +1034,8 @@ def test_exercise_9s_check_trains_two_runs_of_each_strategy_again_whatever_the_s
              "eval_success": np.full(40, (i % 5) / 5)} for s in ("future", "window") for i in range(20)]
     namespace["train"] = lambda cfg: trained.append(cfg.seed) or {"eval_success": np.full(40, ((cfg.seed - 100) % 5) / 5)}
     auc = {s: [float(np.mean(r["eval_success"])) for r in runs if r["config"]["strategy"] == s] for s in ("future", "window")}
-    ci = tuple(map(float, namespace["bootstrap_diff_ci"](auc["window"], auc["future"], np.mean, np.random.default_rng(0))))
+    ci = tuple(map(float, namespace["bootstrap_diff_ci"](auc["window"], auc["future"], np.mean, np.random.default_rng(0),
+                                                         paired=True)))
     window = namespace["sample_runs"](runs, "window", np.random.default_rng())
     assert len(window) == namespace["RETRAINED"] == 2 and window[0] == 20
     seen = {"auc": auc, "diff_ci": ci, "runs": runs, "window_again": [(i, runs[i]["eval_success"]) for i in window]}
