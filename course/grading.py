@@ -793,13 +793,16 @@ def grade_one(student, name, raw, warnings, teacher, keys, opts, namespace):
     stopped, why, attempts = run_notebook(nb, dict(opts, timing=timing))
     judging = time.perf_counter()
     index = {nbgrader_meta(c).get("grade_id"): i for i, c in enumerate(nb.cells) if nbgrader_meta(c).get("grade_id")}
-    answer_error, answer_errors = None, {}  # check grade_id -> the error of an answer cell since the last check
+    # check grade_id -> the error of the answer cells it checks: those since the previous check, or, for the second
+    # check of an exercise with independent parts, the same answer cells as the first's
+    answer_error, answer_errors, checked = None, {}, False
     for i, c in enumerate(nb.cells):
         meta = nbgrader_meta(c)
         if meta.get("solution") and c.cell_type == "code":
-            answer_error = (f"not yet: {stopped[i]}" if i in stopped else kernel_error(c)) or answer_error
+            own = f"not yet: {stopped[i]}" if i in stopped else kernel_error(c)
+            answer_error, checked = own or (None if checked else answer_error), False
         elif meta.get("grade"):
-            answer_errors[meta["grade_id"]], answer_error = answer_error, None
+            answer_errors[meta["grade_id"]], checked = answer_error, True
     rows, written = [], {}
     for grade_id, points, kind in cells:
         cell = nb.cells[index[grade_id]]

@@ -511,9 +511,9 @@ def test_an_exercise_s_independent_parts_earn_their_own_points(graded_class):
     """Catches all-or-nothing grading of an exercise with independent parts: one off-by-one in exercise 4 cost
     its 2 points, a global random generator in exercise 8 its 3."""
     rows = {r["exercise"]: r for r in table(graded_class["out"]) if r["student"] == "alice"}
-    assert (rows["ex4_tests"]["points"], rows["ex4_floor_tests"]["points"]) == ("0", "1"), rows
+    assert (float(rows["ex4_tests"]["points"]), float(rows["ex4_floor_tests"]["points"])) == (0, 1), rows
     assert ALICE_EX4[1] in rows["ex4_tests"]["message"] and rows["ex4_floor_tests"]["message"] == grading.PASSED
-    assert (rows["ex8_tests"]["points"], rows["ex8_rng_tests"]["points"]) == ("2", "0"), rows
+    assert (float(rows["ex8_tests"]["points"]), float(rows["ex8_rng_tests"]["points"])) == (2, 0), rows
     assert ALICE_EX8[1] in rows["ex8_rng_tests"]["message"]
     auto = [(g, p) for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"]
     assert sum(p for _, p in auto) == 19 and {"ex4_floor_tests": 1, "ex8_tests": 2, "ex8_rng_tests": 1}.items() <= \
