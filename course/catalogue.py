@@ -317,7 +317,7 @@ WRONG = {  # (answer, a fragment of the message it must get)
         (RUNS + "auc = {'future': [0.6, 0.5, 0.55, 0.7], 'window': [0.62, 0.4, 0.5, 0.55]}\n" + CI,
          "auc['future'] must be the AUC (mean evaluation success) of each of histories' future runs"),  # typed in
         ("auc = {'future': [0.6, 0.5], 'window': [0.62, 0.4]}\ndiff_ci = (-0.1, 0.1)\nhistories = []",
-         "4 to 20 runs per strategy"),
+         "4 to 10 runs per strategy"),
         (RUNS + AUC + "diff_ci = (float(np.mean(auc['window']) - np.mean(auc['future'])) - 0.1, "
          "float(np.mean(auc['window']) - np.mean(auc['future'])) + 0.1)",
          "diff_ci must come from bootstrap_diff_ci"),                              # an interval made up

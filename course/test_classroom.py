@@ -390,8 +390,8 @@ def graded_class(tmp_path_factory):
                                   "ex8_solution": "import os\nos._exit(0)"}),
     }
     ivan = filled(student, {"ex5_solution": IVAN_EX5[0],
-                            "ex9_solution": reference("ex9_solution").replace("range(4)", "range(8)")})
-    assert "range(8)" in "".join(c.source for c in ivan.cells)
+                            "ex9_solution": reference("ex9_solution").replace("range(4)", "range(10)")})
+    assert "range(10)" in "".join(c.source for c in ivan.cells)
     first = next(i for i, c in enumerate(ivan.cells) if c.metadata.get("nbgrader", {}).get("grade_id") == "ex1_solution")
     ivan.cells.insert(first, nbformat.v4.new_code_cell(NETWORK % listener.getsockname()[1]))
     class_["ivan"] = ivan
@@ -493,11 +493,10 @@ def test_every_sign_of_tampering_reaches_the_totals_and_the_summary(graded_class
 @CLASS
 def test_an_overwritten_dy_costs_exercise_5_more_seeds_keep_exercise_9_and_the_network_is_out_of_reach(graded_class):
     """Catches a grader that lets exercise 5 pass an answer that overwrites the caller's gradient, fails a
-    more thorough exercise 9 (8 seeds per strategy, twice the reference's) for the work it makes, or lets a
+    more thorough exercise 9 (10 seeds per strategy, the most allowed) for the work it makes, or lets a
     submission reach a listener on 127.0.0.1 outside the sandbox.  That the check's own work does not grow with
-    the seeds, up to the 20 allowed, is tested without a clock (test_exercise_9s_check_trains_two_runs...): 20
-    seeds' 40 runs of the student's own cell fit the default --timeout on an idle machine but not on every busy
-    one, and a test must not depend on how busy the machine is."""
+    the seeds is tested without a clock (test_exercise_9s_check_trains_two_runs...); how long the 10 seeds take
+    is measured, not tested (course/README.md: a test must not depend on how busy the machine is)."""
     rows = {r["exercise"]: r for r in table(graded_class["out"]) if r["student"] == "ivan"}
     auto = {g: p for g, p, k in classroom.graded_cells(TEACHER) if k == "auto"}
     assert rows["ex5_tests"]["points"] == "0" and IVAN_EX5[1] in rows["ex5_tests"]["message"], rows["ex5_tests"]
@@ -1025,26 +1024,27 @@ def test_grading_works_with_an_interpreter_under_tmp(tmp_path):
 
 
 def test_exercise_9s_check_trains_two_runs_of_each_strategy_again_whatever_the_seeds():
-    """Catches a check whose work grows with the seeds a student runs: 20 seeds of each strategy, the judge trains
+    """Catches a check whose work grows with the seeds a student runs: 10 seeds of each strategy (the most the task
+    allows), the judge trains
     again only its own sample of future's runs and accepts only its own sample of window's (2 each)."""
     namespace = grading.trusted_judges(TEACHER)
     trained = []
     runs = [{"config": {**dataclasses_asdict(maxher.Config(dim=1, strategy="future", episodes=40, seed=100 + i,
                                                            snapshot_every=0).resolved()), "strategy": s},
-             "eval_success": np.full(40, (i % 5) / 5)} for s in ("future", "window") for i in range(20)]
+             "eval_success": np.full(40, (i % 5) / 5)} for s in ("future", "window") for i in range(10)]
     namespace["train"] = lambda cfg: trained.append(cfg.seed) or {"eval_success": np.full(40, ((cfg.seed - 100) % 5) / 5)}
     auc = {s: [float(np.mean(r["eval_success"])) for r in runs if r["config"]["strategy"] == s] for s in ("future", "window")}
     ci = tuple(map(float, namespace["bootstrap_diff_ci"](auc["window"], auc["future"], np.mean, np.random.default_rng(0),
                                                          paired=True)))
     window = namespace["sample_runs"](runs, "window", np.random.default_rng())
-    assert len(window) == namespace["RETRAINED"] == 2 and window[0] == 20
+    assert len(window) == namespace["RETRAINED"] == 2 and window[0] == 10 and namespace["MAX_SEEDS"] == 10
     seen = {"auc": auc, "diff_ci": ci, "runs": runs, "window_again": [(i, runs[i]["eval_success"]) for i in window]}
     namespace["judge_sweep_hidden"].judge(seen)
     assert len(trained) == 2 and trained[0] == 100  # future's first run and one more
-    everything = dict(seen, window_again=[(i, runs[i]["eval_success"]) for i in range(20, 40)])
+    everything = dict(seen, window_again=[(i, runs[i]["eval_success"]) for i in range(10, 20)])
     with pytest.raises(AssertionError, match="the check's own sample"):
         namespace["judge_sweep_hidden"].judge(everything)
-    with pytest.raises(AssertionError, match="4 to 20 runs per strategy"):
+    with pytest.raises(AssertionError, match="4 to 10 runs per strategy"):
         namespace["judge_sweep_hidden"].judge(dict(seen, runs=runs + runs[:1], auc={k: v + v[:1] for k, v in auc.items()}))
 
 

@@ -32,7 +32,7 @@ if __name__ == "__main__":
 
 import numpy as np
 
-from maxher import COLOURS, STRATEGIES, legend_below
+from maxher import COLOURS, DASHES, STRATEGIES, legend_below
 from nets import atomic_write
 from studies.sweep import (bootstrap_ci, bootstrap_diff_ci, open_study, paired_by_seed, probe_writable, progress_path,
                            study_configs, study_parser, train_groups, write_results)
@@ -126,6 +126,9 @@ def markdown(table, at, seeds):
     return "\n".join(lines)
 
 
+SHOWN = ("none", "final", "future", "episode", "max", "max-soft")  # the figure's strategies, and the summary's
+
+
 def figure(runs_by_task, rng, path=None):
     """One row per task, one panel per measure: mean over seeds and a bootstrap 95% band.
     Written to ``path`` (PNG) if given, else returned."""
@@ -135,12 +138,13 @@ def figure(runs_by_task, rng, path=None):
     for row, (task, runs) in zip(axes, runs_by_task.items()):
         for ax, (key, label) in zip(row, MEASURES):
             for strategy, (episodes, values, _) in curves(runs, key).items():
-                if strategy not in ("none", "final", "future", "episode", "max", "max-soft"):
+                if strategy not in SHOWN:
                     continue
                 mean = np.array([np.nanmean(c) if np.isfinite(c).any() else np.nan for c in values.T])
                 band = np.array([bootstrap_ci(c[np.isfinite(c)], np.mean, rng, n_boot=2000)
                                  if np.isfinite(c).sum() > 1 else (np.nan, np.nan) for c in values.T])
-                line, = ax.plot(episodes, mean, color=COLOURS.get(strategy), label=strategy)
+                line, = ax.plot(episodes, mean, color=COLOURS.get(strategy), ls=DASHES.get(strategy, "-"),
+                                label=strategy)
                 ax.fill_between(episodes, band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2, lw=0)
             ax.set(title=f"{task}: {label}", xlabel="training episode",
                    ylabel="steps" if key == "optimality_gap" else "RMS error")
@@ -155,7 +159,7 @@ def figure(runs_by_task, rng, path=None):
     plt.close(fig)
 
 
-def summary(table, strategies=("none", "final", "future", "episode", "max")):
+def summary(table, strategies=SHOWN):
     """The notebook's reading of a saved table, as text: per task, each strategy's RMS(Q - Q*) on the grid (mean over
     training, 95% CI) and its difference from max's; then, in 2D, the policies' steps beyond the fewest at the end."""
     lines = []

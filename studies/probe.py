@@ -65,12 +65,16 @@ def figure(probe):
                         **{"color": COLOURS["max"], **style})
         seeds = len({r["seed"] for r in recs})
         rho = np.reshape([r.get("rho", np.nan) for r in recs], (seeds, -1))[:, 1:]  # episode 1 has no predecessor
-        row[1].plot(np.arange(2, rho.shape[1] + 2), rho.mean(axis=0), color=COLOURS["max"])
+        # rho is undefined (NaN) after a one-step episode (a single candidate scored again: no ranking): the mean is
+        # over the seeds that have it
+        defined = np.isfinite(rho).sum(axis=0)
+        mean = np.where(defined > 0, np.nansum(rho, axis=0) / np.maximum(defined, 1), np.nan)
+        row[1].plot(np.arange(2, rho.shape[1] + 2), mean, color=COLOURS["max"])
         row[2].scatter([r["from start"] for r in recs], [r["to goal"] for r in recs], s=5, color=COLOURS["max"],
                        alpha=0.4)
         row[0].set(ylabel="episodes", title=f"{d}D: when Max HER's goal was reached")
         row[0].legend(fontsize=10)
-        row[1].set(ylabel=f"Spearman rho (mean of {seeds} seeds)",
+        row[1].set(ylabel=f"Spearman rho (mean of the {seeds} seeds' defined)",
                    title=f"{d}D: stability of the delta ranking, one episode later")
         row[2].set(ylabel="distance to the true goal", title=f"{d}D: where the picks lie (a dot per episode)")
     axes[-1, 0].set_xlabel("time of the chosen goal in its episode (j / T)")

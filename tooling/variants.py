@@ -56,5 +56,6 @@ VARIANTS = {
                            scored_pairs=maxher.STRATEGIES["max"].scored_pairs),
 }
 maxher.STRATEGIES.update(VARIANTS)  # after the paper's six: the registry's order is the tables' and figures'
-maxher.COLOURS.update({"max-soft": "#000000", "max-future": "#56B4E9", "future+max": "#F0E442"})  # Okabe and Ito's
+maxher.COLOURS.update({"max-soft": "#000000", "max-future": "#56B4E9", "future+max": "#A08C00"})  # Okabe and Ito's
+# (but future+max's yellow, #F0E442, darkened: on white it could hardly be seen)
 maxher.DASHES.update({"max-soft": "-", "max-future": (0, (4, 1, 1, 1)), "future+max": (0, (2, 3))})
