@@ -29,6 +29,9 @@ ADDRESS = re.compile(r"(?:tcp://)?(?P<host>\[[0-9a-fA-F:.]+\]|[A-Za-z0-9](?:[A-Z
                      r"(?P<port>[0-9]{1,5})")
 
 
+# Without a dashboard a scheduler still serves its health and metrics routes over HTTP, on port 8787 unless told
+# otherwise (a second cluster then warns "Port 8787 is already in use"): on loopback, on a port of the system's choice.
+LOOPBACK_HTTP = {"dashboard_address": "127.0.0.1:0"}
 # A worker preload's text (distributed.preloading runs it in each worker process as it starts): a terminal's Ctrl-C
 # reaches the whole process group, and the sweep stops its runs itself (``stop``), keeping what they did.
 IGNORE_SIGINT = "import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
@@ -137,7 +140,7 @@ def connect(address, workers=1):
         if address == "local":
             target = stack.enter_context(quietly_started(lambda: dd.LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                preload=[IGNORE_SIGINT])))
+                scheduler_kwargs=LOOPBACK_HTTP, preload=[IGNORE_SIGINT])))
         else:
             probe_scheduler(address)  # first: Dask itself would hang on a silent peer, or read HTTP as a length
             target = address

@@ -90,7 +90,8 @@ def test_a_killed_worker_is_a_failed_run_in_one_line_and_the_sweep_goes_on():
 
     configs = [dataclasses.replace(SWEEP[0], episodes=150, seed=s) for s in range(3)]
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}), \
-            distributed.LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as local, \
+            distributed.LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
+                                     scheduler_kwargs=cluster.LOOPBACK_HTTP) as local, \
             distributed.Client(local) as client:
         stop = distributed.Event("test-stop", client=client)
         failed, done = [], []
