@@ -156,6 +156,7 @@ def namespace(monkeypatch):
             "PointGoalEnv": envs.PointGoalEnv,
             "README": (ROOT / "README.md").read_text(encoding="utf-8"),
             "STUDIES": (ROOT / "studies" / "README.md").read_text(encoding="utf-8"), "SWEEP": sweep["table"],
+            "SWEEP_SEEDS": sweep["seeds"], "TEST_MAXHER": (ROOT / "test_maxher.py").read_text(encoding="utf-8"),
             "GT": gt["table"], "GT_SEEDS": gt["seeds"], "NB": nb, "imports": imports, "try_its": try_its}
 
 
