@@ -22,7 +22,7 @@ import numpy as np
 from maxher import (PAPER, STRATEGIES, Parser, by_strategy, config_flags, count_type, plot_curves, policy,
                     save_figure, summary_table, workers_for)
 from nets import atomic_write_text
-from tooling import cluster, gymgoal, json_text, variants
+from tooling import Stopped, cluster, gymgoal, json_text, variants
 from tooling.config import OFF_AT_ZERO, RunConfig, task_help
 from tooling.recipe import agent_of
 from tooling.checks import (check_env, check_memory, episode_limit, history_bytes, make_env,
@@ -507,6 +507,8 @@ def report(folder, configs, failed, stop, no_plot, strict=False):
 
 def main(argv=None):
     signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt, below
+    for s in (signal.SIGTERM, signal.SIGHUP):  # ... and SIGTERM or SIGHUP a Stopped, until the runs' own handlers
+        signal.signal(s, stopped_early)
     parser = build_parser()
     try:
         args, given = parse_flags(parser, argv)
@@ -522,4 +524,14 @@ def main(argv=None):
     except KeyboardInterrupt:  # before training started: nothing to keep
         print("maxher.py: interrupted before any run started", file=sys.stderr)
         return 130
+    except Stopped as stop:
+        print(f"maxher.py: stopped by {signal.Signals(stop.signum).name} before any run started", file=sys.stderr)
+        return 128 + stop.signum
+
+
+def stopped_early(signum, frame):
+    """SIGTERM or SIGHUP before the runs' own handlers (runs.stop_on_signals): unwind, once; a second is absorbed."""
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
+    raise Stopped(signum)
 
