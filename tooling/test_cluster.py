@@ -237,11 +237,12 @@ def test_a_lost_scheduler_fails_every_unfinished_run_in_one_line_each_and_exits_
     lost = [line for line in err.splitlines() if "its Dask task was cancelled (the scheduler was lost" in line]
     assert 1 <= len(lost) <= 4 and "to run them again: python maxher.py --resume" in err, err
     (run,) = tmp_path.iterdir()
-    for line in lost:  # the workers share this file system: a checkpoint they wrote is said, and kept
+    for line in lost:  # the workers share this file system: a checkpoint they wrote is said, and kept (a worker
+        # outlives its scheduler and may write one after the line: "nothing of it was saved" is of that moment)
         seed = re.search(r"max seed (\d+) failed", line)[1]
         checkpoint = run / "max" / f"seed{seed}" / runs.CHECKPOINT
         said = re.search(r"its checkpoint after episode ([\d,]+) is in its folder, and --resume goes on from it", line)
-        assert (said is not None) == checkpoint.exists(), (line, checkpoint.exists())
+        assert said is None or checkpoint.exists(), line
         assert said or line.endswith("nothing of it was saved"), line
 
 
