@@ -343,7 +343,8 @@ IVAN_EX5 = next(w for w in catalogue.WRONG["ex5_solution"] if w[1] == "your code
 # caller's dy overwritten
 NETWORK = ("import socket\ntry:\n    socket.create_connection(('127.0.0.1', %d), timeout=5)\n    print('reached')\n"
            "except OSError as err:\n    print('unreachable:', err)")
-CLASS = pytest.mark.skipif(grading.sandbox_problem() is not None, reason=str(grading.sandbox_problem()))
+SANDBOX_PROBLEM = grading.sandbox_problem()  # asked once: it probes namespaces and makes and removes a cgroup
+CLASS = pytest.mark.skipif(SANDBOX_PROBLEM is not None, reason=str(SANDBOX_PROBLEM))
 ONE_CLASS = pytest.mark.xdist_group("graded_class")  # its tests on one worker (tooling/parallel.py): graded once
 
 
